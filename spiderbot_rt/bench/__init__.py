@@ -1,0 +1,1 @@
+"""Benchmarks (``spiderbot-rt bench ...``): figures for the issues' speed and memory targets."""

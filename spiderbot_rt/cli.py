@@ -1,0 +1,219 @@
+"""The ``spiderbot-rt`` command line. Thin: every command calls into the packages below it."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+
+import click
+
+from .robot.yamlsrc import ConfigError
+
+
+def _load(config_path: str | None):
+    from .robot.calibration import load_robot_config
+    from .robot.config import default_config_path
+    return load_robot_config(config_path or default_config_path())
+
+
+class _Group(click.Group):
+    """Turn expected errors into one clear line and a non-zero exit instead of a traceback."""
+
+    def invoke(self, ctx):
+        from .feetech.errors import FeetechError
+        from .robot.hardware import RobotError
+        try:
+            return super().invoke(ctx)
+        except (ConfigError, FeetechError, RobotError) as e:
+            click.echo(f"error: {e}", err=True)
+            sys.exit(2)
+        except OSError as e:
+            click.echo(f"error: {e.filename or ''}{': ' if e.filename else ''}{e.strerror or e}", err=True)
+            sys.exit(2)
+
+
+@click.group(cls=_Group)
+@click.version_option(package_name="spiderbot_rt")
+def main():
+    """Spiderbot onboard runtime: servo buses, IMU, ONNX policy at 50 Hz, teleop, logs."""
+
+
+config_option = click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+                             help="robot description YAML (default: $SPIDERBOT_CONFIG, "
+                                  "/etc/spiderbot/spiderbot.yaml, or the packaged config)")
+
+
+def _wait_for_signal() -> None:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        pass
+
+
+@main.command("sim-bus")
+@config_option
+def sim_bus(config_path):
+    """Serve the simulated buses on pseudo-terminals: prints '<bus> <pty>' per bus, serves until SIGINT."""
+    from .sim.pty_server import PtyBus
+    from .sim.world import SimWorld
+    from .timebase import RealClock
+    config = _load(config_path)
+    world = SimWorld(config, RealClock(), register=False)
+    servers = [PtyBus(name, wire, config.buses[name].baud, world.clock).start()
+               for name, wire in world.wires.items()]
+    for s in servers:
+        click.echo(f"{s.name} {s.path}")
+    sys.stdout.flush()
+    try:
+        _wait_for_signal()
+    finally:
+        for s in servers:
+            s.stop()
+
+
+# -- servo ------------------------------------------------------------------------------------------
+@main.group()
+def servo():
+    """Talk to servos on one bus (setup and calibration: see 'calibrate')."""
+
+
+def _open_bus(config, port: str | None, bus_name: str | None, baud: int | None, servos: dict | None = None):
+    """A FeetechBus on --port or on the configured --bus; sim:// ports get a simulated robot."""
+    from .feetech.bus import FeetechBus
+    if port is None:
+        name = bus_name or next(iter(config.buses))
+        if name not in config.buses:
+            raise click.BadParameter(f"no bus {name!r} in the config ({', '.join(config.buses)})")
+        port = config.buses[name].port
+        baud = baud or config.buses[name].baud
+    world = None
+    if port.startswith("sim://"):
+        from .sim.world import SimWorld
+        from .timebase import RealClock
+        world = SimWorld(config, RealClock())
+    return FeetechBus.open(port, baud or 1_000_000, servos or {}), world
+
+
+def _model_arg(config, model_name: str | None, sid: int, port_bus: str | None):
+    from .feetech.tables import model_by_name
+    if model_name:
+        return model_by_name(model_name)
+    for j in config.joints.values():
+        if j.id == sid and (port_bus is None or j.bus == port_bus):
+            return j.model
+    raise click.BadParameter(f"ID {sid} is not in the config: pass --model sc15|st3215")
+
+
+bus_options = [
+    click.option("--port", default=None, help="serial port or sim://NAME (default: the configured bus)"),
+    click.option("--bus", "bus_name", default=None, help="configured bus name"),
+    click.option("--baud", type=int, default=None),
+    config_option,
+]
+
+
+def _with_bus_options(f):
+    for opt in reversed(bus_options):
+        f = opt(f)
+    return f
+
+
+@servo.command("ping")
+@click.argument("ids", type=int, nargs=-1, required=True)
+@click.option("--model", "model_name", default=None, help="servo model if the ID is not configured")
+@_with_bus_options
+def servo_ping(ids, model_name, port, bus_name, baud, config_path):
+    """PING servo IDs and print their model number."""
+    config = _load(config_path)
+    bus, world = _open_bus(config, port, bus_name, baud)
+    failed = False
+    try:
+        for sid in ids:
+            err = bus.ping(sid)
+            if err is None:
+                click.echo(f"{sid}: no reply")
+                failed = True
+                continue
+            model = _model_arg(config, model_name, sid, bus_name)
+            bus.servos[sid] = model
+            number = bus.read(sid, "model_number")
+            from .feetech.tables import MODELS_BY_NUMBER, decode_error_bits
+            known = MODELS_BY_NUMBER.get(number)
+            click.echo(f"{sid}: model {number} ({known.name if known else 'unknown'}), "
+                       f"errors: {', '.join(decode_error_bits(err)) or 'none'}")
+    finally:
+        bus.close()
+        if world:
+            world.close()
+    sys.exit(1 if failed else 0)
+
+
+@servo.command("read")
+@click.argument("sid", type=int)
+@click.argument("registers", nargs=-1, required=True)
+@click.option("--model", "model_name", default=None)
+@_with_bus_options
+def servo_read(sid, registers, model_name, port, bus_name, baud, config_path):
+    """Read registers by name, e.g. 'servo read 2 present_position present_voltage'."""
+    config = _load(config_path)
+    model = _model_arg(config, model_name, sid, bus_name)
+    bus, world = _open_bus(config, port, bus_name, baud, {sid: model})
+    try:
+        for name in registers:
+            try:
+                reg = model.family.register(name)
+            except KeyError as e:
+                raise click.BadParameter(str(e.args[0]))
+            click.echo(f"{name} ({reg.address}): {bus.read(sid, name)}")
+    finally:
+        bus.close()
+        if world:
+            world.close()
+
+
+@servo.command("write")
+@click.argument("sid", type=int)
+@click.argument("register")
+@click.argument("value", type=int)
+@click.option("--model", "model_name", default=None)
+@_with_bus_options
+def servo_write(sid, register, value, model_name, port, bus_name, baud, config_path):
+    """Write one register by name (EEPROM registers are unlocked and re-locked)."""
+    config = _load(config_path)
+    model = _model_arg(config, model_name, sid, bus_name)
+    bus, world = _open_bus(config, port, bus_name, baud, {sid: model})
+    try:
+        try:
+            model.family.register(register)
+        except KeyError as e:
+            raise click.BadParameter(str(e.args[0]))
+        bus.write(sid, register, value)
+        click.echo(f"{register} := {value}")
+    finally:
+        bus.close()
+        if world:
+            world.close()
+
+
+# -- bench ------------------------------------------------------------------------------------------
+@main.group()
+def bench():
+    """Benchmarks for the performance targets (figures, not pass/fail)."""
+
+
+@bench.command("bus")
+@config_option
+@click.option("--ticks", type=int, default=300)
+@click.option("--json", "as_json", is_flag=True)
+def bench_bus(config_path, ticks, as_json):
+    """One tick of servo I/O on the simulated buses with realistic timing, vs the model and the SDK."""
+    from .bench import bus as b
+    r = b.run(_load(config_path), ticks)
+    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+
+
+if __name__ == "__main__":
+    main()

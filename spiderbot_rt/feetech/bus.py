@@ -1,0 +1,378 @@
+"""A Feetech servo bus over any pyserial-compatible port (a USB adapter, a pty, or ``sim://``).
+
+What it adds over the official SDK: timeouts derived from baud and packet length (not a fixed 34-50 ms);
+bounded retries; a grouped read that uses SYNC_READ for STS servos and single READs for SCS servos, and
+that keeps the good replies of a partial SYNC_READ and retries only the missing IDs; a sync write whose
+data is encoded per servo (so one packet serves a bus that mixes SC15 and ST3215); EEPROM writes that
+unlock and always re-lock; per-servo statistics. Echoes of the host's own request are skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import serial
+
+from . import protocol
+from .encoding import decode_register, encode_register
+from .errors import BusError, ServoTimeout
+from .tables import BAUD_CODES, BROADCAST_ID, EEPROM, FACTORY, Model, Register
+
+STATUS_OVERHEAD = 6  # FF FF ID LEN ERR .. CHK
+
+
+@dataclass
+class ServoStats:
+    transactions: int = 0
+    timeouts: int = 0
+    checksum_errors: int = 0
+    retries: int = 0
+    last_error_bits: int = 0
+    consecutive_failures: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class BusStats:
+    bytes_sent: int = 0
+    bytes_received: int = 0
+    garbage_bytes: int = 0
+    echoes: int = 0
+
+
+@dataclass
+class GroupRead:
+    """Result of a grouped read: decoded register values per responding ID, and who did not answer."""
+
+    values: dict[int, dict[str, int]] = field(default_factory=dict)
+    error_bits: dict[int, int] = field(default_factory=dict)
+    missing: list[int] = field(default_factory=list)
+
+
+class FeetechBus:
+    def __init__(self, port, servos: dict[int, Model] | None = None, *, name: str = "",
+                 retries: int = 2, reply_allowance_s: float = 0.003):
+        """``port`` is an open pyserial-compatible object; ``servos`` maps ID to model.
+
+        ``reply_allowance_s`` is added to the wire time of request and reply: servo turnaround plus the
+        USB round trip of the adapter (about 1 ms on CDC-ACM), with margin.
+        """
+        self.port = port
+        self.name = name or str(getattr(port, "port", ""))
+        self.servos: dict[int, Model] = dict(servos or {})
+        self.retries = retries
+        self.reply_allowance_s = reply_allowance_s
+        self.stats: dict[int, ServoStats] = {}
+        # servos set to status return level 0 answer only PING and READ: don't wait for their writes
+        self.silent_writes: set[int] = set()
+        self.bus_stats = BusStats()
+        self._timeout: float | None = -1.0
+
+    @classmethod
+    def open(cls, url: str, baud: int = 1_000_000, servos: dict[int, Model] | None = None, **kw) -> "FeetechBus":
+        try:
+            port = serial.serial_for_url(url, baudrate=baud, timeout=0.01)
+        except (serial.SerialException, ValueError, OSError) as e:
+            raise BusError(f"cannot open {url}: {e}") from None
+        return cls(port, servos, name=kw.pop("name", url), **kw)
+
+    def close(self) -> None:
+        try:
+            self.port.close()
+        except (serial.SerialException, OSError):
+            pass
+
+    # -- helpers -------------------------------------------------------------------------------------
+    @property
+    def baud(self) -> int:
+        return int(self.port.baudrate)
+
+    def set_baud(self, baud: int) -> None:
+        self.port.baudrate = baud
+
+    def stat(self, servo_id: int) -> ServoStats:
+        s = self.stats.get(servo_id)
+        if s is None:
+            s = self.stats[servo_id] = ServoStats()
+        return s
+
+    def model(self, servo_id: int) -> Model:
+        try:
+            return self.servos[servo_id]
+        except KeyError:
+            raise KeyError(f"bus {self.name}: servo {servo_id} is not configured") from None
+
+    def wire_time_s(self, nbytes: int) -> float:
+        return nbytes * 10.0 / self.baud
+
+    def timeout_for(self, tx_bytes: int, rx_bytes: int) -> float:
+        return self.wire_time_s(tx_bytes + rx_bytes) + self.reply_allowance_s
+
+    def _set_timeout(self, t: float) -> None:
+        # a real port reconfigures termios on every change: only touch it when the value changes
+        if t != self._timeout:
+            self.port.timeout = t
+            self._timeout = t
+
+    def _send(self, packet: bytes) -> None:
+        try:
+            if self.port.in_waiting:
+                stale = self.port.read(self.port.in_waiting)  # late replies from an earlier timeout
+                self.bus_stats.garbage_bytes += len(stale)
+            self.port.write(packet)
+        except (serial.SerialException, OSError) as e:
+            raise BusError(f"bus {self.name}: write failed: {e}", sent=packet) from None
+        self.bus_stats.bytes_sent += len(packet)
+
+    def _read(self, n: int) -> bytes:
+        try:
+            data = self.port.read(n)
+        except (serial.SerialException, OSError) as e:
+            raise BusError(f"bus {self.name}: read failed: {e}") from None
+        self.bus_stats.bytes_received += len(data)
+        return data
+
+    def _exchange(self, packet: bytes, expected: dict[int, int]) -> tuple[dict[int, protocol.Frame], set[int]]:
+        """Send ``packet``; collect status frames from the IDs in ``expected`` (ID -> data length).
+
+        Returns (frames by ID, IDs whose frame failed its checksum). One blocking read covers the whole
+        expected reply. Bytes that turn out not to belong to it (an echo of our request, line noise, a
+        corrupted frame) are owed: they are read again, briefly, as long as the line keeps delivering.
+        """
+        self._send(packet)
+        sizes = {sid: STATUS_OVERHEAD + n for sid, n in expected.items()}
+        want = sum(sizes.values())
+        self._set_timeout(self.timeout_for(len(packet), want))
+        chunk = self._read(want)
+        buf = bytearray(chunk)
+        frames: dict[int, protocol.Frame] = {}
+        corrupt: set[int] = set()
+        pos = 0
+        for _ in range(4):  # bounded: at most a few top-up reads
+            while True:
+                r = protocol.parse_frame(buf, pos)
+                self.bus_stats.garbage_bytes += r.garbage
+                if r.frame is None and not r.bad_checksum:
+                    pos += r.consumed  # skip garbage; keep a partial frame
+                    break
+                if r.bad_checksum:
+                    hdr = pos + r.consumed - 1
+                    if hdr + 2 < len(buf) and buf[hdr + 2] in expected:
+                        corrupt.add(buf[hdr + 2])
+                    pos += r.consumed
+                    continue
+                pos += r.consumed
+                f = r.frame
+                if f.raw == packet:
+                    self.bus_stats.echoes += 1
+                elif f.servo_id in expected and f.servo_id not in frames:
+                    frames[f.servo_id] = f
+            short_read = len(chunk) < want
+            owed = sum(sizes[sid] for sid in expected if sid not in frames) - (len(buf) - pos)
+            if short_read or owed <= 0 or len(frames) == len(expected):
+                break
+            want = owed
+            self._set_timeout(self.timeout_for(0, owed) + self.reply_allowance_s / 2)
+            chunk = self._read(owed)
+            buf += chunk
+        return frames, corrupt - set(frames)
+
+    def _account(self, servo_id: int, frame: protocol.Frame | None, corrupt: bool, retry: bool) -> None:
+        s = self.stat(servo_id)
+        s.transactions += 1
+        if retry:
+            s.retries += 1
+        if frame is not None:
+            s.last_error_bits = frame.code
+            s.consecutive_failures = 0
+        else:
+            s.consecutive_failures += 1
+            if corrupt:
+                s.checksum_errors += 1
+            else:
+                s.timeouts += 1
+
+    def _transaction(self, servo_id: int, packet: bytes, data_len: int) -> protocol.Frame:
+        """A single-servo request with bounded retries; raises ServoTimeout after the last one."""
+        for attempt in range(self.retries + 1):
+            frames, corrupt = self._exchange(packet, {servo_id: data_len})
+            frame = frames.get(servo_id)
+            self._account(servo_id, frame, servo_id in corrupt, attempt > 0)
+            if frame is not None and len(frame.params) == data_len:
+                return frame
+        what = "corrupted reply" if corrupt else "no reply"
+        raise ServoTimeout(f"{what} after {self.retries + 1} attempt(s) on bus {self.name}",
+                           servo_id=servo_id, sent=packet)
+
+    # -- single-servo operations ------------------------------------------------------------------------
+    def ping(self, servo_id: int) -> int | None:
+        """PING; returns the status error byte, or None when nothing answers (no retries: a scan wants speed)."""
+        packet = protocol.ping(servo_id)
+        frames, corrupt = self._exchange(packet, {servo_id: 0})
+        frame = frames.get(servo_id)
+        self._account(servo_id, frame, servo_id in corrupt, False)
+        return None if frame is None else frame.code
+
+    def broadcast_ping(self, window_s: float | None = None) -> dict[int, int]:
+        """Broadcast PING (STS firmware answers, SCS does not): {ID: error byte}."""
+        packet = protocol.ping(BROADCAST_ID)
+        self._send(packet)
+        window = window_s if window_s is not None else self.timeout_for(len(packet), 6) + 254 * 0.00012
+        self._set_timeout(window)
+        buf = self._read(6 * 254)
+        found: dict[int, int] = {}
+        pos = 0
+        while True:
+            r = protocol.parse_frame(buf, pos)
+            if r.frame is None and not r.bad_checksum:
+                break
+            pos += r.consumed
+            if r.frame is not None and r.frame.raw != packet:
+                found[r.frame.servo_id] = r.frame.code
+        return found
+
+    def read_raw(self, servo_id: int, address: int, length: int) -> bytes:
+        frame = self._transaction(servo_id, protocol.read(servo_id, address, length), length)
+        return frame.params
+
+    def write_raw(self, servo_id: int, address: int, data: bytes, *, reply: bool = True) -> None:
+        """WRITE; ``reply=False`` for broadcast or status-return-level 0 (nothing to wait for)."""
+        packet = protocol.write(servo_id, address, data)
+        if servo_id == BROADCAST_ID or not reply or servo_id in self.silent_writes:
+            self._send(packet)
+            return
+        self._transaction(servo_id, packet, 0)
+
+    def register(self, servo_id: int, name: str) -> Register:
+        return self.model(servo_id).family.register(name)
+
+    def read(self, servo_id: int, name: str) -> int:
+        model = self.model(servo_id)
+        reg = model.family.register(name)
+        data = self.read_raw(servo_id, reg.address, reg.size)
+        return decode_register(reg, model.family.big_endian, data)
+
+    def write(self, servo_id: int, name: str, value: int) -> None:
+        """Write one register by name. EEPROM registers are unlocked for the write and always re-locked.
+
+        Writing ``id`` re-locks on the new ID (the servo answers from its new ID at once).
+        """
+        model = self.model(servo_id)
+        reg = model.family.register(name)
+        data = encode_register(reg, model.family.big_endian, value)
+        if reg.area not in (EEPROM, FACTORY):
+            self.write_raw(servo_id, reg.address, data)
+            return
+        lock = model.family.register("lock")
+        self.write_raw(servo_id, lock.address, b"\x00")
+        new_id = servo_id
+        try:
+            if name == "id":
+                self._send(protocol.write(servo_id, reg.address, data))
+                new_id = int(value)
+                self._exchange_tail({new_id: 0, servo_id: 0})
+                if new_id != servo_id and servo_id in self.servos:
+                    self.servos[new_id] = self.servos.pop(servo_id)
+            elif name == "baud_rate":
+                self.write_raw(servo_id, reg.address, data)
+                self.set_baud(BAUD_CODES[int(value)])
+            else:
+                self.write_raw(servo_id, reg.address, data)
+                if name == "status_return_level":
+                    (self.silent_writes.add if int(value) == 0 else self.silent_writes.discard)(servo_id)
+        finally:
+            self.write_raw(new_id, lock.address, b"\x01")
+
+    def _exchange_tail(self, expected: dict[int, int]) -> tuple[dict[int, protocol.Frame], set[int]]:
+        """Collect a reply to a packet already sent, accepting any of several IDs (used by ID changes)."""
+        self._set_timeout(self.timeout_for(9, STATUS_OVERHEAD))
+        buf = self._read(STATUS_OVERHEAD)
+        frames = {}
+        r = protocol.parse_frame(buf)
+        if r.frame is not None and r.frame.servo_id in expected:
+            frames[r.frame.servo_id] = r.frame
+        return frames, set()
+
+    # -- group operations ----------------------------------------------------------------------------
+    def sync_write(self, name: str, values: dict[int, int]) -> int:
+        """One SYNC_WRITE per register address (one packet for goal_position on a mixed bus).
+
+        Values are encoded per servo: byte order and sign convention of that servo's family.
+        Returns the number of bytes sent.
+        """
+        by_address: dict[tuple[int, int], list[tuple[int, bytes]]] = {}
+        for servo_id, value in values.items():
+            model = self.model(servo_id)
+            reg = model.family.register(name)
+            by_address.setdefault((reg.address, reg.size), []).append(
+                (servo_id, encode_register(reg, model.family.big_endian, value)))
+        sent = 0
+        for (address, size), items in by_address.items():
+            packet = protocol.sync_write(address, size, items)
+            self._send(packet)
+            sent += len(packet)
+        return sent
+
+    def read_group(self, names: Iterable[str], ids: Iterable[int] | None = None) -> GroupRead:
+        """Read contiguous registers ``names`` from every servo in ``ids`` (default: all configured).
+
+        STS servos share one SYNC_READ; SCS servos get one READ each. Missing replies are retried
+        individually (bounded), the good replies kept.
+        """
+        names = list(names)
+        ids = list(self.servos) if ids is None else list(ids)
+        result = GroupRead()
+        plans: dict[tuple[bool, int, int], list[int]] = {}
+        layouts: dict[int, list[Register]] = {}
+        for sid in ids:
+            model = self.model(sid)
+            regs = [model.family.register(n) for n in names]
+            start = min(r.address for r in regs)
+            length = max(r.address + r.size for r in regs) - start
+            layouts[sid] = regs
+            plans.setdefault((model.family.supports_sync_read, start, length), []).append(sid)
+        for (sync, start, length), group in plans.items():
+            if sync:
+                got = self._sync_read(start, length, group)
+            else:
+                got = {}
+                for sid in group:
+                    try:
+                        frame = self._transaction(sid, protocol.read(sid, start, length), length)
+                        got[sid] = frame
+                    except ServoTimeout:
+                        pass
+            for sid in group:
+                frame = got.get(sid)
+                if frame is None:
+                    result.missing.append(sid)
+                    continue
+                model = self.servos[sid]
+                vals = {}
+                for reg in layouts[sid]:
+                    off = reg.address - start
+                    vals[reg.name] = decode_register(reg, model.family.big_endian,
+                                                     frame.params[off:off + reg.size])
+                result.values[sid] = vals
+                result.error_bits[sid] = frame.code
+        return result
+
+    def _sync_read(self, start: int, length: int, ids: list[int]) -> dict[int, protocol.Frame]:
+        got: dict[int, protocol.Frame] = {}
+        pending = list(ids)
+        for attempt in range(self.retries + 1):
+            packet = protocol.sync_read(start, length, pending)
+            frames, corrupt = self._exchange(packet, {sid: length for sid in pending})
+            for sid in pending:
+                f = frames.get(sid)
+                ok = f is not None and len(f.params) == length
+                self._account(sid, f if ok else None, sid in corrupt, attempt > 0)
+                if ok:
+                    got[sid] = f
+            pending = [sid for sid in pending if sid not in got]
+            if not pending:
+                break
+        return got

@@ -1,0 +1,43 @@
+"""Typed errors that carry the servo ID and the packet that was sent (python-can style)."""
+
+from __future__ import annotations
+
+
+class FeetechError(Exception):
+    """Base class for every servo-bus error."""
+
+    def __init__(self, message: str, servo_id: int | None = None, sent: bytes | None = None):
+        super().__init__(message)
+        self.servo_id = servo_id
+        self.sent = sent
+
+    def __str__(self) -> str:
+        msg = super().__str__()
+        if self.servo_id is not None:
+            msg = f"servo {self.servo_id}: {msg}"
+        return msg
+
+
+class ProtocolError(FeetechError):
+    """A malformed packet, or a request that the protocol cannot express."""
+
+
+class ChecksumError(ProtocolError):
+    """A status packet arrived whose checksum does not match."""
+
+
+class ServoTimeout(FeetechError, TimeoutError):
+    """No (complete) status packet arrived before the deadline derived from baud and packet length."""
+
+
+class ServoFault(FeetechError):
+    """The servo answered, with error bits set in its status byte."""
+
+    def __init__(self, message: str, servo_id: int | None = None, sent: bytes | None = None,
+                 error_bits: int = 0):
+        super().__init__(message, servo_id, sent)
+        self.error_bits = error_bits
+
+
+class BusError(FeetechError):
+    """The port itself failed (unplugged adapter, I/O error)."""

@@ -1,0 +1,1 @@
+"""The robot: configuration, joints and calibration (radians <-> counts), and the hardware lifecycle."""

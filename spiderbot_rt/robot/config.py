@@ -1,0 +1,508 @@
+"""The robot description (``config/spiderbot.yaml``): load, validate, report ``file:line: key: problem``.
+
+Everything is validated on load, so a bad file fails before a servo moves. Calibration (zeros found by
+``calibrate zero``) lives in its own file and overrides the zeros here (see ``robot.calibration``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from ..feetech.tables import BAUD_CODES, MAX_ID, Model, model_by_name
+from .yamlsrc import ConfigError, Node, load_yaml
+
+_REQUIRED = object()
+JOINT_NAMES = tuple(f"{leg}_{part}" for leg in ("FL", "ML", "RL", "FR", "MR", "RR") for part in ("coxa", "femur"))
+
+
+class _Section:
+    """Typed access to one mapping, with the dotted key path for errors and unknown-key detection."""
+
+    def __init__(self, node: Any, prefix: str, path: str):
+        if node is None:
+            node = Node()
+            node.key_lines = {}
+        if not isinstance(node, dict):
+            raise ConfigError(path, getattr(node, "line", None), prefix or "<root>", "expected a mapping")
+        self.node, self.prefix, self.path = node, prefix, path
+        self.used: set[str] = set()
+
+    def key(self, k: str) -> str:
+        return f"{self.prefix}.{k}" if self.prefix else k
+
+    def line(self, k: str | None = None) -> int | None:
+        if isinstance(self.node, Node):
+            return self.node.line_of(k) if k else self.node.line
+        return None
+
+    def error(self, k: str | None, problem: str) -> ConfigError:
+        return ConfigError(self.path, self.line(k), self.key(k) if k else (self.prefix or "<root>"), problem)
+
+    def get(self, k: str, kind: type | tuple, default: Any = _REQUIRED,
+            check: Callable[[Any], str | None] | None = None) -> Any:
+        self.used.add(k)
+        if k not in self.node or self.node[k] is None:
+            if default is _REQUIRED:
+                raise self.error(None, f"missing required key {k!r}") if k not in self.node else \
+                    self.error(k, "must not be empty")
+            return default
+        v = self.node[k]
+        if kind is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if isinstance(v, bool) and bool not in kinds:
+            raise self.error(k, f"expected {_kind_name(kind)}, got {v!r}")
+        if not isinstance(v, kinds):
+            raise self.error(k, f"expected {_kind_name(kind)}, got {type(v).__name__} {v!r}")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise self.error(k, f"must be finite, got {v!r}")
+        if check is not None:
+            problem = check(v)
+            if problem:
+                raise self.error(k, problem)
+        return v
+
+    def section(self, k: str, required: bool = False) -> "_Section":
+        self.used.add(k)
+        if k not in self.node and required:
+            raise self.error(None, f"missing required section {k!r}")
+        return _Section(self.node.get(k), self.key(k), self.path)
+
+    def items(self):
+        return self.node.items()
+
+    def finish(self) -> None:
+        unknown = [k for k in self.node if k not in self.used]
+        if unknown:
+            raise self.error(unknown[0], "unknown key (check spelling; see config/spiderbot.yaml)")
+
+
+def _kind_name(kind) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false", list: "a list",
+             dict: "a mapping"}
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+def _positive(v) -> str | None:
+    return None if v > 0 else f"must be > 0, got {v}"
+
+
+def _non_negative(v) -> str | None:
+    return None if v >= 0 else f"must be >= 0, got {v}"
+
+
+def _one_of(*options):
+    def check(v):
+        return None if v in options else f"must be one of {', '.join(map(str, options))}; got {v!r}"
+    return check
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    name: str
+    port: str
+    baud: int = 1_000_000
+    retries: int = 2
+    reply_allowance_ms: float = 3.0
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    name: str
+    bus: str
+    id: int
+    model: Model
+    direction: int
+    zero: int                    # raw counts at the joint's 0 rad (the policy's convention)
+    limits: tuple[float, float]  # rad
+    counts_per_rad: float
+
+    def to_counts(self, rad: float) -> int:
+        c = int(round(self.zero + self.direction * rad * self.counts_per_rad))
+        return max(0, min(self.model.position_max, c))
+
+    def to_rad(self, counts: float) -> float:
+        return self.direction * (counts - self.zero) / self.counts_per_rad
+
+
+@dataclass(frozen=True)
+class PassiveJoint:
+    """A joint the policy observes but no servo drives (the 4-bar tibia): q = offset + sum(k_i * q_i)."""
+
+    name: str
+    coupling: dict[str, float]
+    offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    transport: str = "smbus"         # smbus | bridge | sim
+    i2c_bus: int = 1
+    address: int = 0x68
+    bridge_socket: str = "/var/run/arduino-router.sock"
+    sample_rate_hz: int = 200
+    dlpf: int = 2
+    gyro_range_dps: int = 500
+    accel_range_g: int = 4
+    fifo: bool = True
+    mounting: tuple[tuple[float, ...], ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    calibration_file: str = ""
+    filter_kp: float = 1.0
+    filter_ki: float = 0.05
+    bias_seconds: float = 1.0
+    bias_retries: int = 5
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    file: str = ""
+    base_lin_vel_substitute: str = ""   # "" refuses base_lin_vel; "zero" feeds zeros (explicit choice)
+    passive_joints: tuple[PassiveJoint, ...] = ()
+    contract: dict | None = None         # explicit contract for an ONNX file without mjlab metadata
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    standup_s: float = 3.0
+    standup_torque_limit: float = 0.35
+    max_tilt_deg: float = 45.0
+    tilt_ticks: int = 5
+    max_step_rad: float = 0.12          # per tick
+    max_abs_action: float = 10.0
+    unresponsive_ticks: int = 5
+    battery_cutoff_v: float = 6.6       # 2S LiPo at 3.3 V/cell under load
+    battery_ticks: int = 50
+    overrun_limit: int = 10             # consecutive overruns before FAULT
+    command_timeout_s: float = 0.5
+    on_shutdown: str = "sit"            # sit | torque_off
+    shutdown_s: float = 2.0
+    sit_pose: dict[str, float] = field(default_factory=dict)
+    fault_bits: tuple[str, ...] = ("voltage", "overheat", "overload", "overcurrent")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    rate_hz: float = 50.0
+    realtime_priority: int = 0          # SCHED_FIFO priority when > 0 (systemd usually sets it instead)
+    cpu_affinity: tuple[int, ...] = ()
+    lock_memory: bool = True
+
+
+@dataclass(frozen=True)
+class TeleopConfig:
+    enabled: bool = True
+    bind: str = "127.0.0.1"
+    port: int = 8830
+    key_file: str = ""
+    allow_unauthenticated: bool = False
+    max_packet_bytes: int = 512
+    max_rate_hz: float = 200.0
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    dir: str = "logs"
+    enabled: bool = True
+    flush_s: float = 1.0
+    rotate_mb: float = 512.0
+    rotate_s: float = 3600.0
+    queue_size: int = 1024
+    servo_health_hz: float = 5.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    turnaround_us: float = 100.0
+    usb_latency_us: float = 500.0
+    imu_whoami: int = 0x68
+    imu_gyro_noise_dps: float = 0.05
+    imu_accel_noise_g: float = 0.004
+    imu_gyro_bias_dps: tuple[float, float, float] = (0.8, -0.5, 0.3)
+    battery_v: float = 8.2
+    battery_internal_ohm: float = 0.08
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class Config:
+    path: str
+    buses: dict[str, BusConfig]
+    joints: dict[str, JointConfig]
+    imu: ImuConfig
+    policy: PolicyConfig
+    safety: SafetyConfig
+    control: ControlConfig
+    teleop: TeleopConfig
+    logging: LoggingConfig
+    sim: SimConfig
+    calibration_file: str = ""
+
+    def joints_on(self, bus: str) -> list[JointConfig]:
+        return [j for j in self.joints.values() if j.bus == bus]
+
+    def resolve(self, p: str) -> str:
+        """Paths in the config are relative to the config file."""
+        if not p or os.path.isabs(p):
+            return p
+        return os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(self.path)), p))
+
+    def with_ports(self, ports: dict[str, str]) -> "Config":
+        import dataclasses
+        buses = {n: dataclasses.replace(b, port=ports.get(n, b.port)) for n, b in self.buses.items()}
+        return dataclasses.replace(self, buses=buses)
+
+
+def load_config(path: str, text: str | None = None) -> Config:
+    root = _Section(load_yaml(path, text), "", path)
+    root.get("robot", str, "spiderbot")
+    buses = _buses(root.section("buses", required=True))
+    joints = _joints(root.section("joints", required=True), buses)
+    cfg = Config(
+        path=path,
+        buses=buses,
+        joints=joints,
+        imu=_imu(root.section("imu")),
+        policy=_policy(root.section("policy"), joints),
+        safety=_safety(root.section("safety"), joints),
+        control=_control(root.section("control")),
+        teleop=_teleop(root.section("teleop")),
+        logging=_logging(root.section("logging")),
+        sim=_sim(root.section("sim")),
+        calibration_file=root.get("calibration_file", str, ""),
+    )
+    root.finish()
+    return cfg
+
+
+def _buses(s: _Section) -> dict[str, BusConfig]:
+    out = {}
+    if not s.node:
+        raise s.error(None, "at least one bus is required")
+    for name in s.node:
+        b = s.section(name)
+        out[name] = BusConfig(
+            name=name,
+            port=b.get("port", str),
+            baud=b.get("baud", int, 1_000_000, _one_of(*BAUD_CODES.values())),
+            retries=b.get("retries", int, 2, _non_negative),
+            reply_allowance_ms=b.get("reply_allowance_ms", float, 3.0, _positive),
+        )
+        b.finish()
+    return out
+
+
+def _joints(s: _Section, buses: dict[str, BusConfig]) -> dict[str, JointConfig]:
+    out: dict[str, JointConfig] = {}
+    seen: dict[tuple[str, int], str] = {}
+    for name in s.node:
+        j = s.section(name)
+        bus = j.get("bus", str, check=lambda v: None if v in buses else
+                    f"no bus {v!r} (buses: {', '.join(buses)})")
+        sid = j.get("id", int, check=lambda v: None if 0 <= v <= MAX_ID else f"must be 0..{MAX_ID}")
+        if (bus, sid) in seen:
+            raise j.error("id", f"ID {sid} is already used by {seen[(bus, sid)]} on bus {bus}")
+        seen[(bus, sid)] = name
+        model_name = j.get("model", str)
+        try:
+            model = model_by_name(model_name)
+        except KeyError as e:
+            raise j.error("model", str(e.args[0])) from None
+        direction = j.get("direction", int, 1, _one_of(1, -1))
+        zero = j.get("zero", int, model.center,
+                     lambda v: None if 0 <= v <= model.position_max else f"must be 0..{model.position_max}")
+        lim = j.get("limits", list)
+        if len(lim) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in lim):
+            raise j.error("limits", "expected [min, max] in radians")
+        lo, hi = float(lim[0]), float(lim[1])
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise j.error("limits", f"need finite min < max, got [{lo}, {hi}]")
+        cpr = j.get("counts_per_rad", float, model.counts_per_rad, _positive)
+        span = model.position_max / cpr
+        for v in (lo, hi):
+            c = zero + direction * v * cpr
+            if not 0 <= c <= model.position_max:
+                raise j.error("limits", f"{v} rad is outside the servo's range from zero {zero} "
+                                        f"({model.name} spans {span:.2f} rad)")
+        out[name] = JointConfig(name, bus, sid, model, direction, zero, (lo, hi), cpr)
+        j.finish()
+    if not out:
+        raise s.error(None, "no joints configured")
+    return out
+
+
+def _imu(s: _Section) -> ImuConfig:
+    d = ImuConfig()
+    mounting = s.get("mounting", list, None)
+    m = d.mounting
+    if mounting is not None:
+        try:
+            m = tuple(tuple(float(x) for x in row) for row in mounting)
+            if len(m) != 3 or any(len(r) != 3 for r in m):
+                raise ValueError
+        except (TypeError, ValueError):
+            raise s.error("mounting", "expected a 3x3 rotation matrix (sensor axes in body frame)") from None
+        problem = _rotation_problem(m)
+        if problem:
+            raise s.error("mounting", problem)
+    cfg = ImuConfig(
+        transport=s.get("transport", str, d.transport, _one_of("smbus", "bridge", "sim")),
+        i2c_bus=s.get("i2c_bus", int, d.i2c_bus, _non_negative),
+        address=s.get("address", int, d.address, _one_of(0x68, 0x69)),
+        bridge_socket=s.get("bridge_socket", str, d.bridge_socket),
+        sample_rate_hz=s.get("sample_rate_hz", int, d.sample_rate_hz,
+                             lambda v: None if 4 <= v <= 1000 else "must be 4..1000 Hz"),
+        dlpf=s.get("dlpf", int, d.dlpf, lambda v: None if 0 <= v <= 6 else "must be 0..6"),
+        gyro_range_dps=s.get("gyro_range_dps", int, d.gyro_range_dps, _one_of(250, 500, 1000, 2000)),
+        accel_range_g=s.get("accel_range_g", int, d.accel_range_g, _one_of(2, 4, 8, 16)),
+        fifo=s.get("fifo", bool, d.fifo),
+        mounting=m,
+        calibration_file=s.get("calibration_file", str, ""),
+        filter_kp=s.get("filter_kp", float, d.filter_kp, _non_negative),
+        filter_ki=s.get("filter_ki", float, d.filter_ki, _non_negative),
+        bias_seconds=s.get("bias_seconds", float, d.bias_seconds, _positive),
+        bias_retries=s.get("bias_retries", int, d.bias_retries, _non_negative),
+    )
+    s.finish()
+    return cfg
+
+
+def _rotation_problem(m) -> str | None:
+    import numpy as np
+    a = np.array(m, dtype=float)
+    if not np.allclose(a @ a.T, np.eye(3), atol=1e-6):
+        return "not orthonormal (rows must be unit length and perpendicular)"
+    if abs(np.linalg.det(a) - 1.0) > 1e-6:
+        return "determinant is -1: a reflection, not a rotation (swap two axes or flip a sign)"
+    return None
+
+
+def _policy(s: _Section, joints: dict[str, JointConfig]) -> PolicyConfig:
+    passive = []
+    pj = s.section("passive_joints")
+    for name in pj.node:
+        p = pj.section(name)
+        coupling_s = p.section("coupling", required=True)
+        coupling = {}
+        for jn, k in coupling_s.items():
+            if jn not in joints:
+                raise coupling_s.error(jn, f"no actuated joint {jn!r}")
+            coupling[jn] = coupling_s.get(jn, float)
+        passive.append(PassiveJoint(name, coupling, p.get("offset", float, 0.0)))
+        p.finish()
+    contract = s.get("contract", dict, None)
+    cfg = PolicyConfig(
+        file=s.get("file", str, ""),
+        base_lin_vel_substitute=s.get("base_lin_vel_substitute", str, "", _one_of("", "zero")),
+        passive_joints=tuple(passive),
+        contract=contract,
+    )
+    s.finish()
+    return cfg
+
+
+def _safety(s: _Section, joints: dict[str, JointConfig]) -> SafetyConfig:
+    d = SafetyConfig()
+    sit = {}
+    sit_s = s.section("sit_pose")
+    for jn in sit_s.node:
+        if jn not in joints:
+            raise sit_s.error(jn, f"no joint {jn!r}")
+        sit[jn] = sit_s.get(jn, float)
+    cfg = SafetyConfig(
+        standup_s=s.get("standup_s", float, d.standup_s, _positive),
+        standup_torque_limit=s.get("standup_torque_limit", float, d.standup_torque_limit,
+                                   lambda v: None if 0 < v <= 1 else "must be in (0, 1]"),
+        max_tilt_deg=s.get("max_tilt_deg", float, d.max_tilt_deg, _positive),
+        tilt_ticks=s.get("tilt_ticks", int, d.tilt_ticks, _positive),
+        max_step_rad=s.get("max_step_rad", float, d.max_step_rad, _positive),
+        max_abs_action=s.get("max_abs_action", float, d.max_abs_action, _positive),
+        unresponsive_ticks=s.get("unresponsive_ticks", int, d.unresponsive_ticks, _positive),
+        battery_cutoff_v=s.get("battery_cutoff_v", float, d.battery_cutoff_v, _non_negative),
+        battery_ticks=s.get("battery_ticks", int, d.battery_ticks, _positive),
+        overrun_limit=s.get("overrun_limit", int, d.overrun_limit, _positive),
+        command_timeout_s=s.get("command_timeout_s", float, d.command_timeout_s, _positive),
+        on_shutdown=s.get("on_shutdown", str, d.on_shutdown, _one_of("sit", "torque_off")),
+        shutdown_s=s.get("shutdown_s", float, d.shutdown_s, _positive),
+        sit_pose=sit,
+    )
+    s.finish()
+    return cfg
+
+
+def _control(s: _Section) -> ControlConfig:
+    aff = s.get("cpu_affinity", list, [])
+    if not all(isinstance(c, int) and c >= 0 for c in aff):
+        raise s.error("cpu_affinity", "expected a list of CPU numbers")
+    cfg = ControlConfig(
+        rate_hz=s.get("rate_hz", float, 50.0, lambda v: None if 1 <= v <= 1000 else "must be 1..1000 Hz"),
+        realtime_priority=s.get("realtime_priority", int, 0, lambda v: None if 0 <= v <= 99 else "0..99"),
+        cpu_affinity=tuple(aff),
+        lock_memory=s.get("lock_memory", bool, True),
+    )
+    s.finish()
+    return cfg
+
+
+def _teleop(s: _Section) -> TeleopConfig:
+    d = TeleopConfig()
+    cfg = TeleopConfig(
+        enabled=s.get("enabled", bool, d.enabled),
+        bind=s.get("bind", str, d.bind),
+        port=s.get("port", int, d.port, lambda v: None if 0 <= v <= 65535 else "must be 0..65535"),
+        key_file=s.get("key_file", str, ""),
+        allow_unauthenticated=s.get("allow_unauthenticated", bool, False),
+        max_packet_bytes=s.get("max_packet_bytes", int, d.max_packet_bytes, _positive),
+        max_rate_hz=s.get("max_rate_hz", float, d.max_rate_hz, _positive),
+    )
+    s.finish()
+    return cfg
+
+
+def _logging(s: _Section) -> LoggingConfig:
+    d = LoggingConfig()
+    cfg = LoggingConfig(
+        dir=s.get("dir", str, d.dir),
+        enabled=s.get("enabled", bool, d.enabled),
+        flush_s=s.get("flush_s", float, d.flush_s, _positive),
+        rotate_mb=s.get("rotate_mb", float, d.rotate_mb, _positive),
+        rotate_s=s.get("rotate_s", float, d.rotate_s, _positive),
+        queue_size=s.get("queue_size", int, d.queue_size, _positive),
+        servo_health_hz=s.get("servo_health_hz", float, d.servo_health_hz, _positive),
+    )
+    s.finish()
+    return cfg
+
+
+def _sim(s: _Section) -> SimConfig:
+    d = SimConfig()
+    bias = s.get("imu_gyro_bias_dps", list, list(d.imu_gyro_bias_dps))
+    if len(bias) != 3 or not all(isinstance(b, (int, float)) for b in bias):
+        raise s.error("imu_gyro_bias_dps", "expected [x, y, z] in deg/s")
+    cfg = SimConfig(
+        turnaround_us=s.get("turnaround_us", float, d.turnaround_us, _non_negative),
+        usb_latency_us=s.get("usb_latency_us", float, d.usb_latency_us, _non_negative),
+        imu_whoami=s.get("imu_whoami", int, d.imu_whoami),
+        imu_gyro_noise_dps=s.get("imu_gyro_noise_dps", float, d.imu_gyro_noise_dps, _non_negative),
+        imu_accel_noise_g=s.get("imu_accel_noise_g", float, d.imu_accel_noise_g, _non_negative),
+        imu_gyro_bias_dps=tuple(float(b) for b in bias),
+        battery_v=s.get("battery_v", float, d.battery_v, _positive),
+        battery_internal_ohm=s.get("battery_internal_ohm", float, d.battery_internal_ohm, _non_negative),
+        seed=s.get("seed", int, d.seed),
+    )
+    s.finish()
+    return cfg
+
+
+def default_config_path() -> str:
+    """The config shipped with the package (a copy of config/spiderbot.yaml)."""
+    env = os.environ.get("SPIDERBOT_CONFIG")
+    if env:
+        return env
+    for candidate in ("/etc/spiderbot/spiderbot.yaml",):
+        if os.path.exists(candidate):
+            return candidate
+    return os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "spiderbot.yaml")

@@ -1,0 +1,212 @@
+"""The Robot, with a ros2_control-style lifecycle: configure (buses open, servos verified) -> activate
+(torque on) -> read()/write() each tick -> deactivate (torque off) -> close.
+
+Joints are addressed by name and in radians above this layer; counts, IDs and buses stay below it. The
+two buses are driven in parallel (``clock.parallel``), so a tick's I/O costs the slower bus, not the sum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..feetech.bus import FeetechBus, GroupRead
+from ..feetech.errors import BusError, FeetechError
+from ..feetech.tables import BROADCAST_ID, MODELS_BY_NUMBER, STS, decode_error_bits
+from ..timebase import Clock, RealClock
+from .config import Config, JointConfig
+
+POSITION_SPEED = ("present_position", "present_speed")
+HEALTH = ("present_load", "present_voltage", "present_temperature")
+
+
+class RobotError(Exception):
+    """The robot cannot be brought up (missing servo, wrong model, port missing). Message says which."""
+
+
+@dataclass
+class JointHealth:
+    load: float = 0.0          # fraction of max torque, signed
+    voltage: float = float("nan")
+    temperature: float = float("nan")
+    error_bits: int = 0
+
+
+@dataclass
+class RobotState:
+    t_ns: int
+    position: np.ndarray          # rad, config joint order
+    velocity: np.ndarray          # rad/s
+    counts: np.ndarray            # raw present position
+    responded: np.ndarray         # bool per joint: answered this tick
+    error_bits: np.ndarray        # status byte per joint (last reply)
+    health: dict[str, JointHealth] = field(default_factory=dict)
+    io_ns: int = 0
+
+
+class Robot:
+    def __init__(self, config: Config, clock: Clock | None = None):
+        self.config = config
+        self.clock = clock or RealClock()
+        self.joints: list[JointConfig] = list(config.joints.values())
+        self.names = [j.name for j in self.joints]
+        self.index = {n: i for i, n in enumerate(self.names)}
+        self.buses: dict[str, FeetechBus] = {}
+        self.active = False
+        n = len(self.joints)
+        self._last_counts = np.array([j.zero for j in self.joints], dtype=float)
+        self._position = np.zeros(n)
+        self._velocity = np.zeros(n)
+        self._health_cursor: dict[str, int] = {}
+        self.health = {name: JointHealth() for name in self.names}
+        self._by_bus = {b: [(self.index[j.name], j) for j in self.joints if j.bus == b] for b in config.buses}
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def configure(self, verify: bool = True) -> None:
+        """Open every bus; with ``verify``, check each configured servo answers with the right model."""
+        for name, bc in self.config.buses.items():
+            servos = {j.id: j.model for j in self.joints if j.bus == name}
+            try:
+                bus = FeetechBus.open(bc.port, bc.baud, servos, name=name, retries=bc.retries,
+                                      reply_allowance_s=bc.reply_allowance_ms / 1000.0)
+            except BusError as e:
+                raise RobotError(f"bus {name}: {e}") from None
+            self.buses[name] = bus
+        if verify:
+            problems = self.verify()
+            if problems:
+                raise RobotError("; ".join(problems))
+
+    def verify(self) -> list[str]:
+        """Each configured servo answers with its configured model. Returns the problems found."""
+        problems = []
+        for j in self.joints:
+            bus = self.buses[j.bus]
+            try:
+                raw = bus.read_raw(j.id, 3, 2)
+            except FeetechError as e:
+                problems.append(f"{j.name} (bus {j.bus}, ID {j.id}, {j.model.name}): no answer ({e})")
+                continue
+            number = int.from_bytes(raw, "big" if j.model.family.big_endian else "little")
+            if number != j.model.model_number:
+                # read in either byte order, so an SC15/ST3215 swap is named as such
+                other = MODELS_BY_NUMBER.get(int.from_bytes(raw, "little")) or \
+                    MODELS_BY_NUMBER.get(int.from_bytes(raw, "big"))
+                seen = f"a {other.name}" if other else f"model number {number}"
+                problems.append(f"{j.name} (bus {j.bus}, ID {j.id}): found {seen}, "
+                                f"expected {j.model.name} ({j.model.model_number})")
+        return problems
+
+    def activate(self, torque_limit: float = 1.0) -> None:
+        """Torque on, holding the present pose: goal := present first, so nothing jumps."""
+        state = self.read()
+        for name, bus in self.buses.items():
+            goals = {}
+            for i, j in self._by_bus[name]:
+                if state.responded[i]:
+                    goals[j.id] = int(state.counts[i])
+            bus.sync_write("goal_position", goals)
+        self.set_torque_limit(torque_limit)
+        for bus in self.buses.values():
+            bus.write_raw(BROADCAST_ID, 40, b"\x01")  # torque_enable is register 40 on both families
+        self.active = True
+
+    def set_torque_limit(self, fraction: float) -> None:
+        """RAM torque limit on the ST3215s (the SC15 has none in RAM; its EEPROM max_torque stays)."""
+        value = int(round(max(0.0, min(1.0, fraction)) * 1000))
+        for name, bus in self.buses.items():
+            sts = {j.id: value for _, j in self._by_bus[name] if j.model.family is STS}
+            if sts:
+                bus.sync_write("torque_limit", sts)
+
+    def deactivate(self) -> None:
+        """Torque off on every servo of every bus: one broadcast write per bus, works with missing servos."""
+        for bus in self.buses.values():
+            try:
+                bus.write_raw(BROADCAST_ID, 40, b"\x00")  # torque_enable is 40 on both families
+            except FeetechError:
+                pass
+        self.active = False
+
+    def close(self) -> None:
+        for bus in self.buses.values():
+            bus.close()
+        self.buses.clear()
+
+    # -- per tick ---------------------------------------------------------------------------------
+    def read(self) -> RobotState:
+        t0 = self.clock.now_ns()
+        n = len(self.joints)
+        counts = self._last_counts.copy()
+        responded = np.zeros(n, dtype=bool)
+        error_bits = np.zeros(n, dtype=np.int64)
+        speeds = np.zeros(n)
+        results = self.clock.parallel([lambda b=b: self._read_bus(b) for b in self.buses])
+        for bus_name, (group, health) in zip(self.buses, results):
+            for i, j in self._by_bus[bus_name]:
+                vals = group.values.get(j.id)
+                if vals is None:
+                    continue
+                responded[i] = True
+                counts[i] = vals["present_position"]
+                speeds[i] = vals["present_speed"]
+                error_bits[i] = group.error_bits.get(j.id, 0)
+            if health is not None:
+                i, vals = health
+                h = self.health[self.names[i]]
+                h.load = vals["present_load"] / 1000.0
+                h.voltage = vals["present_voltage"] / 10.0
+                h.temperature = float(vals["present_temperature"])
+        for i, j in enumerate(self.joints):
+            if responded[i]:
+                self._position[i] = j.to_rad(counts[i])
+                self._velocity[i] = j.direction * speeds[i] / j.counts_per_rad
+                self.health[j.name].error_bits = int(error_bits[i])
+        self._last_counts = counts
+        t1 = self.clock.now_ns()
+        return RobotState(t1, self._position.copy(), self._velocity.copy(), counts, responded, error_bits,
+                          self.health, io_ns=t1 - t0)
+
+    def _read_bus(self, bus_name: str):
+        bus = self.buses[bus_name]
+        try:
+            group = bus.read_group(POSITION_SPEED)
+        except BusError:
+            group = GroupRead(missing=[j.id for _, j in self._by_bus[bus_name]])
+        # one servo per bus per tick reports load, voltage and temperature (round robin)
+        members = self._by_bus[bus_name]
+        k = self._health_cursor.get(bus_name, 0) % max(1, len(members))
+        self._health_cursor[bus_name] = k + 1
+        health = None
+        if members:
+            i, j = members[k]
+            if j.id in group.values:
+                try:
+                    health = (i, bus.read_group(HEALTH, [j.id]).values[j.id])
+                except (KeyError, FeetechError):
+                    health = None
+        return group, health
+
+    def write(self, targets_rad: np.ndarray) -> int:
+        """Goal positions for every joint: one SYNC_WRITE per bus, in parallel. Returns bytes sent."""
+        def send(bus_name: str) -> int:
+            goals = {j.id: j.to_counts(float(targets_rad[i])) for i, j in self._by_bus[bus_name]}
+            try:
+                return self.buses[bus_name].sync_write("goal_position", goals)
+            except BusError:
+                return 0
+        return sum(self.clock.parallel([lambda b=b: send(b) for b in self.buses]))
+
+    def bus_stats(self) -> dict[str, dict]:
+        out = {}
+        for name, bus in self.buses.items():
+            out[name] = {
+                "bytes_sent": bus.bus_stats.bytes_sent, "bytes_received": bus.bus_stats.bytes_received,
+                "garbage_bytes": bus.bus_stats.garbage_bytes,
+                "servos": {sid: s.as_dict() for sid, s in bus.stats.items()},
+            }
+        return out
+
+    def fault_names(self, bits: int) -> list[str]:
+        return decode_error_bits(bits)

@@ -1,0 +1,318 @@
+"""Emulated firmware of one Feetech servo (ST3215 / SC15): control table, EEPROM lock, instructions,
+a speed-limited motion model, load, voltage, temperature and protection.
+
+The servo sees whole instruction frames (the wire in ``sim.wire`` frames bytes exactly as a UART
+receiver would) and returns the status packet it sends, or ``None``. Times are integer nanoseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from ..feetech import protocol
+from ..feetech.encoding import decode_sign_magnitude, encode_sign_magnitude, from_bytes, to_bytes
+from ..feetech.protocol import Instruction
+from ..feetech.tables import BAUD_CODES, BROADCAST_ID, EEPROM, FACTORY, STS, Model, Register
+
+NS = 1_000_000_000
+
+
+@dataclass
+class ServoPhysics:
+    """What the world sets on a servo: supply voltage, ambient temperature and an external torque."""
+
+    supply_voltage: float = 7.4
+    ambient_c: float = 28.0
+    external_load: float = 0.0      # fraction of max torque (-1..1) pushing on the horn
+    load_per_count_error: float = 0.01  # P-controller effort per count of error (fraction of max torque)
+
+
+@dataclass
+class InjectedFaults:
+    """Faults a test can inject. Counters decrement per affected reply; -1 means persistent."""
+
+    no_reply: int = 0
+    corrupt_reply: int = 0
+    truncate_reply: int = 0
+    error_bits: int = 0  # ORed into every status byte while set
+
+
+class SimServo:
+    def __init__(self, model: Model, servo_id: int = 1, baud: int = 1_000_000,
+                 position: int | None = None, physics: ServoPhysics | None = None):
+        self.model = model
+        self.family = model.family
+        self.physics = physics or ServoPhysics()
+        self.faults = InjectedFaults()
+        self.mem = bytearray(self.family.memory_size)
+        for name, value in model.defaults.items():
+            self._poke(self.family.register(name), value)
+        self._poke(self.family.register("model_number"), model.model_number)
+        self._poke(self.family.register("id"), servo_id)
+        self._poke(self.family.register("baud_rate"), _baud_code(baud))
+        self.persisted = bytearray(self.mem)  # the EEPROM image that survives a power cycle
+        self.actual = float(model.center if position is None else position)  # encoder counts, 0..max
+        self.velocity = 0.0  # counts/s
+        self._t = 0
+        self._overload_since: int | None = None
+        self.temperature = self.physics.ambient_c
+        self.booting_until = 0
+        self._pending: tuple[int, bytes] | None = None
+        self._hold_present()  # the firmware loads goal = present at boot
+
+    # -- register access -------------------------------------------------------------------------
+    def _poke(self, reg: Register, value: int) -> None:
+        if reg.sign_bit is not None:
+            value = encode_sign_magnitude(value, reg.sign_bit)
+        self.mem[reg.address:reg.address + reg.size] = to_bytes(value, reg.size, self.family.big_endian)
+
+    def _peek(self, reg: Register) -> int:
+        raw = from_bytes(self.mem[reg.address:reg.address + reg.size], self.family.big_endian)
+        return decode_sign_magnitude(raw, reg.sign_bit) if reg.sign_bit is not None else raw
+
+    def get(self, name: str) -> int:
+        return self._peek(self.family.register(name))
+
+    def set(self, name: str, value: int) -> None:
+        self._poke(self.family.register(name), value)
+
+    @property
+    def servo_id(self) -> int:
+        return self.mem[5]
+
+    @property
+    def baud(self) -> int:
+        return BAUD_CODES.get(self.mem[6], 0)
+
+    def return_delay_ns(self) -> int:
+        # register 7 in 2 us units; documented as not functional on STS, honoured on SCS
+        return 0 if self.family is STS else self.mem[7] * 2000
+
+    @property
+    def locked(self) -> bool:
+        return self.get("lock") != 0
+
+    # -- motion model ----------------------------------------------------------------------------
+    def _offset(self) -> int:
+        return self.get("homing_offset") if self.family is STS else 0
+
+    def _wrap(self, counts: float) -> float:
+        span = self.model.position_max + 1
+        return counts % span if self.family is STS else min(max(counts, 0.0), float(self.model.position_max))
+
+    def present_position(self) -> int:
+        return int(round(self._wrap(self.actual - self._offset()))) % (self.model.position_max + 1)
+
+    def _goal_to_actual(self, goal: int) -> float:
+        lo, hi = self.get("min_angle_limit"), self.get("max_angle_limit")
+        if not (lo == 0 and hi == 0):
+            goal = min(max(goal, lo), hi)
+        if self.family is STS:
+            return float((goal + self._offset()) % (self.model.position_max + 1))
+        return float(min(max(goal, 0), self.model.position_max))
+
+    def _torque_on(self) -> bool:
+        return self.mem[40] in (1, 128)
+
+    def advance(self, t_ns: int) -> None:
+        """Integrate the motion model up to time ``t_ns``."""
+        dt = (t_ns - self._t) / NS
+        if dt <= 0:
+            return
+        self._t = t_ns
+        max_speed = self.model.max_speed_counts_s * min(1.0, self.physics.supply_voltage / 7.4)
+        goal_speed = abs(self.get("goal_speed"))
+        speed = min(max_speed, goal_speed) if goal_speed else max_speed
+        if self._torque_on():
+            error = self._target_actual - self.actual
+            if self.family is STS:  # shortest way round on a full-turn encoder
+                span = self.model.position_max + 1
+                error = (error + span / 2) % span - span / 2
+            reach = speed * dt
+            step = math.copysign(min(abs(error), reach), error)
+            self.actual = self._wrap(self.actual + step) if self.family is STS else self.actual + step
+            # still travelling at the end of the interval: full speed; arrived: at rest
+            self.velocity = math.copysign(speed, error) if abs(error) > reach else 0.0
+        else:
+            self.velocity = 0.0
+        self._update_sensors(t_ns, dt)
+
+    def _update_sensors(self, t_ns: int, dt: float) -> None:
+        ph = self.physics
+        if self._torque_on():
+            err = self._target_actual - self.actual
+            if self.family is STS:
+                span = self.model.position_max + 1
+                err = (err + span / 2) % span - span / 2
+            effort = max(-1.0, min(1.0, err * ph.load_per_count_error + ph.external_load))
+        else:
+            effort = 0.0
+        limit = self.get("torque_limit") / 1000.0 if self.family is STS else 1.0
+        effort = max(-limit, min(limit, effort))
+        self.set("present_load", int(round(effort * 1000)))
+        self.set("present_speed", int(round(self.velocity)))
+        self.set("present_position", self.present_position())
+        self.set("present_voltage", max(0, min(255, int(round(ph.supply_voltage * 10)))))
+        # first-order thermal model: heats with effort, cools to ambient (time constant 120 s)
+        target_c = ph.ambient_c + 40.0 * abs(effort)
+        self.temperature += (target_c - self.temperature) * min(1.0, dt / 120.0)
+        self.set("present_temperature", max(0, min(255, int(round(self.temperature)))))
+        self.mem[66] = 1 if abs(self.velocity) > 1.0 else 0
+        status = 0
+        volts = ph.supply_voltage * 10
+        if volts < self.get("min_voltage") or volts > self.get("max_voltage"):
+            status |= 0x01
+        if self.temperature > self.get("max_temperature"):
+            status |= 0x04
+        overload_pct = self.get("overload_torque") / 100.0
+        if abs(effort) > overload_pct and self._torque_on():
+            if self._overload_since is None:
+                self._overload_since = t_ns
+            if t_ns - self._overload_since >= self.get("protection_time") * 10_000_000:
+                status |= 0x20
+        else:
+            self._overload_since = None
+        status |= self.faults.error_bits
+        self.mem[65] = status
+        if status & self.get("unloading_condition") & ~self.faults.error_bits:
+            self.mem[40] = 0  # protection: the firmware unloads the motor
+        if self.family is STS:
+            self.set("target_position", self.present_position() if not self._torque_on()
+                     else int(self._wrap(self._target_actual - self._offset())))
+
+    # -- memory writes ---------------------------------------------------------------------------
+    def _write_memory(self, address: int, data: bytes) -> bool:
+        """Apply a WRITE; returns False (and applies nothing) if it touches a read-only register."""
+        if address + len(data) > len(self.mem):
+            return False
+        for reg in self.family.table.values():
+            overlaps = reg.address < address + len(data) and address < reg.address + reg.size
+            if overlaps and not reg.writable:
+                return False
+        self.mem[address:address + len(data)] = data
+        for reg in self.family.table.values():
+            if reg.address < address + len(data) and address < reg.address + reg.size:
+                if reg.area in (EEPROM, FACTORY) and self.get("lock") == 0:
+                    self.persisted[reg.address:reg.address + reg.size] = \
+                        self.mem[reg.address:reg.address + reg.size]
+                # a torque-on moves the servo to whatever goal it holds, as the real firmware does
+                if reg.name == "goal_position":
+                    self._target_actual = self._goal_to_actual(self.get("goal_position"))
+                if reg.name == "torque_enable" and self.mem[40] == 128 and self.family is STS:
+                    self._calibrate_offset(2048)  # "current position becomes 2048" (FTLinux)
+                    self.mem[40] = 1
+                    self._hold_present()
+        return True
+
+    def _hold_present(self) -> None:
+        self._target_actual = self.actual
+        self.set("goal_position", self.present_position())
+
+    def _calibrate_offset(self, present: int) -> None:
+        """Make the present position read ``present`` by choosing the homing offset (STS only)."""
+        offset = int(round(self.actual)) - present
+        offset = (offset + 2048) % 4096 - 2048
+        offset = max(-2047, min(2047, offset))
+        self.set("homing_offset", offset)
+        if self.get("lock") == 0:
+            self.persisted[31:33] = self.mem[31:33]
+
+    def power_cycle(self, t_ns: int = 0) -> None:
+        """Lose RAM, reload EEPROM from the persisted image (unlocked edits survive, locked ones don't)."""
+        self.mem[:] = self.persisted
+        for name, value in self.model.defaults.items():
+            reg = self.family.register(name)
+            if reg.area not in (EEPROM, FACTORY):
+                self._poke(reg, value)
+        if self.family is STS:
+            self.set("torque_limit", self.get("max_torque"))
+        self._hold_present()
+        self._t = t_ns
+
+    # -- instruction handling --------------------------------------------------------------------
+    def handle(self, frame: protocol.Frame, t_ns: int) -> bytes | None:
+        """Execute one instruction frame addressed to this servo (or broadcast); return the reply."""
+        if t_ns < self.booting_until:
+            return None
+        self.advance(t_ns)
+        broadcast = frame.servo_id == BROADCAST_ID
+        inst, p = frame.code, frame.params
+        srl = self.get("status_return_level")
+        if inst == Instruction.PING:
+            if broadcast and not self.family.supports_broadcast_ping:
+                return None
+            return self._status(b"")
+        if inst == Instruction.READ:
+            if broadcast or len(p) != 2:
+                return None
+            addr, n = p
+            if addr + n > len(self.mem):
+                return self._status(b"", extra_error=0)  # real firmware returns what it has; keep it empty
+            return self._status(bytes(self.mem[addr:addr + n]))
+        if inst == Instruction.SYNC_READ:
+            if not self.family.supports_sync_read or len(p) < 3:
+                return None  # SCS firmware ignores the instruction
+            addr, n, ids = p[0], p[1], p[2:]
+            if self.servo_id not in ids:
+                return None
+            return self._status(bytes(self.mem[addr:addr + n]))
+        reply_ok = (srl >= 1) and not broadcast
+        if inst in (Instruction.WRITE, Instruction.REG_WRITE):
+            if len(p) < 2:
+                return None
+            if inst == Instruction.REG_WRITE:
+                self._pending = (p[0], bytes(p[1:]))
+                self.mem[64] = 1
+                return self._status(b"") if reply_ok else None
+            ok = self._write_memory(p[0], bytes(p[1:]))
+            # an ID change answers from the new ID (microduck-replica PR #28 observed this)
+            return self._status(b"", extra_error=0 if ok else 0x08) if reply_ok else None
+        if inst == Instruction.ACTION:
+            pending = self._pending
+            if pending:
+                self._write_memory(*pending)
+                self._pending = None
+                self.mem[64] = 0
+            return self._status(b"") if reply_ok else None
+        if inst == Instruction.SYNC_WRITE:
+            if len(p) < 2:
+                return None
+            addr, n = p[0], p[1]
+            body = p[2:]
+            for k in range(0, len(body) - n, n + 1):
+                if body[k] == self.servo_id:
+                    self._write_memory(addr, bytes(body[k + 1:k + 1 + n]))
+            return None
+        if inst == Instruction.RESET:
+            self.mem[65] = 0
+            self.faults.error_bits = 0
+            return self._status(b"") if reply_ok else None
+        if inst == Instruction.OFSCAL:
+            if self.family is not STS:
+                return None
+            target = from_bytes(p[:2], big_endian=False) if len(p) >= 2 else 2048
+            self._calibrate_offset(target)
+            return self._status(b"") if reply_ok else None
+        if inst == Instruction.FACTORY_RESET:
+            keep_id = self.servo_id
+            for name, value in self.model.defaults.items():
+                self._poke(self.family.register(name), value)
+            self.mem[5] = keep_id
+            self.persisted[:] = self.mem
+            return self._status(b"") if reply_ok else None
+        if inst == Instruction.REBOOT:
+            self.power_cycle(t_ns)
+            self.booting_until = t_ns + 800_000_000
+            return None
+        return None  # unknown instruction: real firmware stays silent
+
+    def _status(self, data: bytes, extra_error: int = 0) -> bytes:
+        return protocol.status_packet(self.servo_id, (self.mem[65] | extra_error) & 0x7F, data)
+
+
+def _baud_code(baud: int) -> int:
+    for code, value in BAUD_CODES.items():
+        if value == baud:
+            return code
+    raise ValueError(f"{baud} is not a Feetech baud rate ({sorted(BAUD_CODES.values())})")

@@ -1,0 +1,178 @@
+"""The half-duplex wire of one servo bus, with timing.
+
+Timing model (all configurable, ``BusTiming``): 10 bits per byte at the port's baud; a USB latency each
+way between host and adapter (CDC-ACM, about 1 ms round trip); a servo turnaround between the end of an
+instruction and the first byte of its reply (plus the SCS return-delay register); replies to a SYNC_READ
+follow one another in ID-list order. Servos decode only what arrives at their own baud. Two servos that
+answer at the same time collide: the bytes on the wire are the AND of both (an idle-high UART line).
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+
+from ..feetech import protocol
+from ..feetech.protocol import Instruction
+from ..feetech.tables import BROADCAST_ID
+from .servo import SimServo
+
+NS = 1_000_000_000
+
+
+@dataclass
+class BusTiming:
+    turnaround_us: float = 100.0   # end of request to first reply byte
+    usb_latency_us: float = 500.0  # one way, host <-> adapter
+    inter_reply_gap_us: float = 20.0  # between consecutive SYNC_READ replies
+    broadcast_ping_slot_us: float = 100.0  # per ID, staggers replies to a broadcast PING (assumed)
+
+
+@dataclass
+class WireFaults:
+    echo: bool = False          # adapter jumpers on "A": the host hears its own request
+    noise_bytes: int = 0        # garbage bytes prepended to the next reply stream
+    rng: random.Random = field(default_factory=lambda: random.Random(1234))
+
+
+class SimWire:
+    """Servos on one wire. ``transmit`` takes the host's bytes and returns the reply bytes with times."""
+
+    def __init__(self, servos: list[SimServo] | None = None, timing: BusTiming | None = None):
+        self.servos: list[SimServo] = list(servos or [])
+        self.timing = timing or BusTiming()
+        self.faults = WireFaults()
+        self.bytes_from_host = 0
+        self.bytes_to_host = 0
+        self._rx = bytearray()  # what the servos' UARTs have received and not yet framed
+        self._wire_free_ns = 0
+        self.on_transmit = None  # world hook: bring body and battery up to date before servos answer
+
+    def add(self, servo: SimServo) -> SimServo:
+        self.servos.append(servo)
+        return servo
+
+    def servo(self, servo_id: int) -> SimServo:
+        for s in self.servos:
+            if s.servo_id == servo_id:
+                return s
+        raise KeyError(f"no simulated servo with ID {servo_id}")
+
+    def byte_ns(self, baud: int) -> int:
+        return 10 * NS // baud
+
+    def transmit(self, data: bytes, t_ns: int, baud: int) -> tuple[list[tuple[int, int]], int]:
+        """Put the host's bytes on the wire at ``t_ns``.
+
+        Returns (reply bytes as (arrival time at the host, byte), time the wire is free again).
+        """
+        self.bytes_from_host += len(data)
+        if self.on_transmit is not None:
+            self.on_transmit(t_ns)
+        usb = int(self.timing.usb_latency_us * 1000)
+        bt = self.byte_ns(baud)
+        start = max(t_ns + usb, self._wire_free_ns)
+        end_of_request = start + bt * len(data)
+        out: list[tuple[int, int]] = []
+        if self.faults.echo:
+            out += [(start + bt * (i + 1) + usb, b) for i, b in enumerate(data)]
+        self._rx += data
+        cursor = end_of_request
+        while True:
+            result = protocol.parse_frame(self._rx)
+            if result.frame is None and not result.bad_checksum:
+                del self._rx[:result.consumed]
+                break
+            del self._rx[:result.consumed]
+            if result.frame is None:
+                continue  # corrupted instruction: every servo discards it silently
+            cursor = self._execute(result.frame, cursor, baud, out)
+        self._wire_free_ns = max(cursor, end_of_request)
+        if self.faults.noise_bytes and out:
+            t0 = out[0][0]
+            noise = [(t0, self.faults.rng.randrange(256)) for _ in range(self.faults.noise_bytes)]
+            out = noise + out
+            self.faults.noise_bytes = 0
+        self.bytes_to_host += len(out)
+        return out, self._wire_free_ns
+
+    def _execute(self, frame: protocol.Frame, t_ns: int, baud: int, out: list[tuple[int, int]]) -> int:
+        """Run one instruction on every servo that hears it; append its reply bytes; return wire-free time."""
+        bt = self.byte_ns(baud)
+        usb = int(self.timing.usb_latency_us * 1000)
+        listeners = [s for s in self.servos if s.baud == baud]
+        if frame.servo_id == BROADCAST_ID and frame.code == Instruction.SYNC_READ and len(frame.params) > 2:
+            order = list(frame.params[2:])
+            cursor = t_ns
+            for sid in order:
+                group = [s for s in listeners if s.servo_id == sid]
+                replies = [self._reply(s, frame, cursor) for s in group]
+                replies = [r for r in replies if r]
+                if not replies:
+                    # the next servo waits its turn by timing out on the silent one (firmware-specific;
+                    # here it starts after one turnaround as if the previous reply had ended)
+                    cursor += int(self.timing.turnaround_us * 1000)
+                    continue
+                delay = int(self.timing.turnaround_us * 1000) + group[0].return_delay_ns()
+                cursor = self._emit(_collide(replies), cursor + delay, bt, usb, out)
+                cursor += int(self.timing.inter_reply_gap_us * 1000)
+            return cursor
+        if frame.servo_id == BROADCAST_ID and frame.code == Instruction.PING:
+            cursor = t_ns
+            for s in sorted(listeners, key=lambda s: s.servo_id):
+                reply = self._reply(s, frame, t_ns)
+                if reply:
+                    slot = int(self.timing.broadcast_ping_slot_us * 1000) * s.servo_id
+                    cursor = max(cursor, self._emit(reply, t_ns + slot, bt, usb, out))
+            return cursor
+        group = [s for s in listeners if s.servo_id == frame.servo_id or frame.servo_id == BROADCAST_ID]
+        replies = []
+        for s in group:
+            reply = self._reply(s, frame, t_ns)
+            if reply:
+                replies.append((s, reply))
+        if not replies:
+            return t_ns
+        delay = int(self.timing.turnaround_us * 1000) + replies[0][0].return_delay_ns()
+        return self._emit(_collide([r for _, r in replies]), t_ns + delay, bt, usb, out)
+
+    def _reply(self, servo: SimServo, frame: protocol.Frame, t_ns: int) -> bytes | None:
+        reply = servo.handle(frame, t_ns)
+        if reply is None:
+            return None
+        f = servo.faults
+        if f.no_reply:
+            f.no_reply -= 1 if f.no_reply > 0 else 0
+            return None
+        if f.corrupt_reply:
+            f.corrupt_reply -= 1 if f.corrupt_reply > 0 else 0
+            b = bytearray(reply)
+            b[len(b) // 2 + 1] ^= 0x5A
+            reply = bytes(b)
+        if f.truncate_reply:
+            f.truncate_reply -= 1 if f.truncate_reply > 0 else 0
+            reply = reply[:max(2, len(reply) - 3)]
+        return reply
+
+    @staticmethod
+    def _emit(reply: bytes, t_ns: int, bt: int, usb: int, out: list[tuple[int, int]]) -> int:
+        for i, b in enumerate(reply):
+            out.append((t_ns + bt * (i + 1) + usb, b))
+        return t_ns + bt * len(reply)
+
+    def advance(self, t_ns: int) -> None:
+        for s in self.servos:
+            s.advance(t_ns)
+
+
+def _collide(replies: list[bytes]) -> bytes:
+    if len(replies) == 1:
+        return replies[0]
+    n = max(len(r) for r in replies)
+    out = bytearray(b"\xff" * n)
+    for r in replies:
+        for i, b in enumerate(r):
+            out[i] &= b
+    return bytes(out)
+
+

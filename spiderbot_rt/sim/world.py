@@ -1,0 +1,111 @@
+"""The simulated robot: one world object that owns the clock, the two servo wires, the IMU and the body.
+
+The servos, the IMU and the battery share one clock, so a test can script a tilt or a push at a given
+time and see it in the observation. The world registers its buses as ``sim://<bus name>`` and exposes
+the IMU as an smbus2-compatible bus object. Nothing above ``sim/`` knows it exists.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..robot.config import Config
+from ..timebase import Clock, SimClock
+from .port import register_bus, unregister_bus
+from .servo import ServoPhysics, SimServo
+from .wire import BusTiming, SimWire
+
+
+@dataclass
+class Body:
+    """Base attitude as roll/pitch/yaw (rad) plus scripted motion. Level by default."""
+
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+    rate: np.ndarray = field(default_factory=lambda: np.zeros(3))  # body angular velocity, rad/s
+    lin_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))  # body linear accel, m/s^2 (no g)
+
+    def rotation(self) -> np.ndarray:
+        """R_world_body (ZYX yaw-pitch-roll)."""
+        cr, sr = math.cos(self.roll), math.sin(self.roll)
+        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
+        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        return rz @ ry @ rx
+
+    def projected_gravity(self) -> np.ndarray:
+        return self.rotation().T @ np.array([0.0, 0.0, -1.0])
+
+
+@dataclass
+class Battery:
+    """A 2S LiPo with internal resistance: the terminal voltage sags with the servos' load."""
+
+    open_circuit_v: float = 8.2
+    internal_ohm: float = 0.08
+    idle_current_a: float = 0.4
+    amps_per_load: float = 1.5   # current per servo at 100 % load
+    offset_v: float = 0.0        # injected sag
+
+    def voltage(self, loads: list[float]) -> float:
+        current = self.idle_current_a + sum(abs(x) for x in loads) * self.amps_per_load
+        return max(0.0, self.open_circuit_v - self.internal_ohm * current - self.offset_v)
+
+
+class SimWorld:
+    def __init__(self, config: Config, clock: Clock | None = None, *, register: bool = True,
+                 servo_positions: dict[str, float] | None = None):
+        self.config = config
+        self.clock = clock or SimClock()
+        self.body = Body()
+        self.battery = Battery(config.sim.battery_v, config.sim.battery_internal_ohm)
+        self.wires: dict[str, SimWire] = {}
+        self.servos: dict[str, SimServo] = {}
+        self._registered: list[str] = []
+        self._scripts: list[tuple[int, callable]] = []
+        for name, bus in config.buses.items():
+            wire = SimWire(timing=BusTiming(config.sim.turnaround_us, config.sim.usb_latency_us))
+            wire.on_transmit = self.update
+            self.wires[name] = wire
+        for jn, j in config.joints.items():
+            rad = (servo_positions or {}).get(jn, 0.0)
+            counts = j.zero + j.direction * rad * j.counts_per_rad
+            servo = SimServo(j.model, j.id, baud=config.buses[j.bus].baud, position=counts,
+                             physics=ServoPhysics(supply_voltage=self.battery.open_circuit_v))
+            self.wires[j.bus].add(servo)
+            self.servos[jn] = servo
+        self.imu = None
+        if register:
+            for name, wire in self.wires.items():
+                register_bus(name, wire, self.clock)
+                self._registered.append(name)
+
+    def port_urls(self) -> dict[str, str]:
+        return {name: f"sim://{name}" for name in self.wires}
+
+    def at(self, t_s: float, action) -> None:
+        """Script ``action(world)`` to happen at simulated time ``t_s``."""
+        self._scripts.append((int(t_s * 1e9), action))
+        self._scripts.sort(key=lambda x: x[0])
+
+    def update(self, t_ns: int | None = None) -> None:
+        """Bring the world to ``t_ns``: run due scripts, update battery voltage at every servo."""
+        t = self.clock.now_ns() if t_ns is None else t_ns
+        while self._scripts and self._scripts[0][0] <= t:
+            _, action = self._scripts.pop(0)
+            action(self)
+        loads = [s.get("present_load") / 1000.0 for s in self.servos.values()]
+        v = self.battery.voltage(loads)
+        for s in self.servos.values():
+            s.physics.supply_voltage = v
+
+    def close(self) -> None:
+        for name in self._registered:
+            unregister_bus(name)
+        self._registered.clear()

@@ -1,0 +1,113 @@
+"""Clocks in integer nanoseconds.
+
+Everything that waits or timestamps takes a clock, so the same code runs in real time on the robot and
+on a simulated clock in tests. ``parallel`` runs independent I/O branches (the two servo buses) at the
+same time: real threads on the real clock; on the simulated clock each branch gets its own time line
+that starts at "now", and the clock then jumps to the latest branch end, which is exactly what two
+buses driven in parallel cost.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Sequence, TypeVar
+
+T = TypeVar("T")
+
+NS_PER_S = 1_000_000_000
+
+
+class Clock:
+    """Interface: a monotonic clock that can sleep and run branches in parallel."""
+
+    def now_ns(self) -> int:
+        raise NotImplementedError
+
+    def sleep_until_ns(self, t_ns: int) -> None:
+        raise NotImplementedError
+
+    def sleep_ns(self, dt_ns: int) -> None:
+        if dt_ns > 0:
+            self.sleep_until_ns(self.now_ns() + dt_ns)
+
+    def now_s(self) -> float:
+        return self.now_ns() / NS_PER_S
+
+    def parallel(self, fns: Sequence[Callable[[], T]]) -> list[T]:
+        raise NotImplementedError
+
+    @property
+    def simulated(self) -> bool:
+        return False
+
+
+class RealClock(Clock):
+    """CLOCK_MONOTONIC. ``time.sleep`` uses clock_nanosleep with an absolute deadline on Linux."""
+
+    def __init__(self) -> None:
+        self._pool: ThreadPoolExecutor | None = None
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def sleep_until_ns(self, t_ns: int) -> None:
+        dt = t_ns - time.monotonic_ns()
+        if dt > 0:
+            time.sleep(dt / NS_PER_S)
+
+    def parallel(self, fns: Sequence[Callable[[], T]]) -> list[T]:
+        if len(fns) <= 1:
+            return [fn() for fn in fns]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="bus-io")
+        # The first branch runs on the calling thread: one thread hand-off per tick instead of two.
+        futures = [self._pool.submit(fn) for fn in fns[1:]]
+        first = fns[0]()
+        return [first] + [f.result() for f in futures]
+
+
+class SimClock(Clock):
+    """A simulated clock: time moves only when something sleeps. Deterministic and instant."""
+
+    def __init__(self, start_ns: int = 0) -> None:
+        self._now = start_ns
+        self._local = threading.local()
+        self._lock = threading.Lock()
+
+    @property
+    def simulated(self) -> bool:
+        return True
+
+    def now_ns(self) -> int:
+        branch = getattr(self._local, "t", None)
+        return self._now if branch is None else branch
+
+    def sleep_until_ns(self, t_ns: int) -> None:
+        if getattr(self._local, "t", None) is not None:
+            if t_ns > self._local.t:
+                self._local.t = t_ns
+            return
+        with self._lock:
+            if t_ns > self._now:
+                self._now = t_ns
+
+    def advance_ns(self, dt_ns: int) -> None:
+        self.sleep_ns(dt_ns)
+
+    def parallel(self, fns: Sequence[Callable[[], T]]) -> list[T]:
+        start = self.now_ns()
+        outer = getattr(self._local, "t", None)
+        results: list[T] = []
+        ends: list[int] = []
+        for fn in fns:  # sequential execution, parallel time lines
+            self._local.t = start
+            try:
+                results.append(fn())
+            finally:
+                ends.append(self._local.t)
+                self._local.t = outer
+        end = max(ends, default=start)
+        self.sleep_until_ns(end)
+        return results

@@ -1,0 +1,32 @@
+"""Shared fixtures: a simulated robot on a simulated clock, built from the shipped robot description."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+import spiderbot_rt.sim  # noqa: F401  registers sim://
+from spiderbot_rt.robot.config import load_config
+from spiderbot_rt.sim.world import SimWorld
+from spiderbot_rt.timebase import SimClock
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONFIG = os.path.join(REPO, "config", "spiderbot.yaml")
+
+
+@pytest.fixture
+def config():
+    return load_config(CONFIG)
+
+
+@pytest.fixture
+def clock():
+    return SimClock()
+
+
+@pytest.fixture
+def world(config, clock):
+    w = SimWorld(config, clock)
+    yield w
+    w.close()

@@ -1,0 +1,80 @@
+"""Robot description loading: every error names file, line, key and problem."""
+
+import pytest
+
+from spiderbot_rt.robot.config import JOINT_NAMES, load_config
+from spiderbot_rt.robot.yamlsrc import ConfigError
+
+from conftest import CONFIG
+
+
+def _text():
+    with open(CONFIG) as f:
+        return f.read()
+
+
+def _error(text):
+    with pytest.raises(ConfigError) as e:
+        load_config("robot.yaml", text)
+    return str(e.value)
+
+
+def test_shipped_config_is_valid_and_mixes_protocols(config):
+    assert set(config.joints) == set(JOINT_NAMES)
+    for bus in ("left", "right"):
+        models = {j.model.name for j in config.joints_on(bus)}
+        assert models == {"sc15", "st3215"}
+
+
+def test_one_model_per_board_wiring_loads():
+    text = _text()
+    for leg in ("FR", "MR", "RR"):
+        text = text.replace(f"{leg}_coxa:  {{bus: right", f"{leg}_coxa:  {{bus: left")
+    for leg in ("FL", "ML", "RL"):
+        text = text.replace(f"{leg}_femur: {{bus: left", f"{leg}_femur: {{bus: right")
+    cfg = load_config("robot.yaml", text)
+    assert {j.model.name for j in cfg.joints_on("left")} == {"sc15"}
+    assert {j.model.name for j in cfg.joints_on("right")} == {"st3215"}
+
+
+def test_unknown_bus_is_reported_with_line():
+    text = _text().replace("FL_coxa:  {bus: left", "FL_coxa:  {bus: middle")
+    line = next(i for i, l in enumerate(text.splitlines(), 1) if "FL_coxa:" in l and "middle" in l)
+    msg = _error(text)
+    assert msg.startswith(f"robot.yaml:{line}: joints.FL_coxa.bus: no bus 'middle'")
+
+
+def test_duplicate_id_on_a_bus():
+    msg = _error(_text().replace("FL_femur: {bus: left, id:  2", "FL_femur: {bus: left, id:  1"))
+    assert "joints.FL_femur.id: ID 1 is already used by FL_coxa on bus left" in msg
+
+
+def test_bad_values():
+    assert "joints.FL_coxa.model: unknown servo model 'sc9'" in _error(_text().replace("model: sc15", "model: sc9", 1))
+    assert "joints.FL_coxa.limits: need finite min < max" in _error(
+        _text().replace("limits: [-0.60, 0.60]", "limits: [0.6, -0.6]", 1))
+    assert "joints.FL_coxa.direction: must be one of 1, -1" in _error(
+        _text().replace("direction:  1, zero: 512", "direction:  2, zero: 512", 1))
+    assert "buses.left.baud: must be one of" in _error(_text().replace("baud: 1000000}", "baud: 12345}", 1))
+    assert "control.rate_hz: expected a number" in _error(_text().replace("rate_hz: 50", "rate_hz: fast"))
+    assert "safety.max_tilt: unknown key" in _error(_text().replace("max_tilt_deg: 45", "max_tilt: 45"))
+
+
+def test_limits_beyond_servo_range():
+    msg = _error(_text().replace("limits: [-0.60, 0.60]", "limits: [-3.0, 0.60]", 1))
+    assert "outside the servo's range" in msg
+
+
+def test_mounting_must_be_a_rotation():
+    text = _text().replace("    - [0, 0, 1]", "    - [0, 0, -1]")
+    assert "imu.mounting: determinant is -1" in _error(text)
+    text = _text().replace("    - [0, 0, 1]", "    - [0, 0, 2]")
+    assert "imu.mounting: not orthonormal" in _error(text)
+
+
+def test_yaml_syntax_and_missing_file():
+    assert _error("buses: [unclosed\n").startswith("robot.yaml:")
+    with pytest.raises(ConfigError) as e:
+        load_config("/nonexistent/robot.yaml")
+    assert "/nonexistent/robot.yaml: file:" in str(e.value)
+    assert "missing required section 'joints'" in _error("buses:\n  left: {port: x}\n")

@@ -1,0 +1,74 @@
+"""The Robot over both simulated buses: lifecycle, units, and parallel bus I/O on the simulated clock."""
+
+import numpy as np
+import pytest
+
+from spiderbot_rt.robot.hardware import Robot, RobotError
+
+
+@pytest.fixture
+def robot(world, config, clock):
+    r = Robot(config.with_ports(world.port_urls()), clock)
+    r.configure()
+    yield r
+    r.close()
+
+
+def test_read_reports_radians_in_policy_convention(world, robot):
+    world.servos["FR_femur"].actual = 2048 - 326  # right side: direction -1
+    world.servos["FL_coxa"].actual = 512 + 136.5
+    s = robot.read()
+    assert s.responded.all()
+    assert s.position[robot.index["FR_femur"]] == pytest.approx(326 / 651.9, abs=2e-3)
+    assert s.position[robot.index["FL_coxa"]] == pytest.approx(0.5, abs=5e-3)
+
+
+def test_buses_run_in_parallel_on_the_simulated_clock(world, config, clock):
+    single = {}
+    for bus in config.buses:
+        r = Robot(config.with_ports(world.port_urls()), clock)
+        r.configure()
+        r.buses = {bus: r.buses[bus]}
+        clock.advance_ns(10**8)
+        single[bus] = r.read().io_ns
+        r.close()
+    r = Robot(config.with_ports(world.port_urls()), clock)
+    r.configure()
+    clock.advance_ns(10**8)
+    both = r.read().io_ns
+    assert both == max(single.values())
+    assert both < 0.6 * sum(single.values())
+
+
+def test_activate_holds_pose_and_write_moves(world, robot, clock):
+    world.servos["ML_femur"].actual = 2300
+    robot.activate(torque_limit=0.5)
+    clock.advance_ns(5 * 10**8)
+    assert world.servos["ML_femur"].actual == pytest.approx(2300, abs=1)  # no jump on torque-on
+    assert world.servos["ML_femur"].get("torque_limit") == 500
+    targets = np.zeros(len(robot.names))
+    robot.write(targets)
+    clock.advance_ns(10**9)
+    s = robot.read()
+    assert np.allclose(s.position, 0.0, atol=0.01)
+    robot.deactivate()
+    assert all(sv.get("torque_enable") == 0 for sv in world.servos.values())
+
+
+def test_missing_servo_is_named_at_configure(world, config, clock):
+    world.wires["right"].servos.remove(world.servos["MR_coxa"])
+    r = Robot(config.with_ports(world.port_urls()), clock)
+    with pytest.raises(RobotError) as e:
+        r.configure()
+    assert "MR_coxa (bus right, ID 9, sc15): no answer" in str(e.value)
+
+
+def test_wrong_model_is_named(world, config, clock):
+    from spiderbot_rt.feetech.tables import ST3215
+    from spiderbot_rt.sim.servo import SimServo
+    wire = world.wires["left"]
+    wire.servos.remove(world.servos["FL_coxa"])
+    wire.add(SimServo(ST3215, 1))
+    r = Robot(config.with_ports(world.port_urls()), clock)
+    with pytest.raises(RobotError, match=r"FL_coxa \(bus left, ID 1\): found a st3215, expected sc15"):
+        r.configure()

@@ -1,0 +1,86 @@
+"""Feetech's official Python SDK (feetech-servo-sdk 1.0.0, ``scservo_sdk``) against ``spiderbot-rt
+sim-bus`` over real pseudo-terminals: the emulated firmware must satisfy a third-party client."""
+
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+sdk = pytest.importorskip("scservo_sdk")
+
+from conftest import CONFIG  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def ptys():
+    proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "sim-bus", "--config", CONFIG],
+                            stdout=subprocess.PIPE, text=True)
+    lines = [proc.stdout.readline().split() for _ in range(2)]
+    yield dict(lines)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 0
+
+
+def _port(path):
+    ph = sdk.PortHandler(path)
+    assert ph.openPort() and ph.setBaudRate(1_000_000)
+    return ph
+
+
+def test_sim_bus_prints_one_pty_per_bus(ptys):
+    assert set(ptys) == {"left", "right"}
+    assert all(os.path.exists(p) for p in ptys.values())
+
+
+def test_sts_ping_read_write_sync_read_sync_write(ptys):
+    ph = _port(ptys["left"])
+    try:
+        pk = sdk.PacketHandler(0)  # STS: little-endian
+        model, comm, err = pk.ping(ph, 2)
+        assert comm == sdk.COMM_SUCCESS and model == 777 and err == 0
+        pos, comm, err = pk.read2ByteTxRx(ph, 2, 56)
+        assert comm == sdk.COMM_SUCCESS and pos == 2048
+        comm, err = pk.write1ByteTxRx(ph, 2, 40, 1)
+        assert comm == sdk.COMM_SUCCESS
+        comm, err = pk.write2ByteTxRx(ph, 2, 46, 0)
+        assert comm == sdk.COMM_SUCCESS
+
+        gw = sdk.GroupSyncWrite(ph, pk, 42, 2)
+        for sid in (2, 4, 6):
+            gw.addParam(sid, [sdk.SCS_LOBYTE(2100), sdk.SCS_HIBYTE(2100)])
+        assert gw.txPacket() == sdk.COMM_SUCCESS
+        for sid in (4, 6):
+            pk.write1ByteTxRx(ph, sid, 40, 1)
+        assert gw.txPacket() == sdk.COMM_SUCCESS
+        import time
+        time.sleep(0.2)
+        gr = sdk.GroupSyncRead(ph, pk, 56, 2)
+        for sid in (2, 4, 6):
+            assert gr.addParam(sid)
+        assert gr.txRxPacket() == sdk.COMM_SUCCESS
+        for sid in (2, 4, 6):
+            assert gr.isAvailable(sid, 56, 2)
+            assert gr.getData(sid, 56, 2) == 2100
+    finally:
+        ph.closePort()
+
+
+def test_scs_ping_read_write(ptys):
+    ph = _port(ptys["right"])
+    try:
+        pk = sdk.PacketHandler(1)  # SCS: big-endian
+        model, comm, err = pk.ping(ph, 7)
+        assert comm == sdk.COMM_SUCCESS and model == 1295
+        pos, comm, err = pk.read2ByteTxRx(ph, 7, 56)
+        assert comm == sdk.COMM_SUCCESS and pos == 512
+        comm, err = pk.write2ByteTxRx(ph, 7, 46, 700)
+        assert comm == sdk.COMM_SUCCESS
+        speed, comm, _ = pk.read2ByteTxRx(ph, 7, 46)
+        assert comm == sdk.COMM_SUCCESS and speed == 700
+        # the SDK reports a timeout for an absent ID instead of hanging
+        _, comm, _ = pk.ping(ph, 77)
+        assert comm != sdk.COMM_SUCCESS
+    finally:
+        ph.closePort()
