@@ -15,6 +15,7 @@ import numpy as np
 from ..robot.config import Config
 from ..timebase import Clock, SimClock
 from .port import register_bus, unregister_bus
+from .mpu6050 import SimMPU6050
 from .servo import ServoPhysics, SimServo
 from .wire import BusTiming, SimWire
 
@@ -80,11 +81,19 @@ class SimWorld:
                              physics=ServoPhysics(supply_voltage=self.battery.open_circuit_v))
             self.wires[j.bus].add(servo)
             self.servos[jn] = servo
-        self.imu = None
+        self.imu = SimMPU6050(self.clock, self._body_state, address=config.imu.address,
+                              whoami=config.sim.imu_whoami, mounting=np.array(config.imu.mounting),
+                              gyro_bias_dps=config.sim.imu_gyro_bias_dps,
+                              gyro_noise_dps=config.sim.imu_gyro_noise_dps,
+                              accel_noise_g=config.sim.imu_accel_noise_g, seed=config.sim.seed)
         if register:
             for name, wire in self.wires.items():
                 register_bus(name, wire, self.clock)
                 self._registered.append(name)
+
+    def _body_state(self):
+        self.update()
+        return self.body.rotation(), self.body.rate, self.body.lin_acc
 
     def port_urls(self) -> dict[str, str]:
         return {name: f"sim://{name}" for name in self.wires}

@@ -1,0 +1,306 @@
+"""MPU-6050 driver over a register-access interface shaped like ``smbus2.SMBus`` (smbus2 itself, the
+UNO Q bridge, or the simulator): probe, reset/wake, configuration, FIFO draining with overflow
+recovery (or 14-byte bursts), SI units, mounting rotation, calibration, and a health monitor that the
+safety layer reads.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import math
+import os
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..robot.config import ImuConfig
+from ..timebase import Clock
+from . import registers as R
+from .attitude import MahonyFilter
+
+log = logging.getLogger("spiderbot.imu")
+
+FROZEN_FRAMES = 8           # identical consecutive frames before the data counts as frozen
+MAX_CONSECUTIVE_ERRORS = 3  # I2C errors in a row before the IMU is unhealthy and re-initialised
+MAX_REINITS = 5             # bounded re-initialisation attempts before giving up
+HEALTH_CHECK_NS = 1_000_000_000
+
+
+class ImuError(Exception):
+    """The IMU cannot be used: absent, unknown part, or it never came up. The message says why."""
+
+
+@dataclass
+class ImuCalibration:
+    gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))   # rad/s, body frame
+    accel_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s^2, sensor frame
+    accel_scale: np.ndarray = field(default_factory=lambda: np.ones(3))
+
+
+@dataclass
+class ImuHealth:
+    healthy: bool = False
+    reason: str = "not started"
+    i2c_errors: int = 0
+    consecutive_errors: int = 0
+    last_errno: int = 0
+    reinits: int = 0
+    fifo_overflows: int = 0
+    frozen_frames: int = 0
+    brownouts: int = 0
+
+
+@dataclass
+class ImuReading:
+    t_ns: int
+    gyro: np.ndarray            # rad/s, body frame, bias removed (latest sample)
+    accel: np.ndarray           # m/s^2, body frame (latest sample)
+    projected_gravity: np.ndarray
+    temperature_c: float
+    samples: int                # samples consumed this tick
+    healthy: bool
+    reason: str
+
+
+def errno_name(e: int) -> str:
+    return errno.errorcode.get(e, str(e))
+
+
+class MPU6050:
+    def __init__(self, bus, config: ImuConfig, clock: Clock):
+        self.bus = bus
+        self.cfg = config
+        self.clock = clock
+        self.addr = config.address
+        self.whoami = 0
+        self.part = ""
+        self.mounting = np.array(config.mounting, dtype=float)
+        self.cal = ImuCalibration()
+        self.health = ImuHealth()
+        self.filter = MahonyFilter(config.filter_kp, config.filter_ki)
+        self.dt = 1.0 / config.sample_rate_hz
+        self.gyro_scale = math.radians(1.0 / R.GYRO_LSB_PER_DPS[config.gyro_range_dps])
+        self.accel_scale = R.G / R.ACCEL_LSB_PER_G[config.accel_range_g]
+        self._last_frame = b""
+        self._same_frames = 0
+        self._next_check_ns = 0
+        self._gyro = np.zeros(3)
+        self._accel = np.array([0.0, 0.0, R.G])
+        self.temperature_c = float("nan")
+        self.fifo_mode = config.fifo
+
+    # -- bring-up -----------------------------------------------------------------------------------
+    def probe(self) -> int:
+        try:
+            who = self.bus.read_byte_data(self.addr, R.WHO_AM_I)
+        except OSError as e:
+            raise ImuError(f"no MPU-6050 at 0x{self.addr:02X}: {errno_name(e.errno)} ({e.strerror}); "
+                           "check wiring, the i2c bus number and the address (AD0)") from None
+        if who == R.GENUINE:
+            self.part = "MPU-6050"
+        elif who in R.CLONES:
+            self.part = R.CLONES[who]
+            log.warning("WHO_AM_I 0x%02X: %s, not a genuine MPU-6050; configuring it as such", who, self.part)
+        else:
+            raise ImuError(f"WHO_AM_I reads 0x{who:02X} at 0x{self.addr:02X}: not an MPU-6050 or a known "
+                           f"clone (0x68, {', '.join(f'0x{k:02X}' for k in R.CLONES)})")
+        self.whoami = who
+        return who
+
+    def initialise(self) -> None:
+        """Reset, wake on the PLL, configure rate/DLPF/ranges, start the FIFO."""
+        b, a = self.bus, self.addr
+        b.write_byte_data(a, R.PWR_MGMT_1, R.PWR_RESET)
+        self.clock.sleep_ns(100_000_000)  # the kernel driver waits 100 ms after DEVICE_RESET
+        b.write_byte_data(a, R.PWR_MGMT_1, R.CLK_PLL_X)
+        b.write_byte_data(a, R.SIGNAL_PATH_RESET, 0x07)
+        self.clock.sleep_ns(60_000_000)  # gyro start-up
+        gyro_out = 8000 if self.cfg.dlpf in (0, 7) else 1000
+        b.write_byte_data(a, R.SMPLRT_DIV, max(0, round(gyro_out / self.cfg.sample_rate_hz) - 1))
+        b.write_byte_data(a, R.CONFIG, self.cfg.dlpf)
+        b.write_byte_data(a, R.GYRO_CONFIG, R.GYRO_FS_SEL[self.cfg.gyro_range_dps] << 3)
+        b.write_byte_data(a, R.ACCEL_CONFIG, R.ACCEL_AFS_SEL[self.cfg.accel_range_g] << 3)
+        if self.whoami in R.MPU6500_FAMILY:
+            b.write_byte_data(a, R.ACCEL_CONFIG2, self.cfg.dlpf)  # separate accel DLPF on 6500 parts
+        b.write_byte_data(a, R.INT_ENABLE, R.INT_FIFO_OFLOW)
+        if self.fifo_mode:
+            self._reset_fifo()
+        self._same_frames = 0
+        self._next_check_ns = self.clock.now_ns() + HEALTH_CHECK_NS
+
+    def _reset_fifo(self) -> None:
+        b, a = self.bus, self.addr
+        b.write_byte_data(a, R.USER_CTRL, 0)
+        b.write_byte_data(a, R.FIFO_EN, 0)
+        b.write_byte_data(a, R.USER_CTRL, R.USER_FIFO_RESET)
+        b.write_byte_data(a, R.FIFO_EN, R.FIFO_EN_GYRO_ACCEL)
+        b.write_byte_data(a, R.USER_CTRL, R.USER_FIFO_EN)
+
+    def start(self) -> None:
+        self.probe()
+        self.initialise()
+        self.health.healthy = True
+        self.health.reason = "ok"
+
+    # -- samples ------------------------------------------------------------------------------------
+    def _convert(self, words) -> tuple[np.ndarray, np.ndarray]:
+        ax, ay, az, gx, gy, gz = words
+        acc_s = np.array((ax, ay, az), dtype=float) * self.accel_scale
+        acc_s = (acc_s - self.cal.accel_offset) * self.cal.accel_scale
+        gyr_s = np.array((gx, gy, gz), dtype=float) * self.gyro_scale
+        return self.mounting @ gyr_s - self.cal.gyro_bias, self.mounting @ acc_s
+
+    def _frame_checks(self, raw: bytes) -> str | None:
+        if raw == b"\x00" * len(raw):
+            return "all-zero frame (chip asleep?)"
+        if raw == b"\xff" * len(raw):
+            return "all-0xFF frame (bus or power fault)"
+        if raw == self._last_frame:
+            self._same_frames += 1
+            if self._same_frames >= FROZEN_FRAMES:
+                return f"frozen data ({self._same_frames + 1} identical frames)"
+        else:
+            self._same_frames = 0
+            self._last_frame = raw
+        return None
+
+    def _read_block(self, reg: int, n: int) -> bytes:
+        if n <= 32:
+            return bytes(self.bus.read_i2c_block_data(self.addr, reg, n))
+        from smbus2 import i2c_msg
+        w, r = i2c_msg.write(self.addr, [reg]), i2c_msg.read(self.addr, n)
+        self.bus.i2c_rdwr(w, r)
+        return bytes(r)
+
+    def _drain(self) -> list[bytes]:
+        """Whole 12-byte frames from the FIFO; on overflow, reset it and fall back to one burst."""
+        status = self.bus.read_byte_data(self.addr, R.INT_STATUS)
+        hi, lo = self._read_block(R.FIFO_COUNTH, 2)
+        count = (hi << 8) | lo
+        if status & R.INT_FIFO_OFLOW or count >= R.FIFO_SIZE - R.FRAME_BYTES:
+            # alignment is lost once the FIFO has overwritten its oldest bytes: start clean
+            self.health.fifo_overflows += 1
+            self._reset_fifo()
+            return [self._burst()[:6] + self._burst_cache[8:14]]
+        frames = count // R.FRAME_BYTES
+        if frames == 0:
+            return []
+        data = bytearray()
+        remaining = frames * R.FRAME_BYTES
+        while remaining:
+            n = min(remaining, 240)
+            data += self._read_block(R.FIFO_R_W, n)
+            remaining -= n
+        return [bytes(data[i:i + 12]) for i in range(0, len(data), 12)]
+
+    def _burst(self) -> bytes:
+        raw = self._read_block(R.ACCEL_XOUT_H, 14)
+        self._burst_cache = raw
+        t = struct.unpack(">h", raw[6:8])[0]
+        self.temperature_c = t / 340.0 + 36.53
+        return raw
+
+    def read(self) -> ImuReading:
+        """Everything new since the last call: filter updated once per sample; health refreshed."""
+        now = self.clock.now_ns()
+        h = self.health
+        consumed = 0
+        problem = None
+        try:
+            if now >= self._next_check_ns:
+                self._check_alive()
+                self._next_check_ns = now + HEALTH_CHECK_NS
+            if self.fifo_mode:
+                frames = self._drain()
+            else:
+                raw = self._burst()
+                frames = [raw[:6] + raw[8:14]]
+            for raw in frames:
+                problem = self._frame_checks(raw) or problem
+                gyro, accel = self._convert(struct.unpack(">6h", raw))
+                self.filter.update(gyro, accel, self.dt)
+                self._gyro, self._accel = gyro, accel
+                consumed += 1
+            h.consecutive_errors = 0
+        except OSError as e:
+            h.i2c_errors += 1
+            h.consecutive_errors += 1
+            h.last_errno = e.errno or 0
+            problem = f"I2C error {errno_name(h.last_errno)}"
+            if h.consecutive_errors >= MAX_CONSECUTIVE_ERRORS:
+                self._reinitialise(problem)
+        except ImuError as e:
+            problem = str(e)
+            self._reinitialise(problem)
+        if consumed == 0 and problem is None and self.fifo_mode and h.healthy:
+            problem = None  # a tick faster than the sample rate can legitimately find nothing new
+        if problem and "frozen" in problem:
+            h.frozen_frames += 1
+        h.healthy = problem is None and h.reinits <= MAX_REINITS
+        h.reason = problem or ("ok" if h.healthy else h.reason)
+        return ImuReading(now, self._gyro.copy(), self._accel.copy(), self.filter.projected_gravity(),
+                          self.temperature_c, consumed, h.healthy, h.reason)
+
+    def _check_alive(self) -> None:
+        """About once a second: a brown-out leaves the chip asleep with its configuration gone."""
+        pwr = self.bus.read_byte_data(self.addr, R.PWR_MGMT_1)
+        who = self.bus.read_byte_data(self.addr, R.WHO_AM_I)
+        if who != self.whoami:
+            raise ImuError(f"WHO_AM_I changed to 0x{who:02X}")
+        if pwr & R.PWR_SLEEP:
+            self.health.brownouts += 1
+            raise ImuError("SLEEP bit set (brown-out?)")
+        if not self.fifo_mode:
+            return
+        self._burst()  # temperature, once a second
+
+    def _reinitialise(self, why: str) -> None:
+        h = self.health
+        if h.reinits >= MAX_REINITS:
+            h.healthy = False
+            h.reason = f"gave up after {h.reinits} re-initialisations ({why})"
+            return
+        h.reinits += 1
+        log.warning("IMU: %s; re-initialising (%d/%d)", why, h.reinits, MAX_REINITS)
+        try:
+            self.initialise()
+            h.consecutive_errors = 0
+        except OSError as e:
+            h.last_errno = e.errno or 0
+
+    # -- calibration --------------------------------------------------------------------------------
+    def estimate_gyro_bias(self, progress=None) -> np.ndarray:
+        """Average the gyro while the robot is still; retry (bounded) while it moves."""
+        for attempt in range(self.cfg.bias_retries + 1):
+            gyros, accels = [], []
+            end = self.clock.now_ns() + int(self.cfg.bias_seconds * 1e9)
+            saved = self.cal.gyro_bias.copy()
+            self.cal.gyro_bias = np.zeros(3)
+            while self.clock.now_ns() < end:
+                self.clock.sleep_ns(20_000_000)
+                try:
+                    for raw in (self._drain() if self.fifo_mode else [self._burst()[:6] + self._burst_cache[8:]]):
+                        g, a = self._convert(struct.unpack(">6h", raw))
+                        gyros.append(g)
+                        accels.append(a)
+                except OSError:
+                    continue
+                if progress:
+                    progress(attempt, 1.0 - (end - self.clock.now_ns()) / (self.cfg.bias_seconds * 1e9))
+            self.cal.gyro_bias = saved
+            if len(gyros) < 10:
+                continue
+            g = np.array(gyros)
+            a = np.linalg.norm(np.array(accels), axis=1)
+            still = (g.std(axis=0) < math.radians(1.0)).all() and abs(a.mean() - R.G) < 0.05 * R.G
+            if still:
+                self.cal.gyro_bias = g.mean(axis=0)
+                self.filter.reset_from_accel(np.array(accels[-1]))
+                return self.cal.gyro_bias
+            log.warning("IMU: robot moving during gyro bias estimation; waiting (%d/%d)", attempt + 1,
+                        self.cfg.bias_retries + 1)
+            self.clock.sleep_ns(500_000_000)
+        raise ImuError("gyro bias: the robot never stood still "
+                       f"({self.cfg.bias_retries + 1} attempts of {self.cfg.bias_seconds} s)")

@@ -1,0 +1,45 @@
+"""MPU-6050 register addresses and bits (InvenSense RM-MPU-6000A rev 4.2)."""
+
+SMPLRT_DIV = 0x19
+CONFIG = 0x1A
+GYRO_CONFIG = 0x1B
+ACCEL_CONFIG = 0x1C
+ACCEL_CONFIG2 = 0x1D  # MPU-6500 family only
+FIFO_EN = 0x23
+INT_PIN_CFG = 0x37
+INT_ENABLE = 0x38
+INT_STATUS = 0x3A
+ACCEL_XOUT_H = 0x3B   # 14-byte burst: AX AY AZ TEMP GX GY GZ, big-endian int16
+TEMP_OUT_H = 0x41
+GYRO_XOUT_H = 0x43
+SIGNAL_PATH_RESET = 0x68
+USER_CTRL = 0x6A
+PWR_MGMT_1 = 0x6B
+PWR_MGMT_2 = 0x6C
+FIFO_COUNTH = 0x72
+FIFO_R_W = 0x74
+WHO_AM_I = 0x75
+
+PWR_RESET = 0x80
+PWR_SLEEP = 0x40
+CLK_PLL_X = 0x01
+USER_FIFO_EN = 0x40
+USER_FIFO_RESET = 0x04
+FIFO_EN_GYRO_ACCEL = 0x78    # XG YG ZG ACCEL
+INT_FIFO_OFLOW = 0x10
+INT_DATA_RDY = 0x01
+FIFO_SIZE = 1024
+FRAME_BYTES = 12             # accel xyz + gyro xyz
+
+GYRO_LSB_PER_DPS = {250: 131.0, 500: 65.5, 1000: 32.8, 2000: 16.4}
+ACCEL_LSB_PER_G = {2: 16384.0, 4: 8192.0, 8: 4096.0, 16: 2048.0}
+GYRO_FS_SEL = {250: 0, 500: 1, 1000: 2, 2000: 3}
+ACCEL_AFS_SEL = {2: 0, 4: 1, 8: 2, 16: 3}
+
+# WHO_AM_I values: the genuine part and known clones (the notes list the sources).
+GENUINE = 0x68
+CLONES = {0x70: "MPU-6500", 0x71: "MPU-9250", 0x72: "unidentified clone (0x72)", 0x73: "MPU-9255",
+          0x74: "MPU-6515", 0x98: "ICM-20689"}
+MPU6500_FAMILY = {0x70, 0x71, 0x73, 0x74, 0x98}
+
+G = 9.80665

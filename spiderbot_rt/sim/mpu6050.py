@@ -1,0 +1,208 @@
+"""A register-level MPU-6050 behind an smbus2-shaped interface (``read_byte_data``,
+``write_byte_data``, ``read_i2c_block_data``, ``write_i2c_block_data``, ``i2c_rdwr``).
+
+Samples are produced at the configured rate on the world clock from the body's attitude, rate and
+acceleration, with noise and bias; the FIFO keeps real byte order and counts and overflows as the chip
+does (the oldest bytes are overwritten, so frames lose alignment). I2C transfers take bus time at
+400 kHz. Faults: errno on the next N transfers, frozen output, brown-out back to SLEEP.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..imu import registers as R
+from ..timebase import Clock
+
+I2C_HZ = 400_000
+
+
+@dataclass
+class ImuFaults:
+    errno: int = 0          # raise OSError(errno) on the next ``count`` transfers
+    count: int = 0
+    frozen: bool = False    # the output registers stop changing
+
+
+class SimMPU6050:
+    def __init__(self, clock: Clock, body_state, *, address: int = 0x68, whoami: int = R.GENUINE,
+                 mounting: np.ndarray | None = None, gyro_bias_dps=(0.0, 0.0, 0.0),
+                 gyro_noise_dps: float = 0.05, accel_noise_g: float = 0.004, seed: int = 1):
+        self.clock = clock
+        self.body_state = body_state   # callable -> (R_world_body, omega_body rad/s, lin_acc_world m/s^2)
+        self.address = address
+        self.whoami = whoami
+        self.mounting = np.eye(3) if mounting is None else np.asarray(mounting, dtype=float)
+        self.gyro_bias_dps = np.asarray(gyro_bias_dps, dtype=float)
+        self.gyro_noise_dps = gyro_noise_dps
+        self.accel_noise_g = accel_noise_g
+        self.rng = np.random.default_rng(seed)
+        self.faults = ImuFaults()
+        self.transfers = 0
+        self.power_on()
+
+    # -- chip state -----------------------------------------------------------------------------------
+    def power_on(self) -> None:
+        self.regs = bytearray(128)
+        self.regs[R.PWR_MGMT_1] = R.PWR_SLEEP
+        self.regs[R.WHO_AM_I] = self.whoami
+        self.fifo = bytearray()
+        self._next_sample_ns = self.clock.now_ns()
+
+    def brown_out(self) -> None:
+        """Supply dip: the chip resets to its power-on state (asleep, default configuration)."""
+        self.power_on()
+
+    def _rate_hz(self) -> float:
+        dlpf = self.regs[R.CONFIG] & 0x07
+        gyro_out = 8000.0 if dlpf in (0, 7) else 1000.0
+        return gyro_out / (1 + self.regs[R.SMPLRT_DIV])
+
+    def _asleep(self) -> bool:
+        return bool(self.regs[R.PWR_MGMT_1] & R.PWR_SLEEP)
+
+    def _sample(self) -> tuple[np.ndarray, np.ndarray]:
+        r_wb, omega_b, acc_w = self.body_state()
+        f_b = r_wb.T @ (np.asarray(acc_w) - np.array([0.0, 0.0, -R.G]))
+        f_s = self.mounting.T @ f_b / R.G
+        w_s = np.degrees(self.mounting.T @ np.asarray(omega_b)) + self.gyro_bias_dps
+        f_s = f_s + self.rng.normal(0.0, self.accel_noise_g, 3)
+        w_s = w_s + self.rng.normal(0.0, self.gyro_noise_dps, 3)
+        fs = (self.regs[R.GYRO_CONFIG] >> 3) & 3
+        afs = (self.regs[R.ACCEL_CONFIG] >> 3) & 3
+        g_lsb = list(R.GYRO_LSB_PER_DPS.values())[fs]
+        a_lsb = list(R.ACCEL_LSB_PER_G.values())[afs]
+        acc = np.clip(np.round(f_s * a_lsb), -32768, 32767).astype(int)
+        gyr = np.clip(np.round(w_s * g_lsb), -32768, 32767).astype(int)
+        return acc, gyr
+
+    def _update(self) -> None:
+        """Produce every sample that falls due up to now."""
+        now = self.clock.now_ns()
+        if self._asleep():
+            self._next_sample_ns = now
+            return
+        period = int(1e9 / self._rate_hz())
+        if now < self._next_sample_ns:
+            return
+        n = (now - self._next_sample_ns) // period + 1
+        self._next_sample_ns += n * period
+        n = min(n, 200)  # more than the FIFO holds: older samples are overwritten anyway
+        for _ in range(n):
+            if self.faults.frozen:
+                acc, gyr = self._last if hasattr(self, "_last") else self._sample()
+            else:
+                acc, gyr = self._sample()
+                self._last = (acc, gyr)
+            temp = int(round((30.0 - 36.53) * 340))
+            words = [*acc, temp, *gyr]
+            burst = b"".join(int(w & 0xFFFF).to_bytes(2, "big") for w in words)
+            self.regs[R.ACCEL_XOUT_H:R.ACCEL_XOUT_H + 14] = burst
+            self.regs[R.INT_STATUS] |= R.INT_DATA_RDY
+            if self.regs[R.USER_CTRL] & R.USER_FIFO_EN and self.regs[R.FIFO_EN] & R.FIFO_EN_GYRO_ACCEL:
+                frame = bytearray()
+                if self.regs[R.FIFO_EN] & 0x08:
+                    frame += burst[0:6]
+                if self.regs[R.FIFO_EN] & 0x80:
+                    frame += burst[6:8]
+                for bit, off in ((0x40, 8), (0x20, 10), (0x10, 12)):
+                    if self.regs[R.FIFO_EN] & bit:
+                        frame += burst[off:off + 2]
+                self.fifo += frame
+                if len(self.fifo) > R.FIFO_SIZE:
+                    del self.fifo[:len(self.fifo) - R.FIFO_SIZE]
+                    self.regs[R.INT_STATUS] |= R.INT_FIFO_OFLOW
+        count = len(self.fifo)
+        self.regs[R.FIFO_COUNTH] = count >> 8
+        self.regs[R.FIFO_COUNTH + 1] = count & 0xFF
+
+    # -- register semantics ---------------------------------------------------------------------------
+    def _write_reg(self, reg: int, value: int) -> None:
+        if reg == R.PWR_MGMT_1 and value & R.PWR_RESET:
+            self.power_on()
+            return
+        if reg == R.USER_CTRL and value & R.USER_FIFO_RESET:
+            self.fifo.clear()
+            value &= ~R.USER_FIFO_RESET
+        if reg in (R.WHO_AM_I, R.FIFO_COUNTH, R.FIFO_COUNTH + 1, R.INT_STATUS) or \
+                R.ACCEL_XOUT_H <= reg < R.ACCEL_XOUT_H + 14:
+            return  # read-only
+        if reg == R.FIFO_R_W:
+            return
+        self.regs[reg] = value & 0xFF
+        if reg == R.PWR_MGMT_1:
+            self._next_sample_ns = self.clock.now_ns()
+
+    def _read_regs(self, reg: int, n: int) -> bytes:
+        self._update()
+        out = bytearray()
+        for _ in range(n):
+            if reg == R.FIFO_R_W:
+                if self.fifo:
+                    out.append(self.fifo.pop(0))
+                else:
+                    out.append(0xFF)
+                c = len(self.fifo)
+                self.regs[R.FIFO_COUNTH], self.regs[R.FIFO_COUNTH + 1] = c >> 8, c & 0xFF
+                continue  # FIFO_R_W does not auto-increment
+            out.append(self.regs[reg & 0x7F])
+            if reg == R.INT_STATUS:
+                self.regs[R.INT_STATUS] = 0  # cleared on read
+            reg += 1
+        return bytes(out)
+
+    # -- the smbus2-shaped surface --------------------------------------------------------------------
+    def _transfer(self, addr: int, nbytes: int) -> None:
+        self.transfers += 1
+        self.clock.sleep_ns(int((nbytes + 2) * 9 * 1e9 / I2C_HZ) + 20_000)  # + syscall / driver overhead
+        f = self.faults
+        if f.count:
+            f.count -= 1
+            raise OSError(f.errno, os.strerror(f.errno))
+        if addr != self.address:
+            raise OSError(errno.ENXIO, os.strerror(errno.ENXIO))
+
+    def read_byte_data(self, addr: int, reg: int) -> int:
+        self._transfer(addr, 2)
+        return self._read_regs(reg, 1)[0]
+
+    def write_byte_data(self, addr: int, reg: int, value: int) -> None:
+        self._transfer(addr, 2)
+        self._update()
+        self._write_reg(reg, value)
+
+    def read_i2c_block_data(self, addr: int, reg: int, length: int) -> list[int]:
+        if length > 32:
+            raise OSError(errno.EINVAL, "smbus block reads are limited to 32 bytes (I2C_SMBUS_BLOCK_MAX)")
+        self._transfer(addr, length + 1)
+        return list(self._read_regs(reg, length))
+
+    def write_i2c_block_data(self, addr: int, reg: int, data) -> None:
+        self._transfer(addr, len(data) + 1)
+        self._update()
+        for i, v in enumerate(data):
+            self._write_reg(reg + i, v)
+
+    def i2c_rdwr(self, *msgs) -> None:
+        """Combined transfer: a write of the register address, then a read (smbus2 ``i2c_msg``)."""
+        total = sum(m.len for m in msgs)
+        self._transfer(msgs[0].addr, total)
+        reg = None
+        for m in msgs:
+            if m.flags & 0x0001:  # I2C_M_RD
+                data = self._read_regs(reg if reg is not None else 0, m.len)
+                for i, b in enumerate(data):
+                    m.buf[i] = bytes((b,))
+            else:
+                data = bytes(m)
+                if data:
+                    reg = data[0]
+                    for i, v in enumerate(data[1:]):
+                        self._write_reg(reg + i, v)
+
+    def close(self) -> None:
+        pass
