@@ -43,7 +43,7 @@ imu:
   bias_seconds: 1.0
 
 policy:
-  file: ../policies/demo_tripod.onnx   # a DEMO network (tools/make_demo_policy.py), not a trained policy
+  file: builtin:demo_tripod   # a DEMO network (tools/make_demo_policy.py), not a trained policy
   # passive_joints:       # only if the policy's joint_names include the 4-bar tibias, e.g.:
   #   FL_tibia: {coupling: {FL_femur: -1.0}, offset: 0.0}
 

@@ -1,0 +1,89 @@
+"""The safety layer: the state machine, fault triggers, and the shaping of every target that reaches a
+servo (joint limits, maximum change per tick, non-finite rejection).
+
+States: INIT -> IMU_CALIBRATION -> STANDUP -> RUNNING <-> STAND; FAULT and ESTOP latch (torque off)
+until an explicit reset; SHUTDOWN stands, then sits or drops torque, within a bounded time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+
+class State(str, Enum):
+    INIT = "INIT"
+    IMU_CALIBRATION = "IMU_CALIBRATION"
+    STANDUP = "STANDUP"
+    RUNNING = "RUNNING"
+    STAND = "STAND"
+    FAULT = "FAULT"
+    ESTOP = "ESTOP"
+    SHUTDOWN = "SHUTDOWN"
+
+
+TORQUE_OFF_STATES = {State.INIT, State.IMU_CALIBRATION, State.FAULT, State.ESTOP}
+
+
+@dataclass
+class Transition:
+    t_ns: int
+    tick: int
+    old: State
+    new: State
+    reason: str
+
+
+@dataclass
+class Monitor:
+    """Counts consecutive ticks of each condition; a trigger fires when its count reaches its limit."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def check(self, name: str, condition: bool, limit: int) -> bool:
+        n = self.counts.get(name, 0) + 1 if condition else 0
+        self.counts[name] = n
+        return n >= limit
+
+
+class TargetShaper:
+    """Clamp to joint limits, then limit the change from the previous commanded target."""
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, max_step: float):
+        self.lower, self.upper, self.max_step = lower, upper, max_step
+        self.previous: np.ndarray | None = None
+        self.clamped = 0
+        self.rate_limited = 0
+
+    def reset(self, pose: np.ndarray) -> None:
+        self.previous = np.clip(pose, self.lower, self.upper)
+
+    def shape(self, targets: np.ndarray) -> np.ndarray:
+        limited = np.clip(targets, self.lower, self.upper)
+        self.clamped += int(np.count_nonzero(limited != targets))
+        if self.previous is not None:
+            step = np.clip(limited - self.previous, -self.max_step, self.max_step)
+            out = self.previous + step
+            self.rate_limited += int(np.count_nonzero(out != limited))
+        else:
+            out = limited
+        self.previous = out
+        return out
+
+
+def tilt_deg(projected_gravity: np.ndarray) -> float:
+    g = projected_gravity / (np.linalg.norm(projected_gravity) or 1.0)
+    return math.degrees(math.acos(max(-1.0, min(1.0, -float(g[2])))))
+
+
+def action_problem(action: np.ndarray, max_abs: float) -> str | None:
+    if not np.all(np.isfinite(action)):
+        bad = [i for i, a in enumerate(action) if not math.isfinite(a)]
+        return f"non-finite policy output at action index {bad}"
+    peak = float(np.max(np.abs(action))) if action.size else 0.0
+    if peak > max_abs:
+        return f"policy output {peak:.2f} exceeds |action| <= {max_abs:g}"
+    return None

@@ -1,0 +1,83 @@
+"""The daemon's main: build the runtime, wire teleop, logging and systemd notification around the loop,
+run it, and always leave the servos without torque."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from . import runtime
+from .control.loop import Command, FixedCommand, install_signal_handlers, setup_realtime
+
+log = logging.getLogger("spiderbot")
+
+
+def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
+        fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None) -> dict:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    from .timebase import RealClock
+    clock = clock or RealClock()
+    commands = FixedCommand(Command(*fixed, source="cli"))
+    server = None
+    if teleop and config.teleop.enabled:
+        from .teleop.server import TeleopServer
+        server = TeleopServer(config.teleop, config.safety.command_timeout_s, fallback=commands,
+                              clock_ns=clock.now_ns)
+        server.start()
+        commands = server
+    recorder = None
+    if record and config.logging.enabled:
+        from .logs.recorder import Recorder
+        recorder = Recorder(config, log_dir or config.resolve(config.logging.dir))
+    rt = None
+    crashed = False
+    try:
+        rt = runtime.build(config, sim=sim, clock=clock, policy_path=policy_path, commands=commands,
+                           recorder=recorder, notifier=notifier)
+        if server:
+            server.status_source = rt.loop
+        if recorder:
+            recorder.start(rt)
+        for w in setup_realtime(config.control.realtime_priority, config.control.cpu_affinity,
+                                config.control.lock_memory and not sim):
+            log.warning("%s", w)
+        if notifier:
+            notifier.ready()
+        install_signal_handlers(rt.loop)
+        last = [0]
+
+        def on_tick(loop):
+            if status and loop.tick - last[0] >= 25:
+                last[0] = loop.tick
+                status(loop)
+        rt.loop.run(duration, on_tick)
+    except Exception:
+        crashed = True
+        log.exception("the control loop crashed; torque is off")
+        raise
+    finally:
+        summary = rt.loop.summary() if rt else {"final_state": "INIT", "ticks": 0}
+        summary["crashed"] = crashed
+        if recorder:
+            summary["log"] = recorder.close()
+        if server:
+            server.stop()
+        if rt:
+            rt.close()
+    return summary
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"final state {s['final_state']} after {s.get('ticks', 0)} ticks"
+             f" ({s.get('seconds', 0):.1f} s), overruns {s.get('overruns', 0)}"]
+    if "lateness_ms_p50" in s:
+        lines.append(f"lateness p50 {s['lateness_ms_p50']:.3f} ms, p99 {s['lateness_ms_p99']:.3f} ms; "
+                     f"tick work p50 {s['work_ms_p50']:.3f} ms, p99 {s['work_ms_p99']:.3f} ms")
+        lines.append("phases p50 (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in s["phase_ms_p50"].items()))
+    for t in s.get("transitions", []):
+        lines.append(f"  tick {t[0]:6d}: {t[1]} -> {t[2]} ({t[3]})")
+    if s.get("faults"):
+        lines.append("faults: " + "; ".join(s["faults"]))
+    if s.get("log"):
+        lines.append(f"log: {s['log']}")
+    return "\n".join(lines)

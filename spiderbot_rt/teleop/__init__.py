@@ -1,0 +1,1 @@
+"""Teleop over UDP: the wire format and its authentication, the server thread, the client."""

@@ -1,0 +1,193 @@
+"""The control loop end to end on the simulated robot and a simulated clock: observation contract,
+safety triggers, standup/shutdown, timing."""
+
+import math
+
+import numpy as np
+import pytest
+
+from spiderbot_rt import runtime
+from spiderbot_rt.control.loop import Command, FixedCommand
+from spiderbot_rt.control.safety import State
+
+
+@pytest.fixture
+def rt(config, clock, world):
+    r = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(source="test")))
+    yield r
+    r.close()
+
+
+def run_until(rt, seconds):
+    loop = rt.loop
+    end = rt.clock.now_ns() + int(seconds * 1e9)
+    next_ns = rt.clock.now_ns()
+    while rt.clock.now_ns() < end:
+        next_ns = loop._wait(next_ns)
+        loop.step()
+    return loop
+
+
+def started(rt):
+    rt.loop.start()
+    return run_until(rt, rt.config.safety.standup_s + 0.2)
+
+
+def test_observation_matches_hand_computed_vector(rt, world):
+    """Known robot state -> the 45 floats, element by element, in mjlab's order."""
+    loop = started(rt)
+    assert loop.state == State.RUNNING
+    world.body.rate = np.array([0.1, -0.2, 0.3])
+    joint = rt.robot.index["ML_femur"]
+    q = np.zeros(12)
+    qd = np.zeros(12)
+    q[joint] = 0.35
+    last = np.arange(12, dtype=np.float32) / 100
+    gravity = np.array([0.0, -0.342, -0.94])
+    cmd = np.array([0.2, -0.1, 0.3], dtype=np.float32)
+    obs = loop.builder.build(np.array([0.1, -0.2, 0.3]), gravity, q, qd, last, cmd)
+    default = np.array([0.0, 0.2] * 6)
+    expected = np.concatenate([[0.1, -0.2, 0.3], gravity, q - default, qd, last, cmd]).astype(np.float32)
+    assert obs.shape == (45,)
+    np.testing.assert_array_equal(obs, expected)
+    assert obs[6 + 3] == pytest.approx(0.35 - 0.2)  # ML_femur is joint 3 in the policy's order
+
+
+def test_standup_ramps_then_runs_and_shuts_down(rt, world):
+    world.servos["FL_femur"].actual = 2048 + 400  # start from a crouch: ramp, no jump
+    loop = rt.loop
+    loop.start()
+    assert loop.state == State.STANDUP
+    run_until(rt, 0.5)
+    femur = rt.robot.read().position[rt.robot.index["FL_femur"]]
+    assert 0.2 < femur < 400 / 651.9  # on its way from 0.61 rad to 0.2 rad
+    run_until(rt, 3.0)
+    assert loop.state == State.RUNNING
+    pos = rt.robot.read().position
+    assert np.allclose(pos, loop.default_pose, atol=0.02)
+    loop.request_stop()
+    loop._begin_shutdown()
+    run_until(rt, rt.config.safety.shutdown_s)
+    assert loop.state == State.SHUTDOWN
+
+
+def test_sixty_second_run_on_simulated_clock(rt, clock):
+    import time
+    t0 = time.perf_counter()
+    rt.loop.commands = FixedCommand(Command(vx=0.3, source="test"))
+    rt.loop.run(duration_s=60)
+    wall = time.perf_counter() - t0
+    s = rt.loop.summary()
+    assert s["final_state"] == "SHUTDOWN" and not s["faults"]
+    assert s["ticks"] >= 60 * 50
+    assert s["overruns"] == 0
+    assert wall < 30  # informational bound; the issue's 5 s target is measured by bench loop
+
+
+def test_walking_command_moves_the_coxas(rt, world):
+    loop = started(rt)
+    loop.commands = FixedCommand(Command(vx=0.4, source="test"))
+    positions = []
+    for _ in range(100):
+        run_until(rt, 0.02)
+        positions.append(rt.robot.read().position.copy())
+    swing = np.ptp(np.array(positions)[:, rt.robot.index["ML_coxa"]])
+    assert swing > 0.2
+
+
+@pytest.mark.parametrize("degrees,expect", [(60, State.FAULT), (20, State.RUNNING)])
+def test_tilt_trigger(rt, world, degrees, expect):
+    loop = started(rt)
+    world.body.roll = math.radians(degrees)
+    run_until(rt, 3.0)
+    assert loop.state == expect
+    if expect == State.FAULT:
+        assert "tilt" in loop.faults[0]
+        assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+
+def test_nan_action_faults(rt):
+    loop = started(rt)
+    loop.policy.act = lambda obs: np.full(12, np.nan, dtype=np.float32)
+    run_until(rt, 0.1)
+    assert loop.state == State.FAULT and "non-finite" in loop.faults[0]
+
+
+def test_out_of_range_action_faults(rt):
+    loop = started(rt)
+    loop.policy.act = lambda obs: np.full(12, 50.0, dtype=np.float32)
+    run_until(rt, 0.1)
+    assert loop.state == State.FAULT and "exceeds" in loop.faults[0]
+
+
+def test_unhealthy_imu_faults(rt, world):
+    loop = started(rt)
+    world.imu.faults.frozen = True
+    run_until(rt, 1.0)
+    assert loop.state == State.FAULT and "IMU" in loop.faults[0]
+
+
+def test_unresponsive_servo_faults(rt, world):
+    loop = started(rt)
+    world.servos["RR_femur"].faults.no_reply = -1
+    run_until(rt, 0.5)
+    assert loop.state == State.FAULT and "RR_femur unresponsive" in loop.faults[0]
+
+
+@pytest.mark.parametrize("bits,name", [(0x20, "overload"), (0x04, "overheat"), (0x01, "voltage")])
+def test_servo_fault_bits(rt, world, bits, name):
+    loop = started(rt)
+    world.servos["ML_coxa"].faults.error_bits = bits
+    run_until(rt, 0.1)
+    assert loop.state == State.FAULT and name in loop.faults[0] and "ML_coxa" in loop.faults[0]
+
+
+def test_low_battery_faults(rt, world):
+    loop = started(rt)
+    world.battery.offset_v = 2.0  # 8.2 V pack sags to ~6.1 V
+    run_until(rt, 3.0)
+    assert loop.state == State.FAULT and "battery" in loop.faults[0]
+
+
+def test_repeated_overruns_fault(rt, clock):
+    loop = started(rt)
+    original = loop.robot.read
+
+    def slow_read():
+        clock.advance_ns(45_000_000)  # every tick takes 45 ms of a 20 ms budget
+        return original()
+    loop.robot.read = slow_read
+    run_until(rt, 1.5)
+    assert loop.state == State.FAULT and "overruns" in loop.faults[0]
+    assert loop.stats.overruns >= 10
+
+
+def test_stale_command_stands_and_estop_latches(rt):
+    loop = started(rt)
+    src = FixedCommand(Command(vx=0.3, source="test"))
+    loop.commands = src
+    run_until(rt, 0.1)
+    assert loop.state == State.RUNNING
+    src.command = Command(fresh=False, source="test")
+    run_until(rt, 0.1)
+    assert loop.state == State.STAND
+    src.command = Command(estop=True, source="test")
+    run_until(rt, 0.1)
+    assert loop.state == State.ESTOP
+    src.command = Command(source="test")  # e-stop released but no reset: stays latched
+    run_until(rt, 0.5)
+    assert loop.state == State.ESTOP
+    src.command = Command(reset=True, source="test")
+    run_until(rt, 0.1)
+    assert loop.state == State.STANDUP
+
+
+def test_targets_clamped_and_rate_limited(rt):
+    loop = started(rt)
+    loop.policy.act = lambda obs: np.full(12, 5.0, dtype=np.float32)  # 2.5 rad beyond every limit
+    prev = loop.targets.copy()
+    loop.step()
+    assert np.all(np.abs(loop.targets - prev) <= rt.config.safety.max_step_rad + 1e-9)
+    run_until(rt, 1.0)
+    upper = np.array([j.limits[1] for j in rt.robot.joints])
+    assert np.allclose(loop.targets, upper)
