@@ -236,6 +236,183 @@ def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no
     sys.exit(0 if summary["final_state"] == "SHUTDOWN" and not summary["crashed"] else 1)
 
 
+# -- teleop -----------------------------------------------------------------------------------------
+@main.group(invoke_without_command=True)
+@click.option("--host", default="127.0.0.1")
+@click.option("--port", type=int, default=8830)
+@click.option("--key", "key_file", default=None, type=click.Path(dir_okay=False), help="shared HMAC key file")
+@click.option("--rate", type=float, default=25.0, help="send rate, 20..50 Hz")
+@click.pass_context
+def teleop(ctx, host, port, key_file, rate):
+    """Keyboard teleop: WASD vx/vy, Q/E wz, space stand, x e-stop, r reset."""
+    from .teleop.client import Sender, keyboard
+    from .teleop.wire import load_key
+    ctx.obj = Sender(host, port, load_key(key_file) if key_file else None)
+    if ctx.invoked_subcommand is None:
+        if not 20 <= rate <= 50:
+            raise click.BadParameter("rate must be 20..50 Hz", param_hint="--rate")
+        keyboard(ctx.obj, rate)
+
+
+@teleop.command("send")
+@click.option("--vx", type=float, default=0.0)
+@click.option("--vy", type=float, default=0.0)
+@click.option("--wz", type=float, default=0.0)
+@click.option("--mode", type=click.Choice(["walk", "stand", "sit"]), default="walk")
+@click.option("--estop", is_flag=True)
+@click.option("--reset", is_flag=True)
+@click.option("--duration", type=float, default=0.0, help="keep sending at 25 Hz for this long")
+@click.pass_obj
+def teleop_send(sender, vx, vy, wz, mode, estop, reset, duration):
+    """Send one command (or a stream for --duration seconds) and print the status reply."""
+    import time as _t
+    end = _t.monotonic() + duration
+    while True:
+        sender.send(vx=vx, vy=vy, wz=wz, mode=mode, estop=estop, reset=reset)
+        st = sender.poll_status(0.2 if duration == 0 else 0.0)
+        if _t.monotonic() >= end:
+            break
+        _t.sleep(0.04)
+    st = sender.poll_status(0.2) or st
+    click.echo(json.dumps(st) if st else "no status reply (is the daemon running and teleop enabled?)")
+    sys.exit(0 if st else 1)
+
+
+# -- policy -----------------------------------------------------------------------------------------
+@main.group()
+def policy():
+    """ONNX policies and their mjlab contract."""
+
+
+@policy.command("inspect")
+@click.argument("file", type=click.Path(dir_okay=False))
+@config_option
+def policy_inspect(file, config_path):
+    """Print the observation/action contract of FILE and check it against the robot."""
+    from .control.contract import ContractError, verify_against_config
+    from .control.policy import Policy
+    config = _load(config_path)
+    p = Policy.load(file, set(config.joints), config.policy.contract)
+    click.echo(p.contract.describe())
+    try:
+        verify_against_config(p.contract, config)
+        click.echo("matches the robot description")
+    except ContractError as e:
+        click.echo(str(e))
+        sys.exit(1)
+
+
+# -- imu --------------------------------------------------------------------------------------------
+@main.group()
+def imu():
+    """The MPU-6050."""
+
+
+@imu.command("read")
+@config_option
+@click.option("--sim", is_flag=True)
+@click.option("--count", type=int, default=10)
+@click.option("--json", "as_json", is_flag=True)
+def imu_read(config_path, sim, count, as_json):
+    """Print samples (gyro rad/s, accel m/s^2, projected gravity, temperature) at 10 Hz."""
+    import math as _m
+    from .imu.mpu6050 import MPU6050
+    from .timebase import RealClock
+    config = _load(config_path)
+    clock = RealClock()
+    world = None
+    if sim:
+        from .sim.world import SimWorld
+        world = SimWorld(config, clock, register=False)
+        bus = world.imu
+    else:
+        from .imu.transports import open_transport
+        bus = open_transport(config.imu)
+    dev = MPU6050(bus, config.imu, clock)
+    dev.start()
+    click.echo(f"# {dev.part} (WHO_AM_I 0x{dev.whoami:02X}) at 0x{config.imu.address:02X}", err=True)
+    for _ in range(count):
+        clock.sleep_ns(100_000_000)
+        r = dev.read()
+        row = {"gyro": [round(float(x), 4) for x in r.gyro], "accel": [round(float(x), 3) for x in r.accel],
+               "projected_gravity": [round(float(x), 4) for x in r.projected_gravity],
+               "temperature_c": None if _m.isnan(r.temperature_c) else round(r.temperature_c, 2),
+               "samples": r.samples, "healthy": r.healthy, "reason": r.reason}
+        if as_json:
+            click.echo(json.dumps(row))
+        else:
+            click.echo(f"gyro {row['gyro']} accel {row['accel']} gravity {row['projected_gravity']} "
+                       f"T {row['temperature_c']} C {r.reason}")
+
+
+# -- logs and replay ---------------------------------------------------------------------------------
+@main.group("log")
+def log_group():
+    """MCAP session logs."""
+
+
+@log_group.command("recover")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", default=None, help="default: FILE with .recovered.mcap")
+def log_recover(file, output):
+    """Rebuild an unfinished (killed) log into a valid, indexed MCAP file."""
+    from .logs.replay import recover
+    out = output or file.rsplit(".mcap", 1)[0] + ".recovered.mcap"
+    r = recover(file, out)
+    click.echo(f"{r['messages']} messages -> {out}{' (torn tail dropped)' if r['truncated'] else ''}")
+
+
+@main.group()
+def replay():
+    """Inspect and re-run logged sessions."""
+
+
+@replay.command("info")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--json", "as_json", is_flag=True)
+def replay_info(file, as_json):
+    """Duration, ticks, achieved rate, overruns, faults, and the timeline of states."""
+    from .logs.replay import info
+    r = info(file)
+    if as_json:
+        click.echo(json.dumps(r, indent=2))
+        return
+    click.echo(f"{file}: {r['duration_s']:.1f} s, {r['ticks']} ticks, {r['rate_hz']:.2f} Hz, "
+               f"{r['overruns']} overruns, lateness p50/p99 {r['lateness_ms_p50']} / {r['lateness_ms_p99']} ms")
+    for tick, a, b, why in r["states"]:
+        click.echo(f"  tick {tick:6d}: {a} -> {b} ({why})")
+    click.echo("messages: " + ", ".join(f"{k} {v}" for k, v in sorted(r["messages"].items())))
+    if r["faults"]:
+        click.echo("faults: " + "; ".join(r["faults"]))
+
+
+@replay.command("policy")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--policy", "policy_path", default=None, help="the new export to compare (default: the logged one)")
+@config_option
+def replay_policy(file, policy_path, config_path):
+    """Re-run a policy on the logged observations; report per-joint action divergence."""
+    from . import runtime as rtm
+    from .logs.replay import metadata, policy_divergence
+    config = _load(config_path)
+    path = policy_path or metadata(file).get("session", {}).get("policy_file")
+    r = policy_divergence(file, rtm.load_policy(config, path))
+    click.echo(f"{r['steps']} steps; max |diff| {r.get('overall_max', 0):.6f}")
+    for j, v in r["max_abs"].items():
+        click.echo(f"  {j:10s} max {v:.6f}  mean {r['mean_abs'][j]:.6f}")
+
+
+@replay.command("export")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--csv", "csv_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--topics", default=None, help="comma-separated, e.g. /command,/timing")
+def replay_export(file, csv_dir, topics):
+    """Write one CSV per topic."""
+    from .logs.replay import export_csv
+    for f in export_csv(file, csv_dir, topics.split(",") if topics else None):
+        click.echo(f)
+
+
 # -- bench ------------------------------------------------------------------------------------------
 @main.group()
 def bench():

@@ -1,0 +1,116 @@
+"""MCAP session logs: per-tick channels, crash recovery, replay of the policy."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from spiderbot_rt import runtime
+from spiderbot_rt.control.loop import Command, FixedCommand
+from spiderbot_rt.logs import replay
+from spiderbot_rt.logs.recorder import Recorder
+from spiderbot_rt.logs.schemas import PER_TICK
+
+
+def record_run(config, clock, world, tmp_path, seconds):
+    rec = Recorder(config, str(tmp_path), clock_ns=clock.now_ns)
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3, source="t")),
+                       recorder=rec)
+    rec.start(rt)
+    try:
+        rt.loop.run(duration_s=seconds)
+    finally:
+        path = rec.close()
+        rt.close()
+    return rt.loop, path
+
+
+def test_message_counts_match_tick_count(config, clock, world, tmp_path):
+    loop, path = record_run(config, clock, world, tmp_path, 6.0)
+    assert path and os.path.exists(path)
+    info = replay.info(path)
+    for topic in PER_TICK:
+        assert info["messages"][topic] == loop.tick, topic
+    assert info["messages"]["/state"] == len(loop.transitions)
+    assert [s[2] for s in info["states"]] == ["IMU_CALIBRATION", "STANDUP", "RUNNING", "SHUTDOWN"]
+    assert info["messages"]["/servo_health"] >= loop.tick // 10 - 1
+    meta = replay.metadata(path)
+    assert "joint_names" in meta["policy"] and "yaml" in meta["config"]
+
+
+def test_replay_policy_zero_divergence_and_perturbed_nonzero(config, clock, world, tmp_path):
+    loop, path = record_run(config, clock, world, tmp_path, 5.0)
+    same = replay.policy_divergence(path, runtime.load_policy(config))
+    assert same["steps"] > 50 and same["overall_max"] < 1e-5
+
+    import onnx
+    from onnx import numpy_helper
+    model = onnx.load(runtime.resolve_policy_path(config))
+    for init in model.graph.initializer:
+        if init.name == "femur_gain":
+            arr = numpy_helper.to_array(init).copy() * 1.1
+            init.CopyFrom(numpy_helper.from_array(arr, init.name))
+    perturbed = tmp_path / "perturbed.onnx"
+    onnx.save(model, str(perturbed))
+    diff = replay.policy_divergence(path, runtime.load_policy(config, str(perturbed)))
+    assert diff["overall_max"] > 0.01
+    assert diff["max_abs"]["FL_femur"] > 0.01 and diff["max_abs"]["FL_coxa"] < 1e-5
+
+
+def test_export_csv(config, clock, world, tmp_path):
+    _, path = record_run(config, clock, world, tmp_path, 4.0)
+    files = replay.export_csv(path, str(tmp_path / "csv"), ["/command", "/timing"])
+    assert len(files) == 2 and all(os.path.getsize(f) > 100 for f in files)
+
+
+WRITER = r"""
+import sys, time
+from spiderbot_rt.robot.config import load_config
+from spiderbot_rt.sim.world import SimWorld
+from spiderbot_rt import runtime
+from spiderbot_rt.control.loop import Command, FixedCommand
+from spiderbot_rt.logs.recorder import Recorder
+from spiderbot_rt.timebase import SimClock
+cfg = load_config(sys.argv[1])
+clock = SimClock()
+world = SimWorld(cfg, clock)
+rec = Recorder(cfg, sys.argv[2], clock_ns=clock.now_ns)
+rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(source="t")), recorder=rec)
+rec.start(rt)
+loop = rt.loop
+loop.start()
+nxt = clock.now_ns()
+while True:
+    nxt = loop._wait(nxt)
+    loop.step()
+    if loop.tick % 50 == 0:
+        while not rec.queue.empty():
+            time.sleep(0.001)   # let the writer catch up, so the file reflects the simulated time
+        print(loop.tick, flush=True)
+"""
+
+
+def test_sigkilled_run_is_recovered_losing_at_most_a_second(tmp_path):
+    from conftest import CONFIG
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, CONFIG, str(tmp_path)], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        last = 0
+        while last < 400:  # 8 s of simulated running
+            last = int(proc.stdout.readline())
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    files = [f for f in os.listdir(tmp_path) if f.endswith(".mcap")]
+    src = os.path.join(tmp_path, files[0])
+    with pytest.raises(Exception):
+        replay.info(src)  # unfinished: the indexed reader cannot open it
+    out = replay.recover(src, str(tmp_path / "recovered.mcap"))
+    info = replay.info(out["output"])
+    kept = info["messages"]["/timing"]
+    assert kept >= last - 50 - 1  # at most one second (50 ticks) lost

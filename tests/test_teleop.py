@@ -1,0 +1,194 @@
+"""Teleop over real UDP sockets on loopback. The command timeout is judged on a simulated clock."""
+
+import json
+import os
+import random
+import socket
+
+import numpy as np
+import pytest
+
+from spiderbot_rt.control.loop import Command, FixedCommand
+from spiderbot_rt.robot.config import TeleopConfig
+from spiderbot_rt.teleop.server import TeleopServer
+from spiderbot_rt.teleop.wire import TeleopCommand, encode, load_key
+
+
+@pytest.fixture
+def key_file(tmp_path):
+    p = tmp_path / "teleop.key"
+    p.write_bytes(b"0123456789abcdef0123456789abcdef")
+    os.chmod(p, 0o600)
+    return str(p)
+
+
+def make_server(clock, key_file=""):
+    srv = TeleopServer(TeleopConfig(port=0, key_file=key_file), 0.5, clock_ns=clock.now_ns)
+    return srv
+
+
+def client():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.settimeout(2.0)
+    return s
+
+
+def send_and_wait(srv, sock, data):
+    """Send one datagram and let the server handle it synchronously (no wall-clock waits)."""
+    sock.sendto(data, srv.address)
+    payload, addr = srv.sock.recvfrom(65536)
+    return srv.handle(payload, addr)
+
+
+def test_command_accepted_clamped_and_answered(clock):
+    srv = make_server(clock)
+    c = client()
+    try:
+        assert send_and_wait(srv, c, b'{"seq": 1, "vx": 0.9, "wz": -0.2}')
+        status = json.loads(c.recv(4096))
+        assert status["ack"] == 1
+        cmd = srv.latest(clock.now_ns())
+        assert cmd.fresh and cmd.vx == 0.5 and cmd.wz == pytest.approx(-0.2)
+    finally:
+        c.close()
+        srv.sock.close()
+
+
+def test_timeout_zeroes_the_command(clock):
+    srv = make_server(clock)
+    c = client()
+    try:
+        send_and_wait(srv, c, b'{"seq": 1, "vx": 0.3}')
+        clock.advance_ns(400_000_000)
+        assert srv.latest(clock.now_ns()).vx == 0.3
+        clock.advance_ns(200_000_000)
+        cmd = srv.latest(clock.now_ns())
+        assert not cmd.fresh and cmd.vx == 0 and cmd.mode == "stand"
+    finally:
+        c.close()
+        srv.sock.close()
+
+
+def test_old_and_duplicate_sequence_rejected(clock):
+    srv = make_server(clock)
+    c = client()
+    try:
+        assert send_and_wait(srv, c, b'{"seq": 5, "vx": 0.1}')
+        assert not send_and_wait(srv, c, b'{"seq": 5, "vx": 0.4}')
+        assert not send_and_wait(srv, c, b'{"seq": 3, "vx": 0.4}')
+        assert send_and_wait(srv, c, b'{"seq": 6, "vx": 0.2}')
+        assert srv.rejects["duplicate_seq"] == 1 and srv.rejects["old_seq"] == 1
+        assert srv.latest(clock.now_ns()).vx == 0.2
+    finally:
+        c.close()
+        srv.sock.close()
+
+
+def test_hmac_required_when_key_set(clock, key_file):
+    srv = make_server(clock, key_file)
+    key = load_key(key_file)
+    c = client()
+    try:
+        assert not send_and_wait(srv, c, b'{"seq": 1, "vx": 0.3}')
+        bad = encode(TeleopCommand(2, vx=0.3), b"wrong key wrong key wrong key!!!")
+        assert not send_and_wait(srv, c, bad)
+        assert send_and_wait(srv, c, encode(TeleopCommand(3, vx=0.3), key))
+        assert srv.rejects["unauthenticated"] == 1 and srv.rejects["bad_hmac"] == 1
+        assert srv.latest(clock.now_ns()).vx == 0.3
+    finally:
+        c.close()
+        srv.sock.close()
+
+
+def test_world_readable_key_refused(tmp_path):
+    p = tmp_path / "k"
+    p.write_bytes(b"0123456789abcdef0123")
+    os.chmod(p, 0o644)
+    with pytest.raises(PermissionError, match="chmod 600"):
+        load_key(str(p))
+
+
+def test_non_loopback_bind_needs_key_or_explicit_opt_in():
+    with pytest.raises(PermissionError, match="allow_unauthenticated"):
+        TeleopServer(TeleopConfig(bind="0.0.0.0", port=0))
+    srv = TeleopServer(TeleopConfig(bind="0.0.0.0", port=0, allow_unauthenticated=True))
+    srv.sock.close()
+
+
+def test_estop_latches_until_reset(clock):
+    srv = make_server(clock)
+    c = client()
+    try:
+        send_and_wait(srv, c, b'{"seq": 1, "estop": true}')
+        send_and_wait(srv, c, b'{"seq": 2, "vx": 0.2}')
+        assert srv.latest(clock.now_ns()).estop
+        send_and_wait(srv, c, b'{"seq": 3, "reset": true}')
+        cmd = srv.latest(clock.now_ns())
+        assert not cmd.estop and cmd.reset
+    finally:
+        c.close()
+        srv.sock.close()
+
+
+def test_random_datagrams_raise_nothing_and_loop_stays_on_time(config, clock, world):
+    """10,000 random datagrams through a live server thread while the loop runs on the simulated clock."""
+    from spiderbot_rt import runtime
+    from spiderbot_rt.control.safety import State
+    srv = TeleopServer(config.teleop.__class__(port=0, max_rate_hz=1e9), 0.5,
+                       fallback=FixedCommand(Command(source="test")), clock_ns=clock.now_ns).start()
+    rt = runtime.build(config, clock=clock, world=world, commands=srv)
+    rng = random.Random(7)
+    c = client()
+    try:
+        rt.loop.start()
+        samples = [b"", b"{", b"[]", b"null", b'{"seq": -1}', b'{"seq": 1e400}', b'{"seq": 1, "vx": "x"}',
+                   b'{"seq": 2, "vx": NaN}', b'{"seq": true}', b'{"seq": 3, "mode": "fly"}', b"\xff\xfe",
+                   b'{"payload": 1, "hmac": 2}', b"[" * 5000, b'{"seq": 4, "id": ' + b'"a' * 100 + b'"}']
+        next_ns = clock.now_ns()
+        for i in range(10_000):
+            if i % 3 == 0:
+                data = rng.choice(samples)
+            else:
+                data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))
+            c.sendto(data, srv.address)
+            if i % 50 == 0:
+                next_ns = rt.loop._wait(next_ns)
+                rt.loop.step()
+        assert srv.rejects["internal"] == 0
+        assert sum(srv.rejects.values()) + srv.accepted > 0
+        assert rt.loop.stats.overruns == 0
+        assert rt.loop.state in (State.STANDUP, State.RUNNING, State.STAND)
+    finally:
+        c.close()
+        srv.stop()
+        rt.close()
+
+
+def test_command_reaches_the_observation(config, clock, world):
+    from spiderbot_rt import runtime
+    from spiderbot_rt.control.safety import State
+    srv = make_server(clock)
+    rt = runtime.build(config, clock=clock, world=world, commands=srv)
+    c = client()
+    try:
+        loop = rt.loop
+        loop.start()
+        next_ns = clock.now_ns()
+        seq = 0
+        while loop.state != State.RUNNING or seq < 200:
+            seq += 1
+            send_and_wait(srv, c, json.dumps({"seq": seq, "vx": 0.25, "wz": -0.1}).encode())
+            next_ns = loop._wait(next_ns)
+            loop.step()
+        a, b = loop.builder.c.offsets()["command"]
+        assert loop.last_obs[a:b] == pytest.approx([0.25, 0.0, -0.1])
+        clock.advance_ns(600_000_000)  # operator gone: timeout
+        next_ns = clock.now_ns()
+        for _ in range(3):
+            next_ns = loop._wait(next_ns)
+            loop.step()
+        assert loop.state == State.STAND
+    finally:
+        c.close()
+        srv.sock.close()
+        rt.close()
