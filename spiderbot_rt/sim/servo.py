@@ -45,6 +45,11 @@ class SimServo:
         self.family = model.family
         self.physics = physics or ServoPhysics()
         self.faults = InjectedFaults()
+        self._table = self.family.table
+        self._order = "big" if self.family.big_endian else "little"
+        # registers touched by a write starting at each address (for EEPROM persistence and side effects)
+        self._regs_at = [[r for r in self._table.values() if r.address <= a < r.address + r.size]
+                         for a in range(self.family.memory_size)]
         self.mem = bytearray(self.family.memory_size)
         for name, value in model.defaults.items():
             self._poke(self.family.register(name), value)
@@ -65,17 +70,22 @@ class SimServo:
     def _poke(self, reg: Register, value: int) -> None:
         if reg.sign_bit is not None:
             value = encode_sign_magnitude(value, reg.sign_bit)
-        self.mem[reg.address:reg.address + reg.size] = to_bytes(value, reg.size, self.family.big_endian)
+        a = reg.address
+        if reg.size == 1:
+            self.mem[a] = value & 0xFF
+        else:
+            self.mem[a:a + 2] = to_bytes(value, 2, self.family.big_endian)
 
     def _peek(self, reg: Register) -> int:
-        raw = from_bytes(self.mem[reg.address:reg.address + reg.size], self.family.big_endian)
+        a = reg.address
+        raw = self.mem[a] if reg.size == 1 else int.from_bytes(self.mem[a:a + 2], self._order)
         return decode_sign_magnitude(raw, reg.sign_bit) if reg.sign_bit is not None else raw
 
     def get(self, name: str) -> int:
-        return self._peek(self.family.register(name))
+        return self._peek(self._table[name])
 
     def set(self, name: str, value: int) -> None:
-        self._poke(self.family.register(name), value)
+        self._poke(self._table[name], value)
 
     @property
     def servo_id(self) -> int:
@@ -184,25 +194,28 @@ class SimServo:
     # -- memory writes ---------------------------------------------------------------------------
     def _write_memory(self, address: int, data: bytes) -> bool:
         """Apply a WRITE; returns False (and applies nothing) if it touches a read-only register."""
-        if address + len(data) > len(self.mem):
+        end = address + len(data)
+        if end > len(self.mem):
             return False
-        for reg in self.family.table.values():
-            overlaps = reg.address < address + len(data) and address < reg.address + reg.size
-            if overlaps and not reg.writable:
-                return False
-        self.mem[address:address + len(data)] = data
-        for reg in self.family.table.values():
-            if reg.address < address + len(data) and address < reg.address + reg.size:
-                if reg.area in (EEPROM, FACTORY) and self.get("lock") == 0:
-                    self.persisted[reg.address:reg.address + reg.size] = \
-                        self.mem[reg.address:reg.address + reg.size]
-                # a torque-on moves the servo to whatever goal it holds, as the real firmware does
-                if reg.name == "goal_position":
-                    self._target_actual = self._goal_to_actual(self.get("goal_position"))
-                if reg.name == "torque_enable" and self.mem[40] == 128 and self.family is STS:
-                    self._calibrate_offset(2048)  # "current position becomes 2048" (FTLinux)
-                    self.mem[40] = 1
-                    self._hold_present()
+        touched = []
+        for a in range(address, end):
+            for reg in self._regs_at[a]:
+                if not reg.writable:
+                    return False
+                if not touched or touched[-1] is not reg:
+                    touched.append(reg)
+        self.mem[address:end] = data
+        unlocked = self.mem[self._table["lock"].address] == 0
+        for reg in touched:
+            if reg.area in (EEPROM, FACTORY) and unlocked:
+                self.persisted[reg.address:reg.address + reg.size] = self.mem[reg.address:reg.address + reg.size]
+            # a torque-on moves the servo to whatever goal it holds, as the real firmware does
+            if reg.name == "goal_position":
+                self._target_actual = self._goal_to_actual(self.get("goal_position"))
+            if reg.name == "torque_enable" and self.mem[40] == 128 and self.family is STS:
+                self._calibrate_offset(2048)  # "current position becomes 2048" (FTLinux)
+                self.mem[40] = 1
+                self._hold_present()
         return True
 
     def _hold_present(self) -> None:

@@ -1,0 +1,1 @@
+"""Session logs: the MCAP recorder thread, JSON schemas, recovery of unfinished files, replay."""
