@@ -316,20 +316,24 @@ class FeetechBus:
             sent += len(packet)
         return sent
 
-    def read_group(self, names: Iterable[str], ids: Iterable[int] | None = None) -> GroupRead:
+    def read_group(self, names: Iterable[str], ids: Iterable[int] | None = None,
+                   extra: dict[int, Iterable[str]] | None = None) -> GroupRead:
         """Read contiguous registers ``names`` from every servo in ``ids`` (default: all configured).
 
         STS servos share one SYNC_READ; SCS servos get one READ each. Missing replies are retried
-        individually (bounded), the good replies kept.
+        individually (bounded), the good replies kept. ``extra`` widens the read of given IDs by more
+        registers (for a servo read on its own this costs only the extra bytes, no extra round trip).
         """
         names = list(names)
         ids = list(self.servos) if ids is None else list(ids)
+        extra = extra or {}
         result = GroupRead()
         plans: dict[tuple[bool, int, int], list[int]] = {}
         layouts: dict[int, list[Register]] = {}
         for sid in ids:
             model = self.model(sid)
-            regs = [model.family.register(n) for n in names]
+            wanted = names + [n for n in extra.get(sid, ()) if n not in names]
+            regs = [model.family.register(n) for n in wanted]
             start = min(r.address for r in regs)
             length = max(r.address + r.size for r in regs) - start
             layouts[sid] = regs
@@ -341,8 +345,7 @@ class FeetechBus:
                 got = {}
                 for sid in group:
                     try:
-                        frame = self._transaction(sid, protocol.read(sid, start, length), length)
-                        got[sid] = frame
+                        got[sid] = self._transaction(sid, protocol.read(sid, start, length), length)
                     except ServoTimeout:
                         pass
             for sid in group:
@@ -350,12 +353,11 @@ class FeetechBus:
                 if frame is None:
                     result.missing.append(sid)
                     continue
-                model = self.servos[sid]
+                big = self.servos[sid].family.big_endian
                 vals = {}
                 for reg in layouts[sid]:
                     off = reg.address - start
-                    vals[reg.name] = decode_register(reg, model.family.big_endian,
-                                                     frame.params[off:off + reg.size])
+                    vals[reg.name] = decode_register(reg, big, frame.params[off:off + reg.size])
                 result.values[sid] = vals
                 result.error_bits[sid] = frame.code
         return result

@@ -19,6 +19,7 @@ from .config import Config, JointConfig
 
 POSITION_SPEED = ("present_position", "present_speed")
 HEALTH = ("present_load", "present_voltage", "present_temperature")
+HEALTH_EVERY = 5  # ticks between separate health READs on a bus without single-READ servos
 
 
 class RobotError(Exception):
@@ -169,23 +170,34 @@ class Robot:
                           self.health, io_ns=t1 - t0)
 
     def _read_bus(self, bus_name: str):
+        """Position and speed of every servo, plus load/voltage/temperature of one servo per tick in
+        turn. A servo read on its own (SCS) carries the health registers in the same READ; on a bus
+        with only SYNC_READ servos the health READ is a separate exchange every HEALTH_EVERY ticks."""
         bus = self.buses[bus_name]
-        try:
-            group = bus.read_group(POSITION_SPEED)
-        except BusError:
-            group = GroupRead(missing=[j.id for _, j in self._by_bus[bus_name]])
-        # one servo per bus per tick reports load, voltage and temperature (round robin)
         members = self._by_bus[bus_name]
-        k = self._health_cursor.get(bus_name, 0) % max(1, len(members))
+        k = self._health_cursor.get(bus_name, 0)
         self._health_cursor[bus_name] = k + 1
-        health = None
-        if members:
-            i, j = members[k]
-            if j.id in group.values:
-                try:
-                    health = (i, bus.read_group(HEALTH, [j.id]).values[j.id])
-                except (KeyError, FeetechError):
-                    health = None
+        i, j = members[k % len(members)] if members else (None, None)
+        extra = {}
+        separate = False
+        if j is not None:
+            if not j.model.family.supports_sync_read:
+                extra = {j.id: HEALTH}
+            else:
+                solo = [m for m in members if not m[1].model.family.supports_sync_read]
+                if solo:  # piggyback on a solo READ of this bus instead
+                    i, j = solo[k % len(solo)]
+                    extra = {j.id: HEALTH}
+                else:
+                    separate = k % HEALTH_EVERY == 0
+        try:
+            group = bus.read_group(POSITION_SPEED, extra=extra)
+            if separate and j.id in group.values:
+                group.values[j.id].update(bus.read_group(HEALTH, [j.id]).values.get(j.id, {}))
+        except BusError:
+            group = GroupRead(missing=[m.id for _, m in members])
+        vals = group.values.get(j.id) if j is not None else None
+        health = (i, vals) if vals and "present_voltage" in vals else None
         return group, health
 
     def write(self, targets_rad: np.ndarray) -> int:

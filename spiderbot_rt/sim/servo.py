@@ -60,6 +60,7 @@ class SimServo:
         self.actual = float(model.center if position is None else position)  # encoder counts, 0..max
         self.velocity = 0.0  # counts/s
         self._t = 0
+        self._sensor_t = 0
         self._overload_since: int | None = None
         self.temperature = self.physics.ambient_c
         self.booting_until = 0
@@ -146,7 +147,14 @@ class SimServo:
             self.velocity = math.copysign(speed, error) if abs(error) > reach else 0.0
         else:
             self.velocity = 0.0
-        self._update_sensors(t_ns, dt)
+
+    def refresh(self, t_ns: int) -> None:
+        """Bring the sensor registers (position, load, voltage, temperature, status) up to ``t_ns``.
+        Only a reply can observe them, so this runs when the servo answers, not on every packet."""
+        self.advance(t_ns)
+        dt = (t_ns - self._sensor_t) / NS
+        self._sensor_t = t_ns
+        self._update_sensors(t_ns, max(0.0, dt))
 
     def _update_sensors(self, t_ns: int, dt: float) -> None:
         ph = self.physics
@@ -249,6 +257,8 @@ class SimServo:
         if t_ns < self.booting_until:
             return None
         self.advance(t_ns)
+        if frame.code != Instruction.SYNC_WRITE:
+            self.refresh(t_ns)
         broadcast = frame.servo_id == BROADCAST_ID
         inst, p = frame.code, frame.params
         srl = self.get("status_return_level")

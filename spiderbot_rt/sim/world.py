@@ -70,6 +70,8 @@ class SimWorld:
         self.servos: dict[str, SimServo] = {}
         self._registered: list[str] = []
         self._scripts: list[tuple[int, callable]] = []
+        self._battery_t = -10**18
+        self._battery_offset = 0.0
         for name, bus in config.buses.items():
             wire = SimWire(timing=BusTiming(config.sim.turnaround_us, config.sim.usb_latency_us))
             wire.on_transmit = self.update
@@ -109,6 +111,9 @@ class SimWorld:
         while self._scripts and self._scripts[0][0] <= t:
             _, action = self._scripts.pop(0)
             action(self)
+        if t - self._battery_t < 2_000_000 and self.battery.offset_v == self._battery_offset:
+            return  # the battery changes slowly: refresh it every 2 ms of simulated time
+        self._battery_t, self._battery_offset = t, self.battery.offset_v
         loads = [s.get("present_load") / 1000.0 for s in self.servos.values()]
         v = self.battery.voltage(loads)
         for s in self.servos.values():
