@@ -88,7 +88,7 @@ while True:
     nxt = loop._wait(nxt)
     loop.step()
     if loop.tick % 50 == 0:
-        while not rec.queue.empty():
+        while rec.pending():
             time.sleep(0.001)   # let the writer catch up, so the file reflects the simulated time
         print(loop.tick, flush=True)
 """

@@ -1,15 +1,15 @@
-"""The MCAP session recorder. The loop only copies a few arrays into a bounded queue (``tick``); a
-background thread encodes JSON and writes. A full queue drops the record and counts it: the loop never
-waits on disk. Chunks are flushed every ``flush_s`` so a SIGKILL loses about that much; files rotate
+"""The MCAP session recorder. The loop only copies a few arrays into a bounded deque (``tick``): no
+lock, no syscall, no thread wake-up on the hot path. A background thread wakes every 20 ms, encodes
+JSON and writes. A full deque drops the record and counts it: the loop never waits on disk. Chunks are flushed every ``flush_s`` so a SIGKILL loses about that much; files rotate
 by size and duration; a write error (full disk) stops recording, is counted and reported, and the
 robot keeps running."""
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import os
-import queue
 import threading
 import time
 
@@ -35,7 +35,9 @@ class Recorder:
         self.config = config
         self.dir = directory
         self.clock_ns = clock_ns
-        self.queue: queue.Queue = queue.Queue(maxsize=self.cfg.queue_size)
+        self.queue: collections.deque = collections.deque()
+        self.queue_size = self.cfg.queue_size
+        self._stopping = threading.Event()
         self.dropped = 0
         self.written = 0
         self.error: str | None = None
@@ -50,6 +52,7 @@ class Recorder:
         self._term_slices: dict = {}
         self._file_start = 0
         self._last_flush = 0
+        self._busy = False
 
     # -- loop side (hot path: copies only) ------------------------------------------------------------
     def start(self, rt) -> None:
@@ -65,10 +68,13 @@ class Recorder:
         self._log_handler = handler
 
     def _put(self, item) -> None:
-        try:
-            self.queue.put_nowait(item)
-        except queue.Full:
+        if len(self.queue) >= self.queue_size:
             self.dropped += 1
+            return
+        self.queue.append(item)  # atomic under the GIL; the writer polls
+
+    def pending(self) -> int:
+        return len(self.queue) + (1 if self._busy else 0)
 
     def tick(self, loop, t0: int) -> None:
         imu, rs, cmd = loop.last_imu, loop.last_state, loop.last_command
@@ -94,12 +100,8 @@ class Recorder:
 
     def close(self) -> str | None:
         if self._thread.is_alive():
-            self._put(("stop",))
-            try:
-                self.queue.put(("stop",), timeout=2)
-            except queue.Full:
-                pass
-            self._thread.join(timeout=10)
+            self._stopping.set()
+            self._thread.join(timeout=30)
         if hasattr(self, "_log_handler"):
             logging.getLogger("spiderbot").removeHandler(self._log_handler)
         if self.dropped or self.error:
@@ -142,30 +144,37 @@ class Recorder:
 
     def _run(self) -> None:
         while True:
-            item = self.queue.get()
-            if item[0] == "stop":
+            stopping = self._stopping.is_set()
+            while self.queue:
+                self._busy = True
+                self._handle(self.queue.popleft())
+            self._busy = False
+            if stopping:
                 break
-            if self.error:
-                continue  # keep draining so the loop never blocks; nothing more is written
-            try:
-                t = item[1]
-                if self._writer is None:
-                    self._open(t)
-                self._encode(item)
-                if t - self._last_flush >= self.cfg.flush_s * 1e9:
-                    self._writer.flush()   # closes the chunk: a kill now loses at most flush_s
-                    self._fh.flush()
-                    self._last_flush = t
-                if (t - self._file_start >= self.cfg.rotate_s * 1e9 or
-                        self._fh.tell() >= self.cfg.rotate_mb * 1e6):
-                    self._close_file()
-            except OSError as e:
-                self.error = f"log write failed ({e.strerror or e}); recording stopped, robot unaffected"
-                log.error("%s", self.error)
+            self._stopping.wait(0.02)
         try:
             self._close_file()
         except OSError as e:
             self.error = f"log finish failed ({e.strerror or e})"
+
+    def _handle(self, item) -> None:
+        if self.error:
+            return  # keep draining so the loop never blocks; nothing more is written
+        try:
+            t = item[1]
+            if self._writer is None:
+                self._open(t)
+            self._encode(item)
+            if t - self._last_flush >= self.cfg.flush_s * 1e9:
+                self._writer.flush()   # closes the chunk: a kill now loses at most flush_s
+                self._fh.flush()
+                self._last_flush = t
+            if (t - self._file_start >= self.cfg.rotate_s * 1e9 or
+                    self._fh.tell() >= self.cfg.rotate_mb * 1e6):
+                self._close_file()
+        except OSError as e:
+            self.error = f"log write failed ({e.strerror or e}); recording stopped, robot unaffected"
+            log.error("%s", self.error)
 
     def _encode(self, item) -> None:
         kind, t = item[0], item[1]

@@ -1,0 +1,48 @@
+"""Shared benchmark helpers. The simulator runs inside the daemon's process (the emulated firmware
+answers in ``port.write``), so its CPU is metered separately and subtracted from the daemon's."""
+
+from __future__ import annotations
+
+import platform
+import time
+
+import numpy as np
+
+
+class SimCpuMeter:
+    """Accumulates the thread CPU spent inside the simulator's entry points."""
+
+    def __init__(self, world):
+        self.ns = 0
+        for wire in world.wires.values():
+            wire.transmit = self._wrap(wire.transmit)
+        imu = world.imu
+        for name in ("read_byte_data", "write_byte_data", "read_i2c_block_data", "i2c_rdwr"):
+            setattr(imu, name, self._wrap(getattr(imu, name), sleeps=True))
+
+    def _wrap(self, fn, sleeps=False):
+        def wrapped(*a, **kw):
+            t0 = time.thread_time_ns()
+            try:
+                return fn(*a, **kw)
+            finally:
+                self.ns += time.thread_time_ns() - t0
+        return wrapped
+
+
+def pct(values, q) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def machine() -> str:
+    import os
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} CPUs, Python {platform.python_version()}, {platform.system()} {platform.machine()}"

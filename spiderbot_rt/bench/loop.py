@@ -1,0 +1,223 @@
+"""``spiderbot-rt bench loop``: the control loop on the simulated robot.
+
+1. CPU per tick by phase on the simulated clock (no waits at all), the emulator's CPU subtracted.
+2. Lateness p50/p99 at 50 Hz in real time with realistic bus timing.
+3. The highest rate the loop sustains in real time, next to the limit the bus timing model allows
+   for the configured wiring (the SCS servos' single READs and the USB round trips set it).
+4. Test time of a 60 s run on the simulated clock.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from .. import runtime
+from ..control.loop import Command, FixedCommand
+from ..feetech.tables import STS
+from ..sim.world import SimWorld
+from ..timebase import RealClock, SimClock
+from .common import SimCpuMeter, machine, pct
+
+
+def bus_limit_hz(config) -> tuple[float, dict]:
+    """Per tick and bus: sync write (wire only; the host does not wait) + SYNC_READ of the STS servos
+    + one READ per SCS servo (4 bytes, one of them widened by 4 health bytes), each exchange paying the
+    USB round trip and the servo turnaround. The slower bus sets the limit."""
+    t = config.sim
+    per_bus = {}
+    for name, bc in config.buses.items():
+        byte = 10.0 / bc.baud
+        usb, turn = 2 * t.usb_latency_us * 1e-6, t.turnaround_us * 1e-6
+        joints = config.joints_on(name)
+        sts = [j for j in joints if j.model.family is STS]
+        scs = [j for j in joints if j.model.family is not STS]
+        total = (8 + 3 * len(joints)) * byte
+        if sts:
+            total += usb + (8 + len(sts)) * byte + len(sts) * (turn + 10 * byte + 20e-6)
+        total += sum(usb + 18 * byte + turn for _ in scs) + (4 * byte if scs else 0)
+        per_bus[name] = total
+    return 1.0 / max(per_bus.values()), per_bus
+
+
+def imu_i2c_s(config, rate_hz: float) -> float:
+    """I2C time of one FIFO drain at 400 kHz (INT_STATUS, FIFO_COUNT, the frames), as the simulator
+    charges it: 9 clocks per byte plus the address bytes and 20 us of driver overhead per transfer."""
+    frames = max(1.0, config.imu.sample_rate_hz / rate_hz)
+    xfer = lambda n: (n + 2) * 9 / 400_000 + 20e-6  # noqa: E731
+    return xfer(2) + xfer(3) + xfer(12 * frames + 1)
+
+
+def _cpu_by_phase(config, seconds: float) -> dict:
+    clock = SimClock()
+    world = SimWorld(config, clock)
+    meter = SimCpuMeter(world)
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
+    loop = rt.loop
+    phases = {p: [] for p in ("imu", "bus_read", "policy", "safety", "write")}
+    totals = []
+    io_ns = []
+    try:
+        loop.start()
+        nxt = clock.now_ns()
+        for _ in range(int((seconds + config.safety.standup_s) * 50)):
+            nxt = loop._wait(nxt)
+            c0, s0 = time.thread_time_ns(), meter.ns
+            marks = []
+            # step() with thread-CPU marks around each phase
+            orig = {"imu": rt.imu.read, "bus_read": rt.robot.read, "policy": rt.policy.act,
+                    "write": rt.robot.write}
+            for name, fn in orig.items():
+                def timed(*a, _fn=fn, _name=name, **kw):
+                    t, s = time.thread_time_ns(), meter.ns
+                    try:
+                        return _fn(*a, **kw)
+                    finally:
+                        marks.append((_name, (time.thread_time_ns() - t) - (meter.ns - s)))
+                setattr(rt.imu if name == "imu" else rt.robot if name in ("bus_read", "write") else rt.policy,
+                        {"imu": "read", "bus_read": "read", "policy": "act", "write": "write"}[name], timed)
+            t_sim = clock.now_ns()
+            loop.step()
+            if loop.state.value == "RUNNING":
+                io_ns.append(clock.now_ns() - t_sim)  # simulated time: I2C + bus wire, turnaround, USB
+            rt.imu.read, rt.robot.read, rt.policy.act, rt.robot.write = (orig["imu"], orig["bus_read"],
+                                                                         orig["policy"], orig["write"])
+            total = (time.thread_time_ns() - c0) - (meter.ns - s0)
+            if loop.state.value != "RUNNING":
+                continue  # the figures are for the policy-running tick
+            totals.append(total)
+            seen = dict(marks)
+            for p in phases:
+                if p == "safety":
+                    phases[p].append(total - sum(seen.values()))
+                else:
+                    phases[p].append(seen.get(p, 0))
+    finally:
+        rt.close()
+    return {"tick_cpu_ms_p50": pct(totals, 50) / 1e6, "tick_cpu_ms_p99": pct(totals, 99) / 1e6,
+            "tick_io_ms_simulated": pct(io_ns, 50) / 1e6,
+            "phase_cpu_ms_p50": {p: pct(v, 50) / 1e6 for p, v in phases.items()}}
+
+
+class PtyBuses:
+    """The simulated servo buses in a separate process (``spiderbot-rt sim-bus``) on pseudo-terminals,
+    so that in real time the emulator does not share the daemon's interpreter lock, as real servos
+    don't. The daemon then drives real file descriptors through pyserial."""
+
+    def __init__(self, config_path: str):
+        import subprocess
+        import sys
+        self.proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "sim-bus", "--config",
+                                      config_path], stdout=subprocess.PIPE, text=True)
+        self.ports = {}
+        for _ in range(2):
+            line = self.proc.stdout.readline().split()
+            if len(line) == 2:
+                self.ports[line[0]] = line[1]
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=10)
+
+
+def _realtime(config, rate_hz: float, seconds: float, ports: dict) -> dict:
+    # the sweep measures overruns instead of faulting on them
+    cfg = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz),
+                              safety=dataclasses.replace(config.safety, overrun_limit=10**9))
+    cfg = cfg.with_ports(ports)
+    clock = RealClock()
+    world = SimWorld(cfg, clock, register=False)  # only its IMU is used; the servos are in sim-bus
+    world.wires = {}
+    from ..control.loop import ControlLoop
+    from ..imu.mpu6050 import MPU6050
+    from ..robot.hardware import Robot
+    robot = Robot(cfg, clock)
+    robot.configure()
+    imu = MPU6050(world.imu, cfg.imu, clock)
+    imu.start()
+    loop = ControlLoop(cfg, robot, imu, runtime.load_policy(cfg), clock,
+                       commands=FixedCommand(Command(vx=0.3)))
+    try:
+        loop.start()
+        nxt = clock.now_ns()
+        end = nxt + int((seconds + cfg.safety.standup_s) * 1e9)
+        while clock.now_ns() < end:
+            nxt = loop._wait(nxt)
+            if loop.state.value != "RUNNING":
+                loop.stats = type(loop.stats)()  # count only the RUNNING ticks
+            loop.step()
+        st = loop.stats
+        late = np.array(st.lateness_ns) / 1e6
+        return {"rate_hz": rate_hz, "ticks": st.ticks, "overruns": st.overruns,
+                "lateness_ms_p50": pct(late, 50), "lateness_ms_p99": pct(late, 99),
+                "work_ms_p50": pct(np.array(st.work_ns) / 1e6, 50), "state": loop.state.value}
+    finally:
+        robot.deactivate()
+        robot.close()
+
+
+def run(config, seconds: float = 10.0) -> dict:
+    cfg = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
+    out = {"machine": machine()}
+    out.update(_cpu_by_phase(cfg, seconds))
+    limit, per_bus = bus_limit_hz(cfg)
+    out["bus_model_limit_hz"] = limit
+    out["bus_model_tick_ms"] = {b: v * 1e3 for b, v in per_bus.items()}
+    # the IMU drain runs before the bus read in each tick, so the loop's own limit includes it
+    rate = limit
+    for _ in range(20):
+        rate = 1.0 / (1.0 / limit + imu_i2c_s(cfg, rate))
+    out["loop_model_limit_hz"] = rate
+    limit = rate
+    sustained = 0.0
+    sweep = []
+    buses = PtyBuses(config.path)
+    try:
+        out["realtime_50hz"] = _realtime(cfg, 50.0, seconds, buses.ports)
+        for frac in (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0):
+            rate = round(limit * frac, 1)
+            r = _realtime(cfg, rate, 3.0, buses.ports)
+            sweep.append(r)
+            if r["state"] == "RUNNING" and r["ticks"] and r["overruns"] <= 0.02 * r["ticks"]:
+                sustained = rate
+    finally:
+        buses.close()
+    out["rate_sweep"] = sweep
+    out["sustained_rate_hz"] = sustained
+    out["sustained_over_limit"] = sustained / limit
+    # what the loop would sustain if the emulator kept real time: simulated I/O time + measured CPU
+    out["estimated_rate_hz"] = 1e3 / (out["tick_io_ms_simulated"] + out["tick_cpu_ms_p50"])
+    out["estimated_over_limit"] = out["estimated_rate_hz"] / limit
+    t0 = time.perf_counter()
+    clock = SimClock()
+    world = SimWorld(cfg, clock)
+    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
+    try:
+        rt.loop.run(duration_s=60)
+    finally:
+        rt.close()
+    out["sim_60s_test_time_s"] = time.perf_counter() - t0
+    return out
+
+
+def report(r: dict) -> str:
+    rt = r["realtime_50hz"]
+    lines = [f"bench loop on {r['machine']}",
+             f"  tick CPU, waits and the emulator's CPU excluded: p50 {r['tick_cpu_ms_p50']:.3f} ms, "
+             f"p99 {r['tick_cpu_ms_p99']:.3f} ms",
+             "  by phase (p50 ms): " + ", ".join(f"{k} {v:.3f}" for k, v in r["phase_cpu_ms_p50"].items()),
+             f"  real time at 50 Hz: lateness p50 {rt['lateness_ms_p50']:.3f} ms, p99 {rt['lateness_ms_p99']:.3f} ms, "
+             f"{rt['overruns']} overruns in {rt['ticks']} ticks, tick wall p50 {rt['work_ms_p50']:.2f} ms",
+             f"  bus timing model: {', '.join(f'{b} {v:.2f} ms' for b, v in r['bus_model_tick_ms'].items())} per tick"
+             f" -> limit {r['bus_model_limit_hz']:.0f} Hz; with the IMU's I2C drain in the same tick "
+             f"{r['loop_model_limit_hz']:.0f} Hz",
+             "  sweep: " + ", ".join(f"{s['rate_hz']:.0f} Hz: {s['overruns']} overruns/{s['ticks']}"
+                                     for s in r["rate_sweep"]),
+             f"  sustained (<= 2% overruns) {r['sustained_rate_hz']:.0f} Hz = "
+             f"{r['sustained_over_limit'] * 100:.0f}% of the model limit",
+             f"  simulated tick I/O {r['tick_io_ms_simulated']:.2f} ms + CPU p50 {r['tick_cpu_ms_p50']:.2f} ms "
+             f"-> {r['estimated_rate_hz']:.0f} Hz = {r['estimated_over_limit'] * 100:.0f}% of the model limit",
+             f"  60 s on the simulated clock: {r['sim_60s_test_time_s']:.2f} s of test time"]
+    return "\n".join(lines)
