@@ -413,6 +413,105 @@ def replay_export(file, csv_dir, topics):
         click.echo(f)
 
 
+@servo.command("torque")
+@click.argument("state", type=click.Choice(["on", "off"]))
+@click.argument("ids", type=int, nargs=-1)
+@click.option("--all", "all_buses", is_flag=True, help="every configured bus (broadcast; works with missing servos)")
+@click.option("--yes", is_flag=True, help="do not ask (scripts, ExecStopPost)")
+@_with_bus_options
+def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, config_path):
+    """Torque on or off: given IDs on one bus, or every servo with --all (broadcast)."""
+    from .feetech.bus import FeetechBus
+    from .feetech.errors import FeetechError
+    from .feetech.tables import BROADCAST_ID
+    config = _load(config_path)
+    value = b"\x01" if state == "on" else b"\x00"
+    if state == "on" and not yes:
+        click.confirm("Torque ON: the servos will hold (or move to) their goal positions. Continue?", abort=True)
+    if all_buses:
+        failed = []
+        for name, bc in config.buses.items():
+            try:
+                bus, world = _open_bus(config, None, name, None)
+            except FeetechError as e:
+                failed.append(f"{name}: {e}")
+                continue
+            try:
+                for _ in range(2):  # broadcast has no reply: send twice against a corrupted byte
+                    bus.write_raw(BROADCAST_ID, 40, value)
+                click.echo(f"bus {name}: torque {state} (broadcast)")
+            except FeetechError as e:
+                failed.append(f"{name}: {e}")
+            finally:
+                bus.close()
+                if world:
+                    world.close()
+        for f in failed:
+            click.echo(f"error: {f}", err=True)
+        sys.exit(1 if failed else 0)
+    if not ids:
+        raise click.UsageError("give servo IDs or --all")
+    bus, world = _open_bus(config, port, bus_name, baud)
+    try:
+        for sid in ids:
+            bus.servos[sid] = _model_arg(config, None, sid, bus_name)
+            bus.write(sid, "torque_enable", 1 if state == "on" else 0)
+            click.echo(f"{sid}: torque {state}")
+    finally:
+        bus.close()
+        if world:
+            world.close()
+
+
+# -- doctor and service -----------------------------------------------------------------------------
+@main.command()
+@config_option
+@click.option("--sim", is_flag=True, help="check against the simulated robot")
+def doctor(config_path, sim):
+    """Check ports, servos, IMU, policy, log directory, real-time permission and CPU governor."""
+    from .service.doctor import FAIL, format_table, run_checks
+    config = _load(config_path)
+    world = None
+    if sim:
+        from .sim.world import SimWorld
+        from .timebase import RealClock
+        world = SimWorld(config, RealClock())
+        config = config.with_ports(world.port_urls())
+    try:
+        checks = run_checks(config, imu_bus=world.imu if world else None, sim=sim,
+                            clock=world.clock if world else None)
+    finally:
+        if world:
+            world.close()
+    click.echo(format_table(checks))
+    failed = [c for c in checks if c.status == FAIL]
+    click.echo(f"{len(failed)} check(s) failed" if failed else "all checks passed")
+    sys.exit(1 if failed else 0)
+
+
+@main.group()
+def service():
+    """Install or remove the systemd service (needs root; --dry-run shows the steps)."""
+
+
+@service.command("install")
+@config_option
+@click.option("--dry-run", is_flag=True)
+def service_install(config_path, dry_run):
+    """venv in /opt/spiderbot, config in /etc/spiderbot, unit and udev rules, reload systemd and udev."""
+    from .robot.config import default_config_path
+    from .service.install import execute, install_steps
+    sys.exit(execute(install_steps(config_path or default_config_path()), dry_run, click.echo))
+
+
+@service.command("uninstall")
+@click.option("--dry-run", is_flag=True)
+def service_uninstall(dry_run):
+    """Stop, disable and remove the service (config, calibration and logs are kept)."""
+    from .service.install import execute, uninstall_steps
+    sys.exit(execute(uninstall_steps(), dry_run, click.echo))
+
+
 # -- bench ------------------------------------------------------------------------------------------
 @main.group()
 def bench():

@@ -15,8 +15,10 @@ log = logging.getLogger("spiderbot")
 def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
         fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None) -> dict:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    from .service.notify import SdNotifier
     from .timebase import RealClock
     clock = clock or RealClock()
+    notifier = notifier or SdNotifier()  # a no-op outside systemd
     commands = FixedCommand(Command(*fixed, source="cli"))
     server = None
     if teleop and config.teleop.enabled:
@@ -41,8 +43,6 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         for w in setup_realtime(config.control.realtime_priority, config.control.cpu_affinity,
                                 config.control.lock_memory and not sim):
             log.warning("%s", w)
-        if notifier:
-            notifier.ready()
         install_signal_handlers(rt.loop)
         last = [0]
 

@@ -116,7 +116,7 @@ class ControlLoop:
         self._standup_t0 = 0
         self._shutdown_t0 = 0
         self._stop = threading.Event()
-        self._stopping = False
+        self._ready_sent = False
         self.last_imu = None
         self.last_state = None
         self.last_command = Command()
@@ -136,10 +136,15 @@ class ControlLoop:
         if new in (State.FAULT, State.ESTOP):
             self.faults.append(reason)
             self.robot.deactivate()
+        old = self.state
         self.state = new
         if self.recorder:
             self.recorder.state(tr, list(self.faults))
         if self.notifier:
+            # READY once the robot is up (standup done), or latched in a fault: either way started
+            if not self._ready_sent and (old == State.STANDUP or new in (State.FAULT, State.ESTOP)):
+                self._ready_sent = True
+                self.notifier.ready(new.value)
             self.notifier.status(f"{new.value}: {reason}")
 
     def fault(self, reason: str) -> None:
@@ -300,22 +305,23 @@ class ControlLoop:
 
     def _wait(self, deadline: int) -> int:
         """Sleep to ``deadline``; record lateness; return the next deadline (skipping missed ones)."""
-        if self.tick:
-            work = self.clock.now_ns() - self._tick_start
-            lateness = self._tick_start - self._deadline
-            self.stats.add(lateness, self._phases, work)
-            self.stats.ticks += 1
-            if self.notifier and self.stats.consecutive_overruns == 0 and self.state in (
-                    State.RUNNING, State.STAND, State.STANDUP, State.SHUTDOWN):
-                self.notifier.watchdog(self.clock.now_ns())
         now = self.clock.now_ns()
-        if now > deadline + self.period_ns // 2 and self.tick:
-            missed = (now - deadline) // self.period_ns
-            self.stats.overruns += missed
-            self.stats.consecutive_overruns += 1
-            deadline += missed * self.period_ns
-        else:
-            self.stats.consecutive_overruns = 0
+        on_time = True
+        if self.tick:
+            self.stats.add(self._tick_start - self._deadline, self._phases, now - self._tick_start)
+            self.stats.ticks += 1
+            if now > deadline + self.period_ns // 2:
+                on_time = False
+                missed = (now - deadline) // self.period_ns
+                self.stats.overruns += missed
+                self.stats.consecutive_overruns += 1
+                deadline += missed * self.period_ns
+            else:
+                self.stats.consecutive_overruns = 0
+        # alive and on time: ping, in FAULT and ESTOP too, or a watchdog restart would stand the
+        # robot back up and undo the latch
+        if on_time and self.notifier:
+            self.notifier.watchdog(now)
         self.clock.sleep_until_ns(deadline)
         self._deadline = deadline
         self._tick_start = self.clock.now_ns()

@@ -245,10 +245,17 @@ class Config:
         return [j for j in self.joints.values() if j.bus == bus]
 
     def resolve(self, p: str) -> str:
-        """Paths in the config are relative to the config file."""
-        if not p or os.path.isabs(p):
+        """Paths in the config are relative to the config file; for the config packaged with
+        spiderbot_rt (no --config given) relative to the user's state directory, never into the
+        installed package."""
+        if not p or os.path.isabs(p) or p.startswith("builtin:"):
             return p
-        return os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(self.path)), p))
+        here = os.path.dirname(os.path.realpath(self.path))
+        if os.path.realpath(os.path.abspath(self.path)) == os.path.realpath(PACKAGED_CONFIG) and \
+                os.path.basename(os.path.dirname(os.path.abspath(self.path))) == "data":
+            here = os.path.join(os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state"),
+                                "spiderbot", "config")
+        return os.path.normpath(os.path.join(here, p))
 
     def with_ports(self, ports: dict[str, str]) -> "Config":
         import dataclasses
@@ -497,12 +504,16 @@ def _sim(s: _Section) -> SimConfig:
     return cfg
 
 
+PACKAGED_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "spiderbot.yaml")
+
+
 def default_config_path() -> str:
-    """The config shipped with the package (a copy of config/spiderbot.yaml)."""
+    """$SPIDERBOT_CONFIG, /etc/spiderbot/spiderbot.yaml, or the config shipped with the package (a copy
+    of config/spiderbot.yaml)."""
     env = os.environ.get("SPIDERBOT_CONFIG")
     if env:
         return env
     for candidate in ("/etc/spiderbot/spiderbot.yaml",):
         if os.path.exists(candidate):
             return candidate
-    return os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "spiderbot.yaml")
+    return PACKAGED_CONFIG

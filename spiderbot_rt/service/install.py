@@ -1,0 +1,107 @@
+"""``spiderbot-rt service install|uninstall [--dry-run]``: a virtual environment under /opt/spiderbot,
+the config under /etc/spiderbot (calibration and logs pointed at the unit's State/LogsDirectory), the
+systemd unit and the udev rules, then systemd and udev reloaded."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from typing import Callable
+
+PREFIX = "/opt/spiderbot"
+ETC = "/etc/spiderbot"
+UNIT = "/etc/systemd/system/spiderbot-rt.service"
+RULES = "/etc/udev/rules.d/99-spiderbot.rules"
+USER = "spiderbot"
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+@dataclass
+class Step:
+    what: str
+    argv: list[str] | None = None
+    action: Callable[[], None] | None = None
+    skip_if: Callable[[], bool] | None = None
+
+    def render(self) -> str:
+        return self.what + (f"\n    $ {' '.join(self.argv)}" if self.argv else "")
+
+
+def _installed_config(src: str) -> str:
+    """The config for /etc: calibration in the StateDirectory, logs in the LogsDirectory."""
+    out = []
+    with open(src) as f:
+        for line in f:
+            if line.startswith("calibration_file:"):
+                line = "calibration_file: /var/lib/spiderbot/calibration.yaml\n"
+            elif line.strip().startswith("dir:") and out and any("logging:" in l for l in out[-3:]):
+                line = "  dir: /var/log/spiderbot\n"
+            out.append(line)
+    return "".join(out)
+
+
+def _write(path: str, text: str, mode: int = 0o644) -> Callable[[], None]:
+    def act():
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            f.write(text)
+        os.chmod(path, mode)
+    return act
+
+
+def install_steps(config_src: str, source: str = REPO) -> list[Step]:
+    unit = os.path.join(source, "systemd", "spiderbot-rt.service")
+    rules = os.path.join(source, "systemd", "99-spiderbot.rules")
+    venv = os.path.join(PREFIX, "venv")
+    return [
+        Step(f"create system user {USER} (groups dialout, i2c)",
+             ["useradd", "--system", "--home-dir", "/var/lib/spiderbot", "--shell", "/usr/sbin/nologin",
+              "--groups", "dialout,i2c", USER],
+             skip_if=lambda: subprocess.run(["id", USER], capture_output=True).returncode == 0),
+        Step(f"create the virtual environment {venv}", [sys.executable, "-m", "venv", venv]),
+        Step(f"install spiderbot_rt from {source} into it", [os.path.join(venv, "bin", "pip"), "install",
+                                                            "--upgrade", source]),
+        Step(f"install the config as {ETC}/spiderbot.yaml (kept if it exists)",
+             action=_write(os.path.join(ETC, "spiderbot.yaml"), _installed_config(config_src)),
+             skip_if=lambda: os.path.exists(os.path.join(ETC, "spiderbot.yaml"))),
+        Step(f"install the unit {UNIT}", action=lambda: shutil.copyfile(unit, UNIT)),
+        Step(f"install the udev rules {RULES} (edit the serial numbers in it)",
+             action=lambda: shutil.copyfile(rules, RULES)),
+        Step("reload systemd", ["systemctl", "daemon-reload"]),
+        Step("reload and re-trigger udev", ["sh", "-c", "udevadm control --reload-rules && udevadm trigger"]),
+        Step("enable the service at boot", ["systemctl", "enable", "spiderbot-rt.service"]),
+    ]
+
+
+def uninstall_steps() -> list[Step]:
+    return [
+        Step("stop and disable the service", ["systemctl", "disable", "--now", "spiderbot-rt.service"]),
+        Step(f"remove {UNIT}", action=lambda: os.path.exists(UNIT) and os.unlink(UNIT)),
+        Step(f"remove {RULES}", action=lambda: os.path.exists(RULES) and os.unlink(RULES)),
+        Step("reload systemd", ["systemctl", "daemon-reload"]),
+        Step("reload udev", ["udevadm", "control", "--reload-rules"]),
+        Step(f"remove {PREFIX} (config in {ETC}, calibration in /var/lib/spiderbot and logs in "
+             "/var/log/spiderbot are kept)", action=lambda: shutil.rmtree(PREFIX, ignore_errors=True)),
+    ]
+
+
+def execute(steps: list[Step], dry_run: bool, echo=print) -> int:
+    if not dry_run and os.geteuid() != 0:
+        echo("error: installing a system service needs root (sudo); --dry-run shows the steps")
+        return 2
+    for i, step in enumerate(steps, 1):
+        skipped = step.skip_if() if step.skip_if else False
+        echo(f"[{i}/{len(steps)}] {step.render()}{'   (already done, skipped)' if skipped else ''}")
+        if dry_run or skipped:
+            continue
+        if step.argv:
+            r = subprocess.run(step.argv)
+            if r.returncode != 0:
+                echo(f"error: step {i} failed with exit code {r.returncode}")
+                return 1
+        elif step.action:
+            step.action()
+    return 0

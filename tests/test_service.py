@@ -1,0 +1,176 @@
+"""systemd integration: the unit, sd_notify/watchdog against a stand-in datagram socket, doctor, install."""
+
+import os
+import shutil
+import socket
+import subprocess
+
+import pytest
+
+from spiderbot_rt import runtime
+from spiderbot_rt.control.loop import Command, FixedCommand
+from spiderbot_rt.service.doctor import FAIL, PASS, run_checks
+from spiderbot_rt.service.notify import SdNotifier
+
+from conftest import REPO
+
+UNIT = os.path.join(REPO, "systemd", "spiderbot-rt.service")
+
+
+@pytest.fixture
+def systemd_socket(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind(path)
+    s.setblocking(False)
+    yield path, s
+    s.close()
+
+
+def received(sock):
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(4096).decode())
+        except BlockingIOError:
+            return out
+
+
+def test_ready_after_standup_and_watchdog_pings_stop_when_the_loop_stalls(config, clock, world, systemd_socket):
+    path, sock = systemd_socket
+    notifier = SdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"})
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(source="t")),
+                       notifier=notifier)
+    loop = rt.loop
+    try:
+        loop.start()
+        nxt = clock.now_ns()
+        for _ in range(50):  # 1 s into the 3 s standup
+            nxt = loop._wait(nxt)
+            loop.step()
+        msgs = received(sock)
+        assert not any("READY=1" in m for m in msgs)
+        assert msgs.count("WATCHDOG=1") == 1  # 1 s at half of a 2 s watchdog
+        for _ in range(150):
+            nxt = loop._wait(nxt)
+            loop.step()
+        msgs = received(sock)
+        assert any(m.startswith("READY=1") for m in msgs)
+        assert msgs.count("WATCHDOG=1") >= 2
+        original = loop.robot.read
+
+        def stalled():
+            clock.advance_ns(300_000_000)  # the bus hangs for 300 ms every tick
+            return original()
+        loop.robot.read = stalled
+        nxt = loop._wait(nxt)
+        loop.step()
+        received(sock)  # the wait before the first stalled tick closes the last on-time tick
+        for _ in range(10):
+            nxt = loop._wait(nxt)
+            loop.step()
+        assert "WATCHDOG=1" not in received(sock)  # 3 s without a ping: systemd would restart us
+    finally:
+        rt.close()
+        notifier.close()
+
+
+def test_abstract_socket_address_and_noop_without_systemd():
+    n = SdNotifier({"NOTIFY_SOCKET": "@spiderbot-test"})
+    assert n.address == "\0spiderbot-test"
+    n.close()
+    quiet = SdNotifier({})
+    assert not quiet.enabled
+    quiet.ready()
+    quiet.watchdog(10**9)
+
+
+def test_doctor_passes_on_the_simulated_robot(config, clock, world):
+    cfg = config.with_ports(world.port_urls())
+    checks = run_checks(cfg, clock=clock, imu_bus=world.imu, sim=True)
+    assert not [c for c in checks if c.status == FAIL], checks
+
+
+def test_doctor_names_a_missing_servo(config, clock, world):
+    world.wires["left"].servos.remove(world.servos["ML_femur"])
+    cfg = config.with_ports(world.port_urls())
+    checks = run_checks(cfg, clock=clock, imu_bus=world.imu, sim=True)
+    failed = [c for c in checks if c.status == FAIL]
+    assert [c.name for c in failed] == ["servo ML_femur"]
+    assert "no answer" in failed[0].detail
+
+
+def test_doctor_cli_exit_codes():
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from conftest import CONFIG
+    r = CliRunner().invoke(main, ["doctor", "--sim", "--config", CONFIG])
+    assert r.exit_code == 0, r.output
+    assert "all checks passed" in r.output
+    r = CliRunner().invoke(main, ["doctor", "--config", CONFIG])  # sim:// ports without --sim
+    assert r.exit_code == 1 and "no simulated bus" in r.output
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_unit_verifies_and_scores_well(tmp_path):
+    exe = tmp_path / "spiderbot-rt"
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    with open(UNIT) as f:
+        text = f.read().replace("/opt/spiderbot/venv/bin/spiderbot-rt", str(exe))
+    unit = tmp_path / "spiderbot-rt.service"
+    unit.write_text(text)
+    r = subprocess.run(["systemd-analyze", "verify", "--man=no", str(unit)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "Unknown key" not in r.stderr
+    r = subprocess.run(["systemd-analyze", "security", "--offline=true", str(unit)], capture_output=True,
+                       text=True)
+    line = [l for l in r.stdout.splitlines() if "Overall exposure level" in l]
+    if not line:
+        pytest.skip(f"systemd-analyze security --offline unsupported here: {r.stderr.strip()[:200]}")
+    score = float(line[0].split(":")[1].split()[0])
+    assert score <= 4.0, line[0]
+
+
+def test_unit_has_the_required_settings():
+    with open(UNIT) as f:
+        text = f.read()
+    for needed in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "StartLimitBurst=", "User=spiderbot",
+                   "SupplementaryGroups=dialout i2c", "CPUSchedulingPolicy=fifo", "CPUAffinity=",
+                   "ProtectSystem=strict", "DevicePolicy=closed", "DeviceAllow=char-ttyUSB rw",
+                   "DeviceAllow=char-ttyACM rw", "DeviceAllow=char-i2c rw", "NoNewPrivileges=yes",
+                   "PrivateTmp=yes", "StateDirectory=spiderbot", "LogsDirectory=spiderbot", "ExecStopPost=",
+                   "LimitMEMLOCK=infinity"):
+        assert needed in text, needed
+    assert "PrivateDevices=yes" not in text and "RestrictRealtime=yes" not in text
+
+
+def test_install_dry_run_lists_every_step():
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    r = CliRunner().invoke(main, ["service", "install", "--dry-run"])
+    assert r.exit_code == 0, r.output
+    for needed in ("useradd", "venv", "pip", "/etc/spiderbot/spiderbot.yaml", "/etc/systemd/system/spiderbot-rt.service",
+                   "/etc/udev/rules.d/99-spiderbot.rules", "daemon-reload", "udevadm"):
+        assert needed in r.output
+    r = CliRunner().invoke(main, ["service", "uninstall", "--dry-run"])
+    assert r.exit_code == 0 and "disable" in r.output
+
+
+def test_installed_config_points_at_state_and_logs_directories():
+    from spiderbot_rt.robot.config import load_config
+    from spiderbot_rt.service.install import _installed_config
+    from conftest import CONFIG
+    text = _installed_config(CONFIG)
+    cfg = load_config("/etc/spiderbot/spiderbot.yaml", text)
+    assert cfg.resolve(cfg.calibration_file) == "/var/lib/spiderbot/calibration.yaml"
+    assert cfg.resolve(cfg.logging.dir) == "/var/log/spiderbot"
+
+
+def test_torque_off_all_reaches_every_servo(config):
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from conftest import CONFIG
+    r = CliRunner().invoke(main, ["servo", "torque", "off", "--all", "--yes", "--config", CONFIG])
+    assert r.exit_code == 0, r.output
+    assert "bus left: torque off" in r.output and "bus right: torque off" in r.output
