@@ -463,6 +463,441 @@ def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, config_path):
             world.close()
 
 
+def _confirm(lines: list[str], yes: bool, question: str = "Write these changes?") -> None:
+    """Every command that writes shows what it will change and asks; --yes for scripts."""
+    for line in lines:
+        click.echo(line)
+    if not lines:
+        click.echo("nothing to change")
+        sys.exit(0)
+    if not yes and not click.confirm(question, default=False):
+        click.echo("aborted, nothing written")
+        sys.exit(1)
+
+
+def _bauds(baud_opt: str | None, bus) -> list[int]:
+    from .feetech.tables import BAUD_CODES
+    if baud_opt in (None, ""):
+        return [bus.baud]
+    if baud_opt == "all":
+        return list(BAUD_CODES.values())
+    try:
+        return [int(b) for b in baud_opt.split(",")]
+    except ValueError:
+        raise click.BadParameter("a baud, a comma-separated list, or 'all'", param_hint="--baud")
+
+
+@servo.command("scan")
+@click.option("--port", default=None)
+@click.option("--bus", "bus_name", default=None)
+@click.option("--baud", "baud_opt", default=None, help="'all' (Feetech's table), a baud, or a list")
+@click.option("--ids", default="0-253", help="ID range, e.g. 0-20")
+@click.option("--json", "as_json", is_flag=True)
+@config_option
+def servo_scan(port, bus_name, baud_opt, ids, as_json, config_path):
+    """Find every servo: broadcast PING (STS) and an ID sweep (SCS), at one or all bauds."""
+    from .feetech.scan import check_against_config, scan
+    config = _load(config_path)
+    bus, world = _open_bus(config, port, bus_name, None)
+    try:
+        lo, _, hi = ids.partition("-")
+        id_range = range(int(lo), int(hi or lo) + 1)
+        bauds = _bauds(baud_opt, bus)
+        with click.progressbar(length=len(bauds) * len(id_range), label="scanning", file=sys.stderr) as bar:
+            last = [0]
+
+            def progress(done, total, baud):
+                bar.update(done - last[0])
+                last[0] = done
+            found = scan(bus, bauds, id_range, progress)
+        name = bus_name or next((n for n, b in config.buses.items() if b.port == (port or b.port)), None)
+        if name in config.buses:
+            check_against_config(found, config, name)
+    finally:
+        bus.close()
+        if world:
+            world.close()
+    if as_json:
+        click.echo(json.dumps([f.as_dict() for f in found], indent=2))
+        return
+    click.echo(f"{'ID':>3}  {'baud':>7}  {'model':7s} {'fw':5s} {'byte order':20s} {'pos':>5} {'V':>5} {'C':>3}  errors / problems")
+    for f in found:
+        from .feetech.tables import decode_error_bits
+        errs = ", ".join(decode_error_bits(f.error_bits) + f.problems) or "-"
+        v = f"{f.voltage:.1f}" if f.voltage is not None else "-"
+        click.echo(f"{f.id:3d}  {f.baud:7d}  {f.model:7s} {f.firmware:5s} {f.byte_order:20s} "
+                   f"{f.position if f.position is not None else '-':>5} {v:>5} "
+                   f"{f.temperature if f.temperature is not None else '-':>3}  {errs}")
+    if not found:
+        click.echo("no servos found (power? baud? try --baud all)")
+
+
+def _single(bus, baud_opt):
+    from .robot.setup import only_one
+    return only_one(bus, _bauds(baud_opt, bus) if baud_opt else None)
+
+
+@servo.command("set-id")
+@click.argument("new_id", type=int)
+@click.option("--baud", "baud_opt", default="all", help="bauds to look for the servo at (default all)")
+@click.option("--yes", is_flag=True)
+@click.option("--port", default=None)
+@click.option("--bus", "bus_name", default=None)
+@config_option
+def servo_set_id(new_id, baud_opt, yes, port, bus_name, config_path):
+    """Give the one connected servo a new ID (refused unless exactly one servo answers)."""
+    from .feetech.tables import model_by_name
+    from .robot.setup import set_id
+    config = _load(config_path)
+    bus, world = _open_bus(config, port, bus_name, None)
+    try:
+        f = _single(bus, baud_opt)
+        _confirm([f"servo ID {f.id} ({f.model}, {f.baud} baud): id {f.id} -> {new_id}"], yes)
+        set_id(bus, f, new_id, model_by_name(f.model))
+        click.echo(f"ID {new_id}: written, locked and read back")
+    finally:
+        bus.close()
+        if world:
+            world.close()
+
+
+@servo.command("set-baud")
+@click.argument("baud", type=int)
+@click.option("--search", "baud_opt", default="all", help="bauds to look for the servo at (default all)")
+@click.option("--yes", is_flag=True)
+@click.option("--port", default=None)
+@click.option("--bus", "bus_name", default=None)
+@config_option
+def servo_set_baud(baud, baud_opt, yes, port, bus_name, config_path):
+    """Set the one connected servo's baud (refused unless exactly one servo answers)."""
+    from .feetech.tables import model_by_name
+    from .robot.setup import set_baud
+    config = _load(config_path)
+    bus, world = _open_bus(config, port, bus_name, None)
+    try:
+        f = _single(bus, baud_opt)
+        _confirm([f"servo ID {f.id} ({f.model}): baud {f.baud} -> {baud}"], yes)
+        set_baud(bus, f.id, model_by_name(f.model), baud)
+        click.echo(f"ID {f.id} now at {baud} baud: written, locked and read back")
+    finally:
+        bus.close()
+        if world:
+            world.close()
+
+
+@servo.command("setup")
+@click.option("--bus", "bus_name", default=None, help="set up only the joints of this bus")
+@click.option("--sim-fresh", is_flag=True, help="rehearse on twelve simulated new servos (all ID 1)")
+@click.option("--yes", is_flag=True, help="do not wait for Enter between servos")
+@config_option
+def servo_setup(bus_name, sim_fresh, yes, config_path):
+    """Guided: connect one servo at a time; each becomes its joint (ID, baud, verified)."""
+    from .robot.setup import SetupError, setup_joint
+    config = _load(config_path)
+    joints = [j for j in config.joints.values() if bus_name in (None, j.bus)]
+    rehearsal = _FreshServos(config) if sim_fresh else None
+    done = []
+    try:
+        for n, j in enumerate(joints, 1):
+            if rehearsal:
+                rehearsal.connect(j)
+            prompt = (f"[{n}/{len(joints)}] connect ONLY the servo for {j.name} ({j.model.name}) to the "
+                      f"{j.bus} board, then press Enter")
+            if yes:
+                click.echo(prompt.split(", then")[0])
+            else:
+                click.prompt(prompt, default="", show_default=False)
+            bus, world = _open_bus(config, rehearsal.url(j.bus) if rehearsal else None, j.bus, None)
+            try:
+                r = setup_joint(bus, j, config.buses[j.bus].baud)
+                click.echo(f"  {j.name}: ID {r.old_id} @ {r.old_baud} -> ID {r.new_id} @ {r.baud}, verified")
+                done.append(r)
+            except SetupError as e:
+                click.echo(f"  {j.name}: {e}", err=True)
+                sys.exit(1)
+            finally:
+                bus.close()
+                if world:
+                    world.close()
+    finally:
+        if rehearsal:
+            rehearsal.close()
+    click.echo(f"{len(done)} servo(s) set up")
+
+
+class _FreshServos:
+    """A rehearsal: new servos (ID 1, factory settings), connected one at a time to their board."""
+
+    def __init__(self, config):
+        from .sim.port import register_bus
+        from .sim.wire import SimWire
+        from .timebase import SimClock
+        self.clock = SimClock()  # a rehearsal need not wait for timeouts in real time
+        self.wires = {b: SimWire() for b in config.buses}
+        self.done: list = []
+        for name, w in self.wires.items():
+            register_bus(f"fresh-{name}", w, self.clock)
+
+    def connect(self, joint) -> None:
+        from .sim.servo import SimServo
+        for w in self.wires.values():
+            for s in w.servos:
+                self.done.append(s)  # already set up: unplugged for the next one
+            w.servos.clear()
+        self.wires[joint.bus].add(SimServo(joint.model, 1))
+
+    def url(self, bus: str) -> str:
+        return f"sim://fresh-{bus}"
+
+    def close(self) -> None:
+        from .sim.port import unregister_bus
+        for name in self.wires:
+            unregister_bus(f"fresh-{name}")
+
+
+@servo.command("monitor")
+@click.option("--sim", is_flag=True)
+@click.option("--count", type=int, default=0, help="stop after N refreshes (0: until Ctrl-C)")
+@click.option("--rate", type=float, default=20.0)
+@config_option
+def servo_monitor(sim, count, rate, config_path):
+    """Live table of every configured joint: counts, radians, load, voltage, temperature, errors."""
+    import time as _t
+    from .feetech.tables import decode_error_bits
+    from .robot.hardware import Robot
+    from .timebase import RealClock
+    config = _load(config_path)
+    clock = RealClock()
+    world = None
+    if sim:
+        from .sim.world import SimWorld
+        world = SimWorld(config, clock)
+        config = config.with_ports(world.port_urls())
+    robot = Robot(config, clock)
+    robot.configure(verify=False)
+    n = 0
+    try:
+        while count == 0 or n < count:
+            s = robot.read()
+            # one full health sweep per screen: the round robin visits one servo per bus per read
+            lines = [f"{'joint':9s} {'counts':>6} {'rad':>7} {'load':>6} {'V':>5} {'C':>4}  errors"]
+            for i, name in enumerate(robot.names):
+                h = s.health[name]
+                ok = s.responded[i]
+                errs = ", ".join(decode_error_bits(int(s.error_bits[i]))) or "-"
+                lines.append(f"{name:9s} {int(s.counts[i]) if ok else '-':>6} "
+                             f"{s.position[i]:+7.3f} {h.load:+6.2f} {h.voltage:5.1f} {h.temperature:4.0f}  "
+                             f"{errs if ok else 'NO REPLY'}")
+            if count == 0:
+                click.echo("\x1b[H\x1b[2J" + "\n".join(lines))
+            elif n == count - 1:
+                click.echo("\n".join(lines))
+            n += 1
+            _t.sleep(1.0 / rate)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        robot.close()
+        if world:
+            world.close()
+
+
+@servo.command("dump")
+@click.argument("sid", type=int)
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None)
+@click.option("--model", "model_name", default=None)
+@_with_bus_options
+def servo_dump(sid, output, model_name, port, bus_name, baud, config_path):
+    """The whole register image of one servo as YAML."""
+    import yaml
+    from .robot.setup import dump
+    config = _load(config_path)
+    model = _model_arg(config, model_name, sid, bus_name)
+    bus, world = _open_bus(config, port, bus_name, baud, {sid: model})
+    try:
+        text = yaml.safe_dump(dump(bus, sid, model), sort_keys=False)
+    finally:
+        bus.close()
+        if world:
+            world.close()
+    if output:
+        with open(output, "w") as f:
+            f.write(text)
+        click.echo(f"wrote {output}")
+    else:
+        click.echo(text, nl=False)
+
+
+@servo.command("restore")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--id", "sid", type=int, default=None, help="target ID (default: the image's)")
+@click.option("--yes", is_flag=True)
+@_with_bus_options
+def servo_restore(file, sid, yes, port, bus_name, baud, config_path):
+    """Write back the settings of a dumped image (shows the differences first)."""
+    import yaml
+    from .feetech.tables import model_by_name
+    from .robot.setup import apply_plan, restore_plan
+    config = _load(config_path)
+    with open(file) as f:
+        image = yaml.safe_load(f)
+    if not isinstance(image, dict) or "registers" not in image or "model" not in image:
+        raise click.BadParameter(f"{file}: not a servo dump (expected id, model, registers)")
+    sid = image["id"] if sid is None else sid
+    model = model_by_name(image["model"])
+    bus, world = _open_bus(config, port, bus_name, baud, {sid: model})
+    try:
+        plan = restore_plan(bus, sid, model, image)
+        _confirm([f"  servo {sid} {name}: {cur} -> {new}" for name, cur, new in plan], yes)
+        apply_plan(bus, sid, plan)
+        click.echo(f"{len(plan)} register(s) restored and read back")
+    finally:
+        bus.close()
+        if world:
+            world.close()
+
+
+# -- calibrate --------------------------------------------------------------------------------------
+@main.group()
+def calibrate():
+    """Joint calibration (written to the calibration file, not the robot description)."""
+
+
+def _calibration_robot(config_path, sim):
+    from .robot.calibration import calibration_path, load_calibration
+    from .robot.hardware import Robot
+    from .timebase import RealClock
+    config = _load(config_path)
+    path = calibration_path(config)
+    if not path:
+        raise click.UsageError("the config has no calibration_file")
+    world = None
+    clock = RealClock()
+    if sim:
+        from .sim.world import SimWorld
+        world = SimWorld(config, clock)
+        config = config.with_ports(world.port_urls())
+    robot = Robot(config, clock)
+    robot.configure()
+    return config, robot, world, path, load_calibration(path)
+
+
+def _finish(robot, world):
+    robot.close()
+    if world:
+        world.close()
+
+
+@calibrate.command("zero")
+@config_option
+@click.option("--sim", is_flag=True)
+@click.option("--homing-offset", is_flag=True, help="ST3215: store the zero in the servo's EEPROM")
+@click.option("--yes", is_flag=True)
+def calibrate_zero(config_path, sim, homing_offset, yes):
+    """With the robot in the reference pose, each joint's counts become its zero."""
+    from .robot import calibrate as cal
+    from .robot.calibration import save_calibration
+    config, robot, world, path, old = _calibration_robot(config_path, sim)
+    try:
+        if not yes:
+            click.confirm("Is the robot held in the reference pose (torque off)?", abort=True)
+        robot.deactivate()
+        if homing_offset:
+            _confirm([f"  {j.name}: homing offset written to the servo's EEPROM" for j in robot.joints
+                      if j.model.family.name == "sts"], yes, "Write homing offsets to the ST3215s?")
+        zeros = cal.zero(robot, homing_offset)
+        new = cal.merge(old, config, zero={n: c.zero for n, c in zeros.items()},
+                        homing_offset={n: c.homing_offset for n, c in zeros.items()})
+        _confirm([f"calibration file {path}:"] + cal.diff(old, new), yes)
+        save_calibration(path, new)
+        click.echo(f"wrote {path}")
+    finally:
+        _finish(robot, world)
+
+
+@calibrate.command("range")
+@config_option
+@click.option("--sim", is_flag=True)
+@click.option("--seconds", type=float, default=0.0, help="record this long instead of until Enter")
+@click.option("--margin", type=float, default=0.05, help="rad kept inside the recorded extremes")
+@click.option("--yes", is_flag=True)
+def calibrate_range(config_path, sim, seconds, margin, yes):
+    """Move every joint by hand through its range; propose limits with a margin; save after a diff."""
+    import threading as _th
+    import time as _t
+    from .robot import calibrate as cal
+    from .robot.calibration import save_calibration
+    config, robot, world, path, old = _calibration_robot(config_path, sim)
+    try:
+        robot.deactivate()
+        rec = cal.RangeRecorder(robot)
+        stop = _th.Event()
+        if seconds <= 0:
+            click.echo("torque is off: move every joint through its full range, then press Enter")
+            _th.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
+        end = _t.monotonic() + seconds
+        while not stop.is_set() and (seconds <= 0 or _t.monotonic() < end):
+            rec.sample()
+            _t.sleep(0.02)
+        proposal = rec.proposal(margin)
+        new = cal.merge(old, config, limits=proposal)
+        _confirm([f"calibration file {path}:"] + cal.diff(old, new), yes)
+        save_calibration(path, new)
+        click.echo(f"wrote {path}")
+    finally:
+        _finish(robot, world)
+
+
+@calibrate.command("direction")
+@config_option
+@click.option("--sim", is_flag=True)
+@click.option("--step", type=float, default=0.1, help="rad")
+@click.option("--yes", is_flag=True, help="accept the measured sign without asking (sim/testing)")
+def calibrate_direction(config_path, sim, step, yes):
+    """Nudge each joint +step (low torque) and confirm it moved the policy's positive way."""
+    import time as _t
+    from .robot import calibrate as cal
+    from .robot.calibration import save_calibration
+    config, robot, world, path, old = _calibration_robot(config_path, sim)
+    flips = {}
+    try:
+        for j in robot.joints:
+            moved = cal.nudge(robot, j.name, step, settle=lambda: _t.sleep(0.4))
+            if yes:
+                ok = moved > 0
+            else:
+                hint = "coxa: positive = leg swings forward (counter-clockwise seen from above)" \
+                    if "coxa" in j.name else "femur: positive = foot lifts"
+                ok = click.confirm(f"{j.name} moved {moved:+.3f} rad. Was that the positive direction? ({hint})",
+                                   default=True)
+            if not ok:
+                flips[j.name] = -j.direction
+        new = cal.merge(old, config, direction=flips)
+        _confirm([f"calibration file {path}:"] + cal.diff(old, new), yes)
+        save_calibration(path, new)
+        click.echo(f"wrote {path}")
+    finally:
+        robot.deactivate()
+        _finish(robot, world)
+
+
+@calibrate.command("verify")
+@config_option
+@click.option("--sim", is_flag=True)
+def calibrate_verify(config_path, sim):
+    """Compare the servos' EEPROM settings and the calibration with the files."""
+    from .robot import calibrate as cal
+    config, robot, world, path, old = _calibration_robot(config_path, sim)
+    try:
+        problems = cal.verify(robot, config, old)
+    finally:
+        _finish(robot, world)
+    for p in problems:
+        click.echo(f"MISMATCH {p}")
+    click.echo(f"{len(problems)} mismatch(es)" if problems else "servos match the files")
+    sys.exit(1 if problems else 0)
+
+
 # -- doctor and service -----------------------------------------------------------------------------
 @main.command()
 @config_option

@@ -1,0 +1,115 @@
+"""Servo setup with safer writes than the usual tools: an ID or baud change is refused unless exactly
+one servo answers; EEPROM writes unlock, write, re-lock (on the new ID) and read back. Register images
+dump to YAML and restore from it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..feetech.bus import FeetechBus
+from ..feetech.errors import FeetechError
+from ..feetech.scan import Found, scan
+from ..feetech.tables import BAUD_CODES, BAUD_TO_CODE, EEPROM, FACTORY, Model
+
+
+class SetupError(Exception):
+    pass
+
+
+def only_one(bus: FeetechBus, bauds: list[int] | None = None, progress=None, *, first_baud: bool = False) -> Found:
+    """The single servo on the bus, or SetupError saying what was found instead. Every baud given is
+    scanned, so a second servo at another baud is noticed; ``first_baud`` stops at the first baud
+    that answers (the guided setup, where the user connected one servo)."""
+    found: list[Found] = []
+    for baud in bauds or list(BAUD_CODES.values()):  # 1 Mbaud (the factory setting) first
+        found += scan(bus, [baud], progress=progress)
+        if found and first_baud:
+            break
+    if len(found) != 1:
+        seen = ", ".join(f"ID {f.id} at {f.baud} ({f.model})" for f in found) or "nothing"
+        raise SetupError(f"exactly one servo must be connected to change its ID or baud; found {seen}")
+    f = found[0]
+    if f.problems:
+        raise SetupError(f"servo at ID {f.id}: {'; '.join(f.problems)}")
+    bus.set_baud(f.baud)
+    return f
+
+
+def set_id(bus: FeetechBus, found: Found, new_id: int, model: Model) -> None:
+    if not 0 <= new_id <= 253:
+        raise SetupError(f"ID {new_id} outside 0..253")
+    bus.servos[found.id] = model
+    if new_id != found.id:
+        bus.write(found.id, "id", new_id)
+    if bus.read(new_id, "id") != new_id or bus.read(new_id, "lock") != 1:
+        raise SetupError(f"read-back after the ID change failed (ID {new_id})")
+
+
+def set_baud(bus: FeetechBus, sid: int, model: Model, baud: int) -> None:
+    if baud not in BAUD_TO_CODE:
+        raise SetupError(f"{baud} is not in Feetech's baud table ({sorted(BAUD_CODES.values())})")
+    bus.servos[sid] = model
+    if bus.baud != baud:
+        bus.write(sid, "baud_rate", BAUD_TO_CODE[baud])  # re-locks at the new baud
+    if bus.read(sid, "baud_rate") != BAUD_TO_CODE[baud] or bus.read(sid, "lock") != 1:
+        raise SetupError(f"read-back after the baud change failed (ID {sid})")
+
+
+@dataclass
+class SetupResult:
+    joint: str
+    old_id: int
+    old_baud: int
+    new_id: int
+    baud: int
+
+
+def setup_joint(bus: FeetechBus, joint, baud: int, bauds: list[int] | None = None, progress=None) -> SetupResult:
+    """One freshly connected servo becomes ``joint``: right model, its ID, the bus baud."""
+    f = only_one(bus, bauds, progress, first_baud=True)
+    if f.model != joint.model.name:
+        raise SetupError(f"{joint.name} needs a {joint.model.name}; the connected servo is a {f.model}")
+    set_id(bus, f, joint.id, joint.model)
+    set_baud(bus, joint.id, joint.model, baud)
+    return SetupResult(joint.name, f.id, f.baud, joint.id, baud)
+
+
+def dump(bus: FeetechBus, sid: int, model: Model) -> dict:
+    """Every register by name: the whole image, for backup or comparison."""
+    bus.servos[sid] = model
+    regs = {}
+    for name, reg in sorted(model.family.table.items(), key=lambda kv: kv[1].address):
+        regs[name] = bus.read(sid, name)
+    return {"id": sid, "model": model.name, "registers": regs}
+
+
+def restore_plan(bus: FeetechBus, sid: int, model: Model, image: dict) -> list[tuple[str, int, int]]:
+    """(register, current, wanted) for every writable register that differs (ID and baud excluded)."""
+    if image.get("model") != model.name:
+        raise SetupError(f"image is for a {image.get('model')}, servo {sid} is a {model.name}")
+    current = dump(bus, sid, model)["registers"]
+    plan = []
+    for name, wanted in image["registers"].items():
+        reg = model.family.table.get(name)
+        if reg is None or not reg.writable or name in ("id", "baud_rate", "lock", "torque_enable"):
+            continue
+        if name in ("goal_position", "goal_speed", "goal_time", "acceleration", "torque_limit"):
+            continue  # run-time values, not settings
+        if current.get(name) != wanted:
+            plan.append((name, current.get(name), int(wanted)))
+    return plan
+
+
+def apply_plan(bus: FeetechBus, sid: int, plan) -> None:
+    for name, _, wanted in plan:
+        bus.write(sid, name, wanted)
+        if bus.read(sid, name) != wanted:
+            raise SetupError(f"servo {sid}: {name} reads back {bus.read(sid, name)}, wrote {wanted}")
+
+
+def is_eeprom(model: Model, name: str) -> bool:
+    return model.family.register(name).area in (EEPROM, FACTORY)
+
+
+__all__ = ["SetupError", "only_one", "set_id", "set_baud", "setup_joint", "dump", "restore_plan",
+           "apply_plan", "FeetechError"]
