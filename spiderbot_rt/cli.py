@@ -402,6 +402,45 @@ def replay_policy(file, policy_path, config_path):
         click.echo(f"  {j:10s} max {v:.6f}  mean {r['mean_abs'][j]:.6f}")
 
 
+@replay.command("sim")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@config_option
+@click.option("--rate", type=float, default=1.0, help="playback speed (ros2 bag play -r)")
+@click.option("--start-offset", type=float, default=0.0, help="seconds into the log to start from")
+@click.option("--realtime", is_flag=True, help="run in real time (default: simulated clock, fast)")
+@click.option("--log-dir", default=None, type=click.Path(file_okay=False), help="record the replayed run")
+def replay_sim_cmd(file, config_path, rate, start_offset, realtime, log_dir):
+    """Drive the simulated robot with the logged commands through the real loop."""
+    from .daemon import format_summary
+    from .logs.replay_sim import replay_sim
+    config = _load(config_path)
+    with click.progressbar(length=100, label="replaying", file=sys.stderr) as bar:
+        last = [0]
+
+        def progress(i, n):
+            pct = int(100 * i / max(1, n))
+            bar.update(pct - last[0])
+            last[0] = pct
+        s = replay_sim(config, file, start_offset_s=start_offset, rate=rate, realtime=realtime,
+                       record_dir=log_dir, progress=progress)
+    s["crashed"] = False
+    click.echo(format_summary(s))
+
+
+@replay.command("plot")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+def replay_plot(file, out_dir):
+    """PNGs: commanded vs achieved proxies, joint targets vs positions, lateness, battery."""
+    from .logs.plots import plot
+    try:
+        for f in plot(file, out_dir):
+            click.echo(f)
+    except RuntimeError as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+
+
 @replay.command("export")
 @click.argument("file", type=click.Path(exists=True, dir_okay=False))
 @click.option("--csv", "csv_dir", required=True, type=click.Path(file_okay=False))

@@ -114,3 +114,89 @@ def test_sigkilled_run_is_recovered_losing_at_most_a_second(tmp_path):
     info = replay.info(out["output"])
     kept = info["messages"]["/timing"]
     assert kept >= last - 50 - 1  # at most one second (50 ticks) lost
+
+
+def test_replay_sim_reproduces_the_logged_commands(config, clock, world, tmp_path):
+    from spiderbot_rt.control.loop import Command
+    from spiderbot_rt.logs.replay_sim import replay_sim
+    rec = Recorder(config, str(tmp_path / "orig"), clock_ns=clock.now_ns)
+    script = iter([])
+
+    class Scripted:
+        """vx steps 0 -> 0.3 -> -0.2 and a yaw command: a log worth replaying"""
+        def latest(self, now):
+            tick = rt.loop.tick
+            if tick < 250:
+                return Command(0.0, 0.0, 0.0, source="op", sequence=tick)
+            if tick < 400:
+                return Command(0.3, 0.0, 0.1, source="op", sequence=tick)
+            return Command(-0.2, 0.1, -0.2, source="op", sequence=tick)
+    rt = runtime.build(config, clock=clock, world=world, commands=Scripted(), recorder=rec)
+    rec.start(rt)
+    try:
+        rt.loop.run(duration_s=9.0)
+    finally:
+        original = rec.close()
+        rt.close()
+    world.close()
+    out = replay_sim(config, original, record_dir=str(tmp_path / "replayed"))
+    assert out["final_state"] == "SHUTDOWN" and not out["faults"]
+
+    def commands(path):
+        return [(m["vx"], m["vy"], m["wz"], m["mode"]) for _, _, m in replay.iter_json(path, ["/command"])]
+    a, b = commands(original), commands(out["log"])
+    n = min(len(a), len(b))
+    assert n > 400 and a[:n] == b[:n]
+
+
+def test_rotation_by_duration(config, clock, world, tmp_path):
+    import dataclasses
+    cfg = dataclasses.replace(config, logging=dataclasses.replace(config.logging, rotate_s=2.0))
+    loop, paths = record_run(cfg, clock, world, tmp_path, 5.0)
+    files = paths.split(", ")
+    assert len(files) >= 3
+    total = sum(replay.info(f)["messages"].get("/timing", 0) for f in files)
+    assert total == loop.tick  # nothing lost across the rotations
+
+
+def test_full_disk_stops_recording_but_not_the_robot(config, clock, world, tmp_path, monkeypatch):
+    import errno
+    rec = Recorder(config, str(tmp_path), clock_ns=clock.now_ns)
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3, source="t")),
+                       recorder=rec)
+    rec.start(rt)
+    real_encode = rec._encode
+    calls = {"n": 0}
+
+    def disk_full(item):
+        calls["n"] += 1
+        if calls["n"] > 200:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_encode(item)
+    rec._encode = disk_full
+    try:
+        rt.loop.run(duration_s=4.0)
+    finally:
+        rec.close()
+        rt.close()
+    assert rt.loop.summary()["final_state"] == "SHUTDOWN" and not rt.loop.faults
+    assert rec.error and "No space left on device" in rec.error
+
+
+def test_plots_written(config, clock, world, tmp_path):
+    pytest.importorskip("matplotlib")
+    from spiderbot_rt.logs.plots import plot
+    _, path = record_run(config, clock, world, tmp_path, 5.0)
+    files = plot(path, str(tmp_path / "png"))
+    assert {os.path.basename(f) for f in files} == {"command.png", "joints.png", "lateness.png", "battery.png"}
+    assert all(os.path.getsize(f) > 5000 for f in files)
+
+
+def test_log_cli_recover_and_info(config, clock, world, tmp_path):
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    _, path = record_run(config, clock, world, tmp_path, 4.0)
+    r = CliRunner().invoke(main, ["replay", "info", path])
+    assert r.exit_code == 0 and "IMU_CALIBRATION -> STANDUP" in r.output
+    r = CliRunner().invoke(main, ["log", "recover", path, "-o", str(tmp_path / "copy.mcap")])
+    assert r.exit_code == 0 and "messages" in r.output

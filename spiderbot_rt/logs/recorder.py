@@ -56,7 +56,11 @@ class Recorder:
 
     # -- loop side (hot path: copies only) ------------------------------------------------------------
     def start(self, rt) -> None:
-        os.makedirs(self.dir, exist_ok=True)
+        try:
+            os.makedirs(self.dir, exist_ok=True)
+        except OSError as e:  # the robot runs without a log rather than not at all; said loudly
+            self.error = f"log directory {self.dir}: {e.strerror or e}; not recording"
+            log.error("%s", self.error)
         self._joint_names = list(rt.robot.names)
         self._term_slices = {k: list(v) for k, v in rt.policy.contract.offsets().items()}
         self._health_every = max(1, int(round(self.config.control.rate_hz / self.cfg.servo_health_hz)))

@@ -16,6 +16,7 @@ from ..feetech.protocol import Instruction
 from ..feetech.tables import BAUD_CODES, BROADCAST_ID, EEPROM, FACTORY, STS, Model, Register
 
 NS = 1_000_000_000
+TRACKING_TAU_S = 0.03  # closed-loop time constant of the servo's position controller (assumed)
 
 
 @dataclass
@@ -140,11 +141,18 @@ class SimServo:
             if self.family is STS:  # shortest way round on a full-turn encoder
                 span = self.model.position_max + 1
                 error = (error + span / 2) % span - span / 2
-            reach = speed * dt
-            step = math.copysign(min(abs(error), reach), error)
+            # position loop: speed-limited far from the goal, first order (time constant TAU) near it
+            e = abs(error)
+            band = speed * TRACKING_TAU_S      # below this error the P loop is not saturated
+            t_sat = max(0.0, (e - band) / speed)
+            if dt <= t_sat:
+                e_end, v_end = e - speed * dt, speed
+            else:
+                e_end = min(e, band) * math.exp(-(dt - t_sat) / TRACKING_TAU_S)
+                v_end = e_end / TRACKING_TAU_S
+            step = math.copysign(e - e_end, error)
             self.actual = self._wrap(self.actual + step) if self.family is STS else self.actual + step
-            # still travelling at the end of the interval: full speed; arrived: at rest
-            self.velocity = math.copysign(speed, error) if abs(error) > reach else 0.0
+            self.velocity = math.copysign(v_end, error) if v_end > 0.5 else 0.0
         else:
             self.velocity = 0.0
 
