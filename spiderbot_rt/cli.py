@@ -345,6 +345,55 @@ def imu_read(config_path, sim, count, as_json):
                        f"T {row['temperature_c']} C {r.reason}")
 
 
+@imu.command("calibrate")
+@config_option
+@click.option("--sim", is_flag=True, help="rehearse on the simulated sensor (turned for you)")
+@click.option("--seconds", type=float, default=2.0, help="averaging time per position")
+@click.option("--yes", is_flag=True)
+def imu_calibrate(config_path, sim, seconds, yes):
+    """Six-position accelerometer calibration (offset and scale per axis) into imu.calibration_file."""
+    import math as _m
+    from .imu import calibration as icl
+    from .imu.mpu6050 import MPU6050
+    from .timebase import RealClock, SimClock
+    config = _load(config_path)
+    path = config.resolve(config.imu.calibration_file)
+    if not path:
+        raise click.UsageError("the config has no imu.calibration_file")
+    world = None
+    if sim:
+        from .sim.world import SimWorld
+        world = SimWorld(config, SimClock(), register=False)
+        clock, bus = world.clock, world.imu
+    else:
+        from .imu.transports import open_transport
+        clock, bus = RealClock(), open_transport(config.imu)
+    dev = MPU6050(bus, config.imu, clock)
+    dev.start()
+    poses = {"+X up": (0.0, -_m.pi / 2), "-X up": (0.0, _m.pi / 2), "+Y up": (_m.pi / 2, 0.0),
+             "-Y up": (-_m.pi / 2, 0.0), "+Z up": (0.0, 0.0), "-Z up": (_m.pi, 0.0)}
+    means = {}
+    for label, _, _ in icl.FACES:
+        if world:
+            world.body.roll, world.body.pitch = poses[label]
+            click.echo(f"sensor {label}")
+        elif not yes:
+            click.prompt(f"turn the robot so that the sensor's {label} (axes printed on the board) and hold "
+                         "it still; press Enter", default="", show_default=False)
+        with click.progressbar(length=100, label=f"  averaging {label}", file=sys.stderr) as bar:
+            done = [0]
+
+            def progress(frac):
+                bar.update(int(frac * 100) - done[0])
+                done[0] = int(frac * 100)
+            means[label] = dev.mean_raw_accel(seconds, progress)
+    offset, scale = icl.fit(means)
+    lines = [f"  {'XYZ'[i]}: offset {offset[i]:+.3f} m/s^2, scale {scale[i]:.4f}" for i in range(3)]
+    _confirm([f"accelerometer calibration -> {path}:"] + lines, yes)
+    icl.save(path, offset, scale)
+    click.echo(f"wrote {path}")
+
+
 # -- logs and replay ---------------------------------------------------------------------------------
 @main.group("log")
 def log_group():

@@ -74,7 +74,7 @@ def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path:
     try:
         robot.configure()
         imu = MPU6050(imu_bus, config.imu, clock)
-        imu.start()
+        imu.start(config.resolve(config.imu.calibration_file))
     except BaseException:
         for fn in reversed(closers):
             fn()

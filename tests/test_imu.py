@@ -179,3 +179,55 @@ def test_burst_mode_fallback(world, config, clock):
     r = run(dev, clock, 1.0)
     assert r.healthy and r.samples == 1
     assert r.temperature_c == pytest.approx(30.0, abs=0.1)
+
+
+def test_six_position_accel_calibration_round_trip(config, clock, tmp_path):
+    import dataclasses
+    from spiderbot_rt.imu import calibration as icl
+    from spiderbot_rt.sim.world import SimWorld
+    cfg = dataclasses.replace(config, sim=dataclasses.replace(config.sim, imu_accel_bias_g=(0.06, -0.04, 0.08),
+                                                              imu_accel_scale=(1.03, 0.97, 1.05)))
+    world = SimWorld(cfg, clock, register=False)
+    dev = MPU6050(world.imu, cfg.imu, clock)
+    dev.start()
+    poses = {"+X up": (0, -math.pi / 2), "-X up": (0, math.pi / 2), "+Y up": (math.pi / 2, 0),
+             "-Y up": (-math.pi / 2, 0), "+Z up": (0, 0), "-Z up": (math.pi, 0)}
+    means = {}
+    for label, (roll, pitch) in poses.items():
+        world.body.roll, world.body.pitch = roll, pitch
+        means[label] = dev.mean_raw_accel(1.0)
+    offset, scale = icl.fit(means)
+    assert offset == pytest.approx(np.array([0.06, -0.04, 0.08]) * R.G, abs=0.02)
+    assert scale == pytest.approx(1 / np.array([1.03, 0.97, 1.05]), abs=0.003)
+    path = str(tmp_path / "imu_cal.yaml")
+    icl.save(path, offset, scale)
+    calibrated = MPU6050(world.imu, cfg.imu, clock)
+    calibrated.start(path)
+    world.body.roll, world.body.pitch = 0.0, 0.0
+    r = run(calibrated, clock, 0.5)
+    assert np.linalg.norm(r.accel) == pytest.approx(R.G, abs=0.05)
+    world.body.roll = math.pi / 2
+    r = run(calibrated, clock, 0.5)
+    assert r.accel[1] == pytest.approx(R.G, abs=0.05)
+
+
+def test_malformed_imu_calibration_file_is_named(world, config, clock, tmp_path):
+    p = tmp_path / "imu_cal.yaml"
+    p.write_text("accel_offset: [0, 0]\n")
+    dev = MPU6050(world.imu, config.imu, clock)
+    from spiderbot_rt.robot.yamlsrc import ConfigError
+    with pytest.raises(ConfigError, match="imu_cal.yaml:1: accel_offset: expected"):
+        dev.start(str(p))
+
+
+def test_imu_calibrate_cli_rehearsal(tmp_path):
+    import shutil
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from conftest import CONFIG
+    cfg = tmp_path / "robot.yaml"
+    shutil.copy(CONFIG, cfg)
+    r = CliRunner().invoke(main, ["imu", "calibrate", "--sim", "--yes", "--seconds", "0.5", "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "imu_calibration.yaml").exists()
+    assert "scale 1.00" in r.output

@@ -138,7 +138,11 @@ class MPU6050:
         b.write_byte_data(a, R.FIFO_EN, R.FIFO_EN_GYRO_ACCEL)
         b.write_byte_data(a, R.USER_CTRL, R.USER_FIFO_EN)
 
-    def start(self) -> None:
+    def start(self, calibration_file: str = "") -> None:
+        from .calibration import load
+        cal = load(calibration_file)
+        if cal is not None:
+            self.cal.accel_offset, self.cal.accel_scale = cal
         self.probe()
         self.initialise()
         self.health.healthy = True
@@ -271,6 +275,30 @@ class MPU6050:
             h.last_errno = e.errno or 0
 
     # -- calibration --------------------------------------------------------------------------------
+    def mean_raw_accel(self, seconds: float, progress=None) -> np.ndarray:
+        """Mean accelerometer reading in the sensor frame without calibration (m/s^2), for the fit."""
+        saved = self.cal.accel_offset.copy(), self.cal.accel_scale.copy()
+        self.cal.accel_offset, self.cal.accel_scale = np.zeros(3), np.ones(3)
+        samples = []
+        try:
+            # settle first: the FIFO still holds samples from before the robot was turned (and held)
+            self.clock.sleep_ns(250_000_000)
+            if self.fifo_mode:
+                self._drain()
+            end = self.clock.now_ns() + int(seconds * 1e9)
+            while self.clock.now_ns() < end:
+                self.clock.sleep_ns(20_000_000)
+                for raw in (self._drain() if self.fifo_mode else [self._burst()[:6] + self._burst_cache[8:]]):
+                    words = struct.unpack(">6h", raw)
+                    samples.append(np.array(words[:3], dtype=float) * self.accel_scale)
+                if progress:
+                    progress(1.0 - max(0, end - self.clock.now_ns()) / (seconds * 1e9))
+        finally:
+            self.cal.accel_offset, self.cal.accel_scale = saved
+        if not samples:
+            raise ImuError("no samples while calibrating")
+        return np.mean(samples, axis=0)
+
     def estimate_gyro_bias(self, progress=None) -> np.ndarray:
         """Average the gyro while the robot is still; retry (bounded) while it moves."""
         for attempt in range(self.cfg.bias_retries + 1):

@@ -222,6 +222,8 @@ class SimConfig:
     imu_gyro_noise_dps: float = 0.05
     imu_accel_noise_g: float = 0.004
     imu_gyro_bias_dps: tuple[float, float, float] = (0.8, -0.5, 0.3)
+    imu_accel_bias_g: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_accel_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     battery_v: float = 8.2
     battery_internal_ohm: float = 0.08
     seed: int = 1
@@ -489,6 +491,12 @@ def _sim(s: _Section) -> SimConfig:
     bias = s.get("imu_gyro_bias_dps", list, list(d.imu_gyro_bias_dps))
     if len(bias) != 3 or not all(isinstance(b, (int, float)) for b in bias):
         raise s.error("imu_gyro_bias_dps", "expected [x, y, z] in deg/s")
+    vec3 = {}
+    for key in ("imu_accel_bias_g", "imu_accel_scale"):
+        v = s.get(key, list, list(getattr(d, key)))
+        if len(v) != 3 or not all(isinstance(x, (int, float)) for x in v):
+            raise s.error(key, "expected [x, y, z]")
+        vec3[key] = tuple(float(x) for x in v)
     cfg = SimConfig(
         turnaround_us=s.get("turnaround_us", float, d.turnaround_us, _non_negative),
         usb_latency_us=s.get("usb_latency_us", float, d.usb_latency_us, _non_negative),
@@ -496,6 +504,7 @@ def _sim(s: _Section) -> SimConfig:
         imu_gyro_noise_dps=s.get("imu_gyro_noise_dps", float, d.imu_gyro_noise_dps, _non_negative),
         imu_accel_noise_g=s.get("imu_accel_noise_g", float, d.imu_accel_noise_g, _non_negative),
         imu_gyro_bias_dps=tuple(float(b) for b in bias),
+        **vec3,
         battery_v=s.get("battery_v", float, d.battery_v, _positive),
         battery_internal_ohm=s.get("battery_internal_ohm", float, d.battery_internal_ohm, _non_negative),
         seed=s.get("seed", int, d.seed),

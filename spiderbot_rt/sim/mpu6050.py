@@ -31,7 +31,8 @@ class ImuFaults:
 class SimMPU6050:
     def __init__(self, clock: Clock, body_state, *, address: int = 0x68, whoami: int = R.GENUINE,
                  mounting: np.ndarray | None = None, gyro_bias_dps=(0.0, 0.0, 0.0),
-                 gyro_noise_dps: float = 0.05, accel_noise_g: float = 0.004, seed: int = 1):
+                 gyro_noise_dps: float = 0.05, accel_noise_g: float = 0.004, seed: int = 1,
+                 accel_bias_g=(0.0, 0.0, 0.0), accel_scale=(1.0, 1.0, 1.0)):
         self.clock = clock
         self.body_state = body_state   # callable -> (R_world_body, omega_body rad/s, lin_acc_world m/s^2)
         self.address = address
@@ -40,6 +41,8 @@ class SimMPU6050:
         self.gyro_bias_dps = np.asarray(gyro_bias_dps, dtype=float)
         self.gyro_noise_dps = gyro_noise_dps
         self.accel_noise_g = accel_noise_g
+        self.accel_bias_g = np.asarray(accel_bias_g, dtype=float)   # module errors the 6-position fit removes
+        self.accel_scale = np.asarray(accel_scale, dtype=float)
         self.rng = np.random.default_rng(seed)
         self.faults = ImuFaults()
         self.transfers = 0
@@ -68,7 +71,7 @@ class SimMPU6050:
     def _sample(self) -> tuple[np.ndarray, np.ndarray]:
         r_wb, omega_b, acc_w = self.body_state()
         f_b = r_wb.T @ (np.asarray(acc_w) - np.array([0.0, 0.0, -R.G]))
-        f_s = self.mounting.T @ f_b / R.G
+        f_s = (self.mounting.T @ f_b / R.G) * self.accel_scale + self.accel_bias_g
         w_s = np.degrees(self.mounting.T @ np.asarray(omega_b)) + self.gyro_bias_dps
         f_s = f_s + self.rng.normal(0.0, self.accel_noise_g, 3)
         w_s = w_s + self.rng.normal(0.0, self.gyro_noise_dps, 3)

@@ -87,7 +87,8 @@ class SimWorld:
                               whoami=config.sim.imu_whoami, mounting=np.array(config.imu.mounting),
                               gyro_bias_dps=config.sim.imu_gyro_bias_dps,
                               gyro_noise_dps=config.sim.imu_gyro_noise_dps,
-                              accel_noise_g=config.sim.imu_accel_noise_g, seed=config.sim.seed)
+                              accel_noise_g=config.sim.imu_accel_noise_g, seed=config.sim.seed,
+                              accel_bias_g=config.sim.imu_accel_bias_g, accel_scale=config.sim.imu_accel_scale)
         if register:
             for name, wire in self.wires.items():
                 register_bus(name, wire, self.clock)
