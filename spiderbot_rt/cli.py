@@ -278,6 +278,21 @@ def teleop_send(sender, vx, vy, wz, mode, estop, reset, duration):
     sys.exit(0 if st else 1)
 
 
+@teleop.command("gamepad")
+@click.option("--device", default=None, help="/dev/input/eventN (default: the first gamepad)")
+@click.pass_obj
+def teleop_gamepad(sender, device):
+    """Drive with a gamepad (evdev): left stick vx/vy, right stick wz, hold A as deadman."""
+    from .teleop.gamepad import run as run_gamepad
+    try:
+        run_gamepad(sender, device, echo=click.echo)
+    except RuntimeError as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sender.send(mode="stand")
+
+
 # -- policy -----------------------------------------------------------------------------------------
 @main.group()
 def policy():

@@ -192,3 +192,27 @@ def test_command_reaches_the_observation(config, clock, world):
         c.close()
         srv.sock.close()
         rt.close()
+
+
+def test_teleop_send_cli_gets_the_status_reply(config, clock):
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    srv = TeleopServer(TeleopConfig(port=0), 0.5, clock_ns=clock.now_ns).start()
+    try:
+        r = CliRunner().invoke(main, ["teleop", "--port", str(srv.address[1]), "send", "--vx", "0.2",
+                                      "--wz", "-0.1"])
+        assert r.exit_code == 0, r.output
+        assert json.loads(r.output)["ack"] > 0
+        cmd = srv.latest(clock.now_ns())
+        assert cmd.vx == 0.2 and cmd.wz == -0.1 and cmd.fresh
+    finally:
+        srv.stop()
+
+
+def test_gamepad_mapping_deadzone_and_deadman():
+    from spiderbot_rt.teleop.gamepad import command_from_axes, normalise
+    assert normalise(128, 0, 255) == 0.0            # centre, inside the deadzone
+    assert normalise(255, 0, 255) == pytest.approx(1.0)
+    assert normalise(0, 0, 255) == pytest.approx(-1.0, abs=0.01)
+    assert command_from_axes(0.0, -1.0, 0.5, deadman=True) == (0.5, -0.0, -0.25)
+    assert command_from_axes(0.0, -1.0, 0.5, deadman=False) == (0.0, 0.0, 0.0)

@@ -1,0 +1,79 @@
+"""The daemon as a user starts it: `spiderbot-rt run --sim`, in real time, as a subprocess."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import CONFIG
+
+RUN = [sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", CONFIG]
+
+
+def test_run_sim_duration_10_does_a_whole_cycle(tmp_path):
+    r = subprocess.run(RUN + ["--duration", "10", "--log-dir", str(tmp_path), "--quiet", "--no-teleop"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout
+    for step in ("INIT -> IMU_CALIBRATION", "IMU_CALIBRATION -> STANDUP", "STANDUP -> RUNNING",
+                 "RUNNING -> SHUTDOWN"):
+        assert step in out
+    assert "final state SHUTDOWN" in out and "log:" in out
+    assert any(f.endswith(".mcap") for f in os.listdir(tmp_path))
+
+
+def test_sigterm_stands_then_shuts_down_in_bounded_time(tmp_path):
+    p = subprocess.Popen(RUN + ["--no-log", "--no-teleop"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        deadline = time.monotonic() + 60
+        seen = ""
+        while "STANDUP -> RUNNING" not in seen and time.monotonic() < deadline:
+            line = p.stderr.readline()
+            if not line:
+                break
+            seen += line
+        assert "STANDUP -> RUNNING" in seen
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=30)
+        assert time.monotonic() - t0 < 10  # shutdown_s is 2 s; bounded
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err[-2000:]
+    assert "RUNNING -> SHUTDOWN (stop requested)" in out
+
+
+def test_a_crash_in_the_loop_leaves_every_servo_without_torque(config, clock, world):
+    from spiderbot_rt import runtime
+    from spiderbot_rt.control.loop import Command, FixedCommand
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(source="t")))
+    calls = {"n": 0}
+
+    def broken(obs):
+        calls["n"] += 1
+        if calls["n"] > 20:
+            raise RuntimeError("simulated bug in inference")
+        return np.zeros(12, dtype=np.float32)
+    rt.loop.policy.act = broken
+    try:
+        with pytest.raises(RuntimeError, match="simulated bug"):
+            rt.loop.run(duration_s=30)
+    finally:
+        rt.close()
+    assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+
+def test_bad_config_is_one_line_not_a_traceback(tmp_path):
+    bad = tmp_path / "robot.yaml"
+    bad.write_text(open(CONFIG).read().replace("rate_hz: 50", "rate_hz: 5000"))
+    r = subprocess.run([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert f"{bad}:" in r.stderr and "control.rate_hz: must be 1..1000 Hz" in r.stderr
