@@ -50,23 +50,23 @@ def model_time_s(config: Config, bus: str) -> float:
     return total
 
 
-def _ticks(robot: Robot, buses: list[str], n: int) -> tuple[list[float], list[float]]:
+def _ticks(robot: Robot, buses: list[str], n: int, meter=None) -> tuple[list[float], list[float]]:
     walls, cpus = [], []
     targets = robot._position.copy()
     sub = {b: robot.buses[b] for b in buses}
     for _ in range(n):
-        w0, c0 = time.perf_counter(), time.process_time()
+        w0, c0, s0 = time.perf_counter(), time.process_time(), meter.ns if meter else 0
         robot.clock.parallel([lambda b=b: sub[b].sync_write(
             "goal_position", {j.id: j.to_counts(float(targets[i])) for i, j in robot._by_bus[b]})
             for b in buses])
         robot.clock.parallel([lambda b=b: sub[b].read_group(POSITION_SPEED) for b in buses])
         walls.append(time.perf_counter() - w0)
-        cpus.append(time.process_time() - c0)
+        cpus.append(time.process_time() - c0 - ((meter.ns - s0) / 1e9 if meter else 0))
         time.sleep(0.002)  # let the wire drain, as the rest of a 20 ms tick would
     return walls, cpus
 
 
-def _sdk_ticks(config: Config, world: SimWorld, n: int) -> tuple[list[float], list[float]] | None:
+def _sdk_ticks(config: Config, world: SimWorld, n: int, meter=None) -> tuple[list[float], list[float]] | None:
     try:
         import scservo_sdk as sdk
     except ImportError:
@@ -82,7 +82,7 @@ def _sdk_ticks(config: Config, world: SimWorld, n: int) -> tuple[list[float], li
         handlers[bus] = ph
     walls, cpus = [], []
     for _ in range(n):
-        w0, c0 = time.perf_counter(), time.process_time()
+        w0, c0, s0 = time.perf_counter(), time.process_time(), meter.ns if meter else 0
         for bus, ph in handlers.items():
             joints = config.joints_on(bus)
             sts = [j for j in joints if j.model.family is STS]
@@ -108,7 +108,7 @@ def _sdk_ticks(config: Config, world: SimWorld, n: int) -> tuple[list[float], li
             for j in scs:
                 pk.read4ByteTxRx(ph, j.id, 56)
         walls.append(time.perf_counter() - w0)
-        cpus.append(time.process_time() - c0)
+        cpus.append(time.process_time() - c0 - ((meter.ns - s0) / 1e9 if meter else 0))
         time.sleep(0.002)
     return walls, cpus
 
@@ -126,6 +126,11 @@ def run(config: Config, ticks: int = 300) -> dict:
         wire_bytes = {b: (world.wires[b].bytes_from_host + world.wires[b].bytes_to_host) / ticks for b in buses}
         single = {b: _ticks(robot, [b], ticks)[0] for b in buses}
         sdk = _sdk_ticks(config, world, ticks)
+        # the emulated firmware answers inside port.write, in this process: meter it and subtract
+        from .common import SimCpuMeter
+        meter = SimCpuMeter(world)
+        own_cpu = _ticks(robot, buses, ticks, meter)[1]
+        sdk_own = _sdk_ticks(config, world, ticks, meter)
     finally:
         robot.close()
         world.close()
@@ -142,15 +147,21 @@ def run(config: Config, ticks: int = 300) -> dict:
     slower = max(out["single_bus_wall_ms_p50"].values())
     out["parallel_over_slower_bus"] = out["wall_ms_p50"] / slower
     out["bytes_over_minimum"] = {b: wire_bytes[b] / minimum_bytes(config, b) for b in buses}
+    out["cpu_ms_p50_without_emulator"] = med(own_cpu) * 1e3
     if sdk:
         out["sdk_wall_ms_p50"] = med(sdk[0]) * 1e3
         out["sdk_cpu_ms_p50"] = med(sdk[1]) * 1e3
         out["cpu_over_sdk"] = out["cpu_ms_p50"] / out["sdk_cpu_ms_p50"]
+        out["sdk_cpu_ms_p50_without_emulator"] = med(sdk_own[1]) * 1e3
+        out["cpu_over_sdk_without_emulator"] = (out["cpu_ms_p50_without_emulator"] /
+                                                out["sdk_cpu_ms_p50_without_emulator"])
+    from .common import machine
+    out["machine"] = machine()
     return out
 
 
 def report(r: dict) -> str:
-    lines = [f"bench bus: {r['ticks']} ticks, simulated buses in real time"]
+    lines = [f"bench bus on {r['machine']}: {r['ticks']} ticks, simulated buses in real time"]
     for b in r["bytes_per_tick"]:
         lines.append(f"  bus {b}: {r['bytes_per_tick'][b]:.1f} B/tick on the wire, minimum "
                      f"{r['min_bytes_per_tick'][b]} ({r['bytes_over_minimum'][b]:.3f}x); "
@@ -158,10 +169,13 @@ def report(r: dict) -> str:
                      f"model {r['model_ms'][b]:.2f} ms")
     lines.append(f"  both buses in parallel: wall p50 {r['wall_ms_p50']:.2f} ms "
                  f"({r['parallel_over_slower_bus']:.2f}x the slower bus alone)")
-    lines.append(f"  CPU per tick p50: {r['cpu_ms_p50']:.3f} ms")
+    lines.append(f"  CPU per tick p50: {r['cpu_ms_p50']:.3f} ms with the in-process emulator, "
+                 f"{r['cpu_ms_p50_without_emulator']:.3f} ms without it")
     if "sdk_cpu_ms_p50" in r:
         lines.append(f"  scservo_sdk, same work: wall p50 {r['sdk_wall_ms_p50']:.2f} ms, CPU p50 "
-                     f"{r['sdk_cpu_ms_p50']:.3f} ms -> ours is {r['cpu_over_sdk']:.3f}x its CPU")
+                     f"{r['sdk_cpu_ms_p50']:.3f} ms ({r['sdk_cpu_ms_p50_without_emulator']:.3f} ms without the "
+                     f"emulator) -> ours is {r['cpu_over_sdk']:.3f}x its CPU "
+                     f"({r['cpu_over_sdk_without_emulator']:.3f}x without the emulator)")
     else:
         lines.append("  scservo_sdk not installed: pip install 'spiderbot_rt[test]' for the comparison")
     return "\n".join(lines)
