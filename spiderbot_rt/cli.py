@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sys
@@ -97,6 +98,18 @@ def _open_bus(config, port: str | None, bus_name: str | None, baud: int | None, 
     return FeetechBus.open(port, baud or 1_000_000, servos or {}), world
 
 
+@contextlib.contextmanager
+def _bus_session(config, port: str | None, bus_name: str | None, baud: int | None, servos: dict | None = None):
+    """A bus for one command, closed (with its simulated robot, for sim:// ports) however it ends."""
+    bus, world = _open_bus(config, port, bus_name, baud, servos)
+    try:
+        yield bus
+    finally:
+        bus.close()
+        if world:
+            world.close()
+
+
 def _model_arg(config, model_name: str | None, sid: int, port_bus: str | None):
     from .feetech.tables import model_by_name
     if model_name:
@@ -127,27 +140,21 @@ def _with_bus_options(f):
 @_with_bus_options
 def servo_ping(ids, model_name, port, bus_name, baud, config_path):
     """PING servo IDs and print their model number."""
+    from .feetech.tables import MODELS_BY_NUMBER, decode_error_bits
     config = _load(config_path)
-    bus, world = _open_bus(config, port, bus_name, baud)
     failed = False
-    try:
+    with _bus_session(config, port, bus_name, baud) as bus:
         for sid in ids:
             err = bus.ping(sid)
             if err is None:
                 click.echo(f"{sid}: no reply")
                 failed = True
                 continue
-            model = _model_arg(config, model_name, sid, bus_name)
-            bus.servos[sid] = model
+            bus.servos[sid] = _model_arg(config, model_name, sid, bus_name)
             number = bus.read(sid, "model_number")
-            from .feetech.tables import MODELS_BY_NUMBER, decode_error_bits
             known = MODELS_BY_NUMBER.get(number)
             click.echo(f"{sid}: model {number} ({known.name if known else 'unknown'}), "
                        f"errors: {', '.join(decode_error_bits(err)) or 'none'}")
-    finally:
-        bus.close()
-        if world:
-            world.close()
     sys.exit(1 if failed else 0)
 
 
@@ -160,18 +167,13 @@ def servo_read(sid, registers, model_name, port, bus_name, baud, config_path):
     """Read registers by name, e.g. 'servo read 2 present_position present_voltage'."""
     config = _load(config_path)
     model = _model_arg(config, model_name, sid, bus_name)
-    bus, world = _open_bus(config, port, bus_name, baud, {sid: model})
-    try:
+    with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
         for name in registers:
             try:
                 reg = model.family.register(name)
             except KeyError as e:
                 raise click.BadParameter(str(e.args[0]))
             click.echo(f"{name} ({reg.address}): {bus.read(sid, name)}")
-    finally:
-        bus.close()
-        if world:
-            world.close()
 
 
 @servo.command("write")
@@ -184,18 +186,13 @@ def servo_write(sid, register, value, model_name, port, bus_name, baud, config_p
     """Write one register by name (EEPROM registers are unlocked and re-locked)."""
     config = _load(config_path)
     model = _model_arg(config, model_name, sid, bus_name)
-    bus, world = _open_bus(config, port, bus_name, baud, {sid: model})
-    try:
+    with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
         try:
             model.family.register(register)
         except KeyError as e:
             raise click.BadParameter(str(e.args[0]))
         bus.write(sid, register, value)
         click.echo(f"{register} := {value}")
-    finally:
-        bus.close()
-        if world:
-            world.close()
 
 
 # -- run --------------------------------------------------------------------------------------------
@@ -524,7 +521,6 @@ def replay_export(file, csv_dir, topics):
 @_with_bus_options
 def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, config_path):
     """Torque on or off: given IDs on one bus, or every servo with --all (broadcast)."""
-    from .feetech.bus import FeetechBus
     from .feetech.errors import FeetechError
     from .feetech.tables import BROADCAST_ID
     config = _load(config_path)
@@ -533,37 +529,24 @@ def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, config_path):
         click.confirm("Torque ON: the servos will hold (or move to) their goal positions. Continue?", abort=True)
     if all_buses:
         failed = []
-        for name, bc in config.buses.items():
+        for name in config.buses:
             try:
-                bus, world = _open_bus(config, None, name, None)
-            except FeetechError as e:
-                failed.append(f"{name}: {e}")
-                continue
-            try:
-                for _ in range(2):  # broadcast has no reply: send twice against a corrupted byte
-                    bus.write_raw(BROADCAST_ID, 40, value)
+                with _bus_session(config, None, name, None) as bus:
+                    for _ in range(2):  # broadcast has no reply: send twice against a corrupted byte
+                        bus.write_raw(BROADCAST_ID, 40, value)
                 click.echo(f"bus {name}: torque {state} (broadcast)")
-            except FeetechError as e:
+            except FeetechError as e:  # one bus down must not keep torque on the other
                 failed.append(f"{name}: {e}")
-            finally:
-                bus.close()
-                if world:
-                    world.close()
         for f in failed:
             click.echo(f"error: {f}", err=True)
         sys.exit(1 if failed else 0)
     if not ids:
         raise click.UsageError("give servo IDs or --all")
-    bus, world = _open_bus(config, port, bus_name, baud)
-    try:
+    with _bus_session(config, port, bus_name, baud) as bus:
         for sid in ids:
             bus.servos[sid] = _model_arg(config, None, sid, bus_name)
             bus.write(sid, "torque_enable", 1 if state == "on" else 0)
             click.echo(f"{sid}: torque {state}")
-    finally:
-        bus.close()
-        if world:
-            world.close()
 
 
 def _confirm(lines: list[str], yes: bool, question: str = "Write these changes?") -> None:
@@ -601,8 +584,7 @@ def servo_scan(port, bus_name, baud_opt, ids, as_json, config_path):
     """Find every servo: broadcast PING (STS) and an ID sweep (SCS), at one or all bauds."""
     from .feetech.scan import check_against_config, scan
     config = _load(config_path)
-    bus, world = _open_bus(config, port, bus_name, None)
-    try:
+    with _bus_session(config, port, bus_name, None) as bus:
         lo, _, hi = ids.partition("-")
         id_range = range(int(lo), int(hi or lo) + 1)
         bauds = _bauds(baud_opt, bus)
@@ -616,10 +598,6 @@ def servo_scan(port, bus_name, baud_opt, ids, as_json, config_path):
         name = bus_name or next((n for n, b in config.buses.items() if b.port == (port or b.port)), None)
         if name in config.buses:
             check_against_config(found, config, name)
-    finally:
-        bus.close()
-        if world:
-            world.close()
     if as_json:
         click.echo(json.dumps([f.as_dict() for f in found], indent=2))
         return
@@ -652,16 +630,11 @@ def servo_set_id(new_id, baud_opt, yes, port, bus_name, config_path):
     from .feetech.tables import model_by_name
     from .robot.setup import set_id
     config = _load(config_path)
-    bus, world = _open_bus(config, port, bus_name, None)
-    try:
+    with _bus_session(config, port, bus_name, None) as bus:
         f = _single(bus, baud_opt)
         _confirm([f"servo ID {f.id} ({f.model}, {f.baud} baud): id {f.id} -> {new_id}"], yes)
         set_id(bus, f, new_id, model_by_name(f.model))
         click.echo(f"ID {new_id}: written, locked and read back")
-    finally:
-        bus.close()
-        if world:
-            world.close()
 
 
 @servo.command("set-baud")
@@ -676,16 +649,11 @@ def servo_set_baud(baud, baud_opt, yes, port, bus_name, config_path):
     from .feetech.tables import model_by_name
     from .robot.setup import set_baud
     config = _load(config_path)
-    bus, world = _open_bus(config, port, bus_name, None)
-    try:
+    with _bus_session(config, port, bus_name, None) as bus:
         f = _single(bus, baud_opt)
         _confirm([f"servo ID {f.id} ({f.model}): baud {f.baud} -> {baud}"], yes)
         set_baud(bus, f.id, model_by_name(f.model), baud)
         click.echo(f"ID {f.id} now at {baud} baud: written, locked and read back")
-    finally:
-        bus.close()
-        if world:
-            world.close()
 
 
 @servo.command("setup")
@@ -710,18 +678,14 @@ def servo_setup(bus_name, sim_fresh, yes, config_path):
                 click.echo(prompt.split(", then")[0])
             else:
                 click.prompt(prompt, default="", show_default=False)
-            bus, world = _open_bus(config, rehearsal.url(j.bus) if rehearsal else None, j.bus, None)
             try:
-                r = setup_joint(bus, j, config.buses[j.bus].baud)
+                with _bus_session(config, rehearsal.url(j.bus) if rehearsal else None, j.bus, None) as bus:
+                    r = setup_joint(bus, j, config.buses[j.bus].baud)
                 click.echo(f"  {j.name}: ID {r.old_id} @ {r.old_baud} -> ID {r.new_id} @ {r.baud}, verified")
                 done.append(r)
             except SetupError as e:
                 click.echo(f"  {j.name}: {e}", err=True)
                 sys.exit(1)
-            finally:
-                bus.close()
-                if world:
-                    world.close()
     finally:
         if rehearsal:
             rehearsal.close()
@@ -816,13 +780,8 @@ def servo_dump(sid, output, model_name, port, bus_name, baud, config_path):
     from .robot.setup import dump
     config = _load(config_path)
     model = _model_arg(config, model_name, sid, bus_name)
-    bus, world = _open_bus(config, port, bus_name, baud, {sid: model})
-    try:
+    with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
         text = yaml.safe_dump(dump(bus, sid, model), sort_keys=False)
-    finally:
-        bus.close()
-        if world:
-            world.close()
     if output:
         with open(output, "w") as f:
             f.write(text)
@@ -848,16 +807,11 @@ def servo_restore(file, sid, yes, port, bus_name, baud, config_path):
         raise click.BadParameter(f"{file}: not a servo dump (expected id, model, registers)")
     sid = image["id"] if sid is None else sid
     model = model_by_name(image["model"])
-    bus, world = _open_bus(config, port, bus_name, baud, {sid: model})
-    try:
+    with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
         plan = restore_plan(bus, sid, model, image)
         _confirm([f"  servo {sid} {name}: {cur} -> {new}" for name, cur, new in plan], yes)
         apply_plan(bus, sid, plan)
         click.echo(f"{len(plan)} register(s) restored and read back")
-    finally:
-        bus.close()
-        if world:
-            world.close()
 
 
 # -- calibrate --------------------------------------------------------------------------------------

@@ -84,3 +84,18 @@ def test_scs_ping_read_write(ptys):
         assert comm != sdk.COMM_SUCCESS
     finally:
         ph.closePort()
+
+
+def test_servo_ping_read_write_cli():
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    run = lambda *a: CliRunner().invoke(main, ["servo", *a, "--port", "sim://left", "--config", CONFIG])  # noqa: E731
+    r = run("ping", "1", "2", "77")
+    assert r.exit_code == 1  # 77 does not answer
+    assert "1: model 1295 (sc15)" in r.output and "2: model 777 (st3215)" in r.output and "77: no reply" in r.output
+    r = run("read", "2", "present_position", "lock")
+    assert r.exit_code == 0 and "present_position (56): 2048" in r.output and "lock (55): 1" in r.output
+    r = run("write", "2", "max_temperature", "60")
+    assert r.exit_code == 0 and "max_temperature := 60" in r.output
+    r = run("read", "2", "no_such_register")
+    assert r.exit_code == 2 and "st3215 has no register 'no_such_register'" in r.output
