@@ -98,4 +98,4 @@ def test_servo_ping_read_write_cli():
     r = run("write", "2", "max_temperature", "60")
     assert r.exit_code == 0 and "max_temperature := 60" in r.output
     r = run("read", "2", "no_such_register")
-    assert r.exit_code == 2 and "st3215 has no register 'no_such_register'" in r.output
+    assert r.exit_code == 2 and "STS servos have no register 'no_such_register'" in r.output

@@ -149,7 +149,7 @@ class Family:
         try:
             return self.table[name]
         except KeyError:
-            raise KeyError(f"{self.name} has no register {name!r}") from None
+            raise KeyError(f"{self.name.upper()} servos have no register {name!r}") from None
 
     def register_at(self, address: int) -> Register | None:
         for reg in self.table.values():
