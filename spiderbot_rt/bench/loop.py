@@ -50,13 +50,35 @@ def imu_i2c_s(config, rate_hz: float) -> float:
     return xfer(2) + xfer(3) + xfer(12 * frames + 1)
 
 
+def _simulated_io_ms(config, rate_hz: float, seconds: float = 2.0) -> float:
+    """p99 simulated I/O time per RUNNING tick (I2C + bus wire, turnaround, USB) at ``rate_hz``."""
+    cfg = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz))
+    clock = SimClock()
+    world = SimWorld(cfg, clock)
+    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
+    loop = rt.loop
+    io = []
+    try:
+        loop.start()
+        nxt = clock.now_ns()
+        for _ in range(int((seconds + cfg.safety.standup_s) * rate_hz)):
+            nxt = loop._wait(nxt)
+            t = clock.now_ns()
+            loop.step()
+            if loop.state.value == "RUNNING":
+                io.append(clock.now_ns() - t)
+    finally:
+        rt.close()
+    return pct(io, 99) / 1e6
+
+
 def _cpu_by_phase(config, seconds: float) -> dict:
     clock = SimClock()
     world = SimWorld(config, clock)
     meter = SimCpuMeter(world)
     rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
     loop = rt.loop
-    phases = {p: [] for p in ("imu", "bus_read", "policy", "safety", "write")}
+    phases = {p: [] for p in ("imu", "bus_read", "policy", "safety", "write")}  # CPU, not wall
     totals = []
     io_ns = []
     try:
@@ -165,18 +187,14 @@ def run(config, seconds: float = 10.0) -> dict:
     limit, per_bus = bus_limit_hz(cfg)
     out["bus_model_limit_hz"] = limit
     out["bus_model_tick_ms"] = {b: v * 1e3 for b, v in per_bus.items()}
-    # the IMU drain runs before the bus read in each tick, so the loop's own limit includes it
-    rate = limit
-    for _ in range(20):
-        rate = 1.0 / (1.0 / limit + imu_i2c_s(cfg, rate))
-    out["loop_model_limit_hz"] = rate
-    limit = rate
+    # the IMU drain runs in parallel with the bus reads; it only matters if it were the slower one
+    out["imu_i2c_ms_at_limit"] = imu_i2c_s(cfg, limit) * 1e3
     sustained = 0.0
     sweep = []
     buses = PtyBuses(config.path)
     try:
         out["realtime_50hz"] = _realtime(cfg, 50.0, seconds, buses.ports)
-        for frac in (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0):
+        for frac in (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0):
             rate = round(limit * frac, 1)
             r = _realtime(cfg, rate, 3.0, buses.ports)
             sweep.append(r)
@@ -187,9 +205,19 @@ def run(config, seconds: float = 10.0) -> dict:
     out["rate_sweep"] = sweep
     out["sustained_rate_hz"] = sustained
     out["sustained_over_limit"] = sustained / limit
-    # what the loop would sustain if the emulator kept real time: simulated I/O time + measured CPU
-    out["estimated_rate_hz"] = 1e3 / (out["tick_io_ms_simulated"] + out["tick_cpu_ms_p50"])
-    out["estimated_over_limit"] = out["estimated_rate_hz"] / limit
+    # What the loop sustains when the servo timing is exactly the model's: the simulated clock charges
+    # every exchange its modelled time, the measured CPU per tick is added on top.
+    best, sim_sweep = 0.0, []
+    for frac in (0.7, 0.8, 0.85, 0.9, 0.92, 0.94, 0.96, 0.98, 1.0):
+        rate = round(limit * frac, 1)
+        io_ms = _simulated_io_ms(cfg, rate)
+        fits = io_ms + out["tick_cpu_ms_p99"] <= 1e3 / rate
+        sim_sweep.append({"rate_hz": rate, "io_ms": io_ms, "fits_with_cpu_p99": fits})
+        if fits:
+            best = rate
+    out["simulated_sweep"] = sim_sweep
+    out["estimated_rate_hz"] = best
+    out["estimated_over_limit"] = best / limit
     t0 = time.perf_counter()
     clock = SimClock()
     world = SimWorld(cfg, clock)
@@ -211,13 +239,15 @@ def report(r: dict) -> str:
              f"  real time at 50 Hz: lateness p50 {rt['lateness_ms_p50']:.3f} ms, p99 {rt['lateness_ms_p99']:.3f} ms, "
              f"{rt['overruns']} overruns in {rt['ticks']} ticks, tick wall p50 {rt['work_ms_p50']:.2f} ms",
              f"  bus timing model: {', '.join(f'{b} {v:.2f} ms' for b, v in r['bus_model_tick_ms'].items())} per tick"
-             f" -> limit {r['bus_model_limit_hz']:.0f} Hz; with the IMU's I2C drain in the same tick "
-             f"{r['loop_model_limit_hz']:.0f} Hz",
+             f" -> limit {r['bus_model_limit_hz']:.0f} Hz (the IMU's I2C drain, {r['imu_i2c_ms_at_limit']:.2f} ms, "
+             "runs in parallel)",
              "  sweep: " + ", ".join(f"{s['rate_hz']:.0f} Hz: {s['overruns']} overruns/{s['ticks']}"
                                      for s in r["rate_sweep"]),
              f"  sustained (<= 2% overruns) {r['sustained_rate_hz']:.0f} Hz = "
              f"{r['sustained_over_limit'] * 100:.0f}% of the model limit",
-             f"  simulated tick I/O {r['tick_io_ms_simulated']:.2f} ms + CPU p50 {r['tick_cpu_ms_p50']:.2f} ms "
-             f"-> {r['estimated_rate_hz']:.0f} Hz = {r['estimated_over_limit'] * 100:.0f}% of the model limit",
+             "  with the model's timing (simulated clock), I/O p99 + CPU p99 per tick: " + ", ".join(
+                 f"{x['rate_hz']:.0f} Hz {x['io_ms']:.2f}+{r['tick_cpu_ms_p99']:.2f} ms "
+                 f"{'fits' if x['fits_with_cpu_p99'] else 'too slow'}" for x in r["simulated_sweep"]),
+             f"  -> sustains {r['estimated_rate_hz']:.0f} Hz = {r['estimated_over_limit'] * 100:.0f}% of the model limit",
              f"  60 s on the simulated clock: {r['sim_60s_test_time_s']:.2f} s of test time"]
     return "\n".join(lines)

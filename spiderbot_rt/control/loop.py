@@ -26,7 +26,7 @@ from .safety import (TORQUE_OFF_STATES, Monitor, State, TargetShaper, Transition
                      tilt_deg)
 
 log = logging.getLogger("spiderbot.loop")
-PHASES = ("imu", "bus_read", "policy", "safety", "write", "log")
+PHASES = ("imu", "bus_read", "sensors", "policy", "safety", "write", "log")  # sensors: imu || bus_read
 
 
 @dataclass
@@ -175,9 +175,8 @@ class ControlLoop:
     def step(self) -> None:
         clock = self.clock
         t0 = clock.now_ns()
-        imu = self.imu.read()
-        t1 = clock.now_ns()
-        rs = self.robot.read()
+        # the IMU (I2C) and the two servo buses (USB) are independent: read all three at once
+        imu, rs = clock.parallel([self._read_imu, self.robot.read])
         t2 = clock.now_ns()
         cmd = self.commands.latest(t2)
         self.last_imu, self.last_state, self.last_command = imu, rs, cmd
@@ -202,9 +201,15 @@ class ControlLoop:
         if self.recorder:
             self.recorder.tick(self, t0)
         t6 = clock.now_ns()
-        self._phases = {"imu": t1 - t0, "bus_read": t2 - t1, "policy": t3 - t2, "safety": t4 - t3,
-                        "write": t5 - t4, "log": t6 - t5}
+        self._phases = {"imu": self._imu_ns, "bus_read": rs.io_ns, "sensors": t2 - t0, "policy": t3 - t2,
+                        "safety": t4 - t3, "write": t5 - t4, "log": t6 - t5}
         self.tick += 1
+
+    def _read_imu(self):
+        t = self.clock.now_ns()
+        reading = self.imu.read()
+        self._imu_ns = self.clock.now_ns() - t
+        return reading
 
     def _handle_command(self, cmd: Command) -> None:
         if cmd.estop and self.state != State.ESTOP:

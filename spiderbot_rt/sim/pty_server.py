@@ -11,6 +11,8 @@ import tty
 from ..timebase import RealClock
 from .wire import SimWire
 
+BURST_GAP_NS = 50_000
+
 
 class PtyBus:
     def __init__(self, name: str, wire: SimWire, baud: int, clock: RealClock | None = None):
@@ -38,15 +40,21 @@ class PtyBus:
     def _serve(self) -> None:
         pending: list[tuple[int, int]] = []
         while not self._stop.is_set():
+            # The adapter forwards a reply as one USB transfer once the line goes quiet, not byte by
+            # byte: deliver each burst (bytes closer than BURST_GAP_NS) when its last byte is due.
+            burst = 0
+            while burst + 1 < len(pending) and pending[burst + 1][0] - pending[burst][0] <= BURST_GAP_NS:
+                burst += 1
             now = self.clock.now_ns()
-            due = [b for t, b in pending if t <= now]
-            if due:
-                pending = [(t, b) for t, b in pending if t > now]
+            if pending and pending[burst][0] <= now:
+                chunk = bytes(b for _, b in pending[:burst + 1])
+                del pending[:burst + 1]
                 try:
-                    os.write(self.master, bytes(due))
+                    os.write(self.master, chunk)
                 except OSError:
                     pass
-            wait = 0.05 if not pending else max(0.0, (pending[0][0] - self.clock.now_ns()) / 1e9)
+                continue
+            wait = 0.05 if not pending else max(0.0, (pending[burst][0] - now) / 1e9)
             try:
                 ready, _, _ = select.select([self.master], [], [], wait)
             except (OSError, ValueError):
