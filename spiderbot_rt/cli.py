@@ -23,11 +23,17 @@ class _Group(click.Group):
     """Turn expected errors into one clear line and a non-zero exit instead of a traceback."""
 
     def invoke(self, ctx):
+        from .control.contract import ContractError
+        from .control.policy import PolicyError
         from .feetech.errors import FeetechError
+        from .imu.mpu6050 import ImuError
         from .robot.hardware import RobotError
+        from .robot.calibrate import CalibrationError
+        from .robot.setup import SetupError
         try:
             return super().invoke(ctx)
-        except (ConfigError, FeetechError, RobotError) as e:
+        except (ConfigError, FeetechError, RobotError, SetupError, ImuError, PolicyError, ContractError,
+                CalibrationError) as e:
             click.echo(f"error: {e}", err=True)
             sys.exit(2)
         except OSError as e:
@@ -549,13 +555,15 @@ def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, config_path):
             click.echo(f"{sid}: torque {state}")
 
 
-def _confirm(lines: list[str], yes: bool, question: str = "Write these changes?") -> None:
+def _confirm(lines: list[str], yes: bool, question: str = "Write these changes?", header: str = "") -> None:
     """Every command that writes shows what it will change and asks; --yes for scripts."""
-    for line in lines:
-        click.echo(line)
     if not lines:
         click.echo("nothing to change")
         sys.exit(0)
+    if header:
+        click.echo(header)
+    for line in lines:
+        click.echo(line)
     if not yes and not click.confirm(question, default=False):
         click.echo("aborted, nothing written")
         sys.exit(1)
@@ -832,11 +840,15 @@ def _calibration_robot(config_path, sim):
     clock = RealClock()
     if sim:
         from .sim.world import SimWorld
+        from .timebase import SimClock
+        clock = SimClock()  # a rehearsal: waits (settling after a nudge) cost no real time
         world = SimWorld(config, clock)
         config = config.with_ports(world.port_urls())
     robot = Robot(config, clock)
     robot.configure()
-    return config, robot, world, path, load_calibration(path)
+    from .robot.calibrate import merge
+    # the calibration in force: the file where it has an entry, the robot description elsewhere
+    return config, robot, world, path, merge(load_calibration(path), config)
 
 
 def _finish(robot, world):
@@ -865,7 +877,7 @@ def calibrate_zero(config_path, sim, homing_offset, yes):
         zeros = cal.zero(robot, homing_offset)
         new = cal.merge(old, config, zero={n: c.zero for n, c in zeros.items()},
                         homing_offset={n: c.homing_offset for n, c in zeros.items()})
-        _confirm([f"calibration file {path}:"] + cal.diff(old, new), yes)
+        _confirm(cal.diff(old, new), yes, header=f"calibration file {path}:")
         save_calibration(path, new)
         click.echo(f"wrote {path}")
     finally:
@@ -898,7 +910,7 @@ def calibrate_range(config_path, sim, seconds, margin, yes):
             _t.sleep(0.02)
         proposal = rec.proposal(margin)
         new = cal.merge(old, config, limits=proposal)
-        _confirm([f"calibration file {path}:"] + cal.diff(old, new), yes)
+        _confirm(cal.diff(old, new), yes, header=f"calibration file {path}:")
         save_calibration(path, new)
         click.echo(f"wrote {path}")
     finally:
@@ -919,7 +931,7 @@ def calibrate_direction(config_path, sim, step, yes):
     flips = {}
     try:
         for j in robot.joints:
-            moved = cal.nudge(robot, j.name, step, settle=lambda: _t.sleep(0.4))
+            moved = cal.nudge(robot, j.name, step, settle=lambda: robot.clock.sleep_ns(400_000_000))
             if yes:
                 ok = moved > 0
             else:
@@ -930,7 +942,7 @@ def calibrate_direction(config_path, sim, step, yes):
             if not ok:
                 flips[j.name] = -j.direction
         new = cal.merge(old, config, direction=flips)
-        _confirm([f"calibration file {path}:"] + cal.diff(old, new), yes)
+        _confirm(cal.diff(old, new), yes, header=f"calibration file {path}:")
         save_calibration(path, new)
         click.echo(f"wrote {path}")
     finally:

@@ -181,7 +181,7 @@ def test_range_proposal_with_margin(world, config, robot):
     assert lo == pytest.approx(-300 / 651.9 + 0.05, abs=1e-3) and hi == pytest.approx(400 / 651.9 - 0.05, abs=1e-3)
     rec2 = cal.RangeRecorder(robot)
     rec2.sample()
-    with pytest.raises(RuntimeError, match="did not move"):
+    with pytest.raises(cal.CalibrationError, match="did not move"):
         rec2.proposal()
 
 
@@ -213,11 +213,62 @@ def test_cli_write_commands_ask_first(tmp_path):
     import shutil
     cfg = tmp_path / "robot.yaml"
     shutil.copy(CONFIG, cfg)
-    r = CliRunner().invoke(main, ["calibrate", "zero", "--sim", "--config", str(cfg)], input="y\nn\n")
-    assert r.exit_code == 1 and "aborted, nothing written" in r.output
-    assert not (tmp_path / "calibration.yaml").exists()
+    # the simulated robot stands exactly at the described zeros: nothing to write, and nothing written
     r = CliRunner().invoke(main, ["calibrate", "zero", "--sim", "--yes", "--config", str(cfg)])
-    assert r.exit_code == 0, r.output
-    assert (tmp_path / "calibration.yaml").exists()
+    assert r.exit_code == 0 and "nothing to change" in r.output
+    assert not (tmp_path / "calibration.yaml").exists()
+    dump = tmp_path / "servo2.yaml"
+    CliRunner().invoke(main, ["servo", "dump", "2", "--port", "sim://left", "-o", str(dump), "--config", str(cfg)])
+    dump.write_text(dump.read_text().replace("max_temperature: 70", "max_temperature: 60"))
+    r = CliRunner().invoke(main, ["servo", "restore", str(dump), "--port", "sim://left", "--config", str(cfg)],
+                           input="n\n")
+    assert r.exit_code == 1 and "max_temperature: 70 -> 60" in r.output and "aborted, nothing written" in r.output
     r = CliRunner().invoke(main, ["calibrate", "verify", "--sim", "--config", str(cfg)])
     assert r.exit_code == 0 and "servos match the files" in r.output
+
+
+def _cli(*args, input=None):
+    return CliRunner().invoke(main, [*args, "--config", CONFIG], input=input)
+
+
+def test_cli_set_id_and_set_baud_on_a_lone_servo():
+    from spiderbot_rt.timebase import SimClock
+    wire = SimWire([SimServo(ST3215, 1)])
+    register_bus("lone", wire, SimClock())
+    try:
+        r = _cli("servo", "set-id", "6", "--baud", "1000000", "--port", "sim://lone", input="y\n")
+        assert r.exit_code == 0, r.output
+        assert "id 1 -> 6" in r.output and wire.servos[0].servo_id == 6
+        r = _cli("servo", "set-baud", "500000", "--search", "1000000", "--yes", "--port", "sim://lone")
+        assert r.exit_code == 0, r.output
+        assert wire.servos[0].baud == 500_000 and wire.servos[0].get("lock") == 1
+        wire.add(SimServo(SC15, 2, baud=500_000))
+        r = _cli("servo", "set-id", "9", "--baud", "500000", "--yes", "--port", "sim://lone")
+        assert r.exit_code == 2 and "exactly one servo" in r.output  # two answer: refused
+    finally:
+        unregister_bus("lone")
+
+
+def test_cli_monitor_dump_restore(tmp_path):
+    r = _cli("servo", "monitor", "--sim", "--count", "3")
+    assert r.exit_code == 0, r.output
+    assert "FL_coxa" in r.output and "RR_femur" in r.output and "NO REPLY" not in r.output
+    out = tmp_path / "servo2.yaml"
+    r = _cli("servo", "dump", "2", "--port", "sim://left", "-o", str(out))
+    assert r.exit_code == 0 and "max_temperature: 70" in out.read_text()
+    out.write_text(out.read_text().replace("max_temperature: 70", "max_temperature: 66"))
+    r = _cli("servo", "restore", str(out), "--port", "sim://left", "--yes")
+    assert r.exit_code == 0, r.output
+    assert "max_temperature: 70 -> 66" in r.output and "1 register(s) restored" in r.output
+
+
+def test_cli_calibrate_range_and_direction(tmp_path):
+    import shutil
+    cfg = tmp_path / "robot.yaml"
+    shutil.copy(CONFIG, cfg)
+    # nothing moves in the simulator while recording: the range command refuses to save nonsense
+    r = CliRunner().invoke(main, ["calibrate", "range", "--sim", "--seconds", "0.3", "--yes", "--config", str(cfg)])
+    assert r.exit_code == 2 and "did not move" in r.output
+    r = CliRunner().invoke(main, ["calibrate", "direction", "--sim", "--yes", "--config", str(cfg)])
+    assert r.exit_code == 0, r.output  # every simulated joint moves the configured way: nothing to flip
+    assert "nothing to change" in r.output

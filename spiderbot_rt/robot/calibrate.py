@@ -17,13 +17,17 @@ from .hardware import Robot
 RANGE_MARGIN_RAD = 0.05
 
 
+class CalibrationError(Exception):
+    """Calibration cannot be done as asked (a joint that did not move, a servo that did not answer)."""
+
+
 def zero(robot: Robot, use_homing_offset: bool = False) -> dict[str, JointCalibration]:
     """Counts of every joint in the reference pose become its zero. With ``use_homing_offset`` the ST3215s
     store the zero in their EEPROM homing offset instead (present then reads 2048 in the pose)."""
     state = robot.read()
     missing = [n for n, ok in zip(robot.names, state.responded) if not ok]
     if missing:
-        raise RuntimeError(f"no reply from {', '.join(missing)}")
+        raise CalibrationError(f"no reply from {', '.join(missing)}")
     out = {}
     for i, j in enumerate(robot.joints):
         counts = int(state.counts[i])
@@ -57,7 +61,7 @@ class RangeRecorder:
         out = {}
         for i, name in enumerate(self.robot.names):
             if not (math.isfinite(self.lo[i]) and math.isfinite(self.hi[i])) or self.hi[i] - self.lo[i] < 2 * margin:
-                raise RuntimeError(f"{name} did not move (range {self.lo[i]:.3f}..{self.hi[i]:.3f} rad): "
+                raise CalibrationError(f"{name} did not move (range {self.lo[i]:.3f}..{self.hi[i]:.3f} rad): "
                                    "move every joint through its range")
             out[name] = (round(float(self.lo[i] + margin), 4), round(float(self.hi[i] - margin), 4))
         return out
