@@ -68,13 +68,14 @@ class SimMPU6050:
     def _asleep(self) -> bool:
         return bool(self.regs[R.PWR_MGMT_1] & R.PWR_SLEEP)
 
-    def _sample(self) -> tuple[np.ndarray, np.ndarray]:
+    def _samples(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` samples (raw counts, sensor frame) of the body's current state, each with its own noise."""
         r_wb, omega_b, acc_w = self.body_state()
         f_b = r_wb.T @ (np.asarray(acc_w) - np.array([0.0, 0.0, -R.G]))
         f_s = (self.mounting.T @ f_b / R.G) * self.accel_scale + self.accel_bias_g
         w_s = np.degrees(self.mounting.T @ np.asarray(omega_b)) + self.gyro_bias_dps
-        f_s = f_s + self.rng.normal(0.0, self.accel_noise_g, 3)
-        w_s = w_s + self.rng.normal(0.0, self.gyro_noise_dps, 3)
+        f_s = f_s + self.rng.normal(0.0, self.accel_noise_g, (n, 3))
+        w_s = w_s + self.rng.normal(0.0, self.gyro_noise_dps, (n, 3))
         fs = (self.regs[R.GYRO_CONFIG] >> 3) & 3
         afs = (self.regs[R.ACCEL_CONFIG] >> 3) & 3
         g_lsb = list(R.GYRO_LSB_PER_DPS.values())[fs]
@@ -95,30 +96,34 @@ class SimMPU6050:
         n = (now - self._next_sample_ns) // period + 1
         self._next_sample_ns += n * period
         n = min(n, 200)  # more than the FIFO holds: older samples are overwritten anyway
-        for _ in range(n):
-            if self.faults.frozen:
-                acc, gyr = self._last if hasattr(self, "_last") else self._sample()
-            else:
-                acc, gyr = self._sample()
-                self._last = (acc, gyr)
-            temp = int(round((30.0 - 36.53) * 340))
-            words = [*acc, temp, *gyr]
-            burst = b"".join(int(w & 0xFFFF).to_bytes(2, "big") for w in words)
-            self.regs[R.ACCEL_XOUT_H:R.ACCEL_XOUT_H + 14] = burst
-            self.regs[R.INT_STATUS] |= R.INT_DATA_RDY
-            if self.regs[R.USER_CTRL] & R.USER_FIFO_EN and self.regs[R.FIFO_EN] & R.FIFO_EN_GYRO_ACCEL:
+        if self.faults.frozen and hasattr(self, "_last"):
+            accs, gyrs = np.repeat(self._last[0][None], n, 0), np.repeat(self._last[1][None], n, 0)
+        else:
+            accs, gyrs = self._samples(n)
+            self._last = (accs[-1], gyrs[-1])
+        temp = int(round((30.0 - 36.53) * 340)) & 0xFFFF
+        words = np.empty((n, 7), dtype=np.int64)
+        words[:, 0:3], words[:, 3], words[:, 4:7] = accs, temp, gyrs
+        bursts = (words & 0xFFFF).astype(">u2").tobytes()
+        en = self.regs[R.FIFO_EN]
+        fifo_on = self.regs[R.USER_CTRL] & R.USER_FIFO_EN and en & R.FIFO_EN_GYRO_ACCEL
+        for i in range(n):
+            burst = bursts[14 * i:14 * i + 14]
+            if fifo_on:
                 frame = bytearray()
-                if self.regs[R.FIFO_EN] & 0x08:
+                if en & 0x08:
                     frame += burst[0:6]
-                if self.regs[R.FIFO_EN] & 0x80:
+                if en & 0x80:
                     frame += burst[6:8]
                 for bit, off in ((0x40, 8), (0x20, 10), (0x10, 12)):
-                    if self.regs[R.FIFO_EN] & bit:
+                    if en & bit:
                         frame += burst[off:off + 2]
                 self.fifo += frame
-                if len(self.fifo) > R.FIFO_SIZE:
-                    del self.fifo[:len(self.fifo) - R.FIFO_SIZE]
-                    self.regs[R.INT_STATUS] |= R.INT_FIFO_OFLOW
+        self.regs[R.ACCEL_XOUT_H:R.ACCEL_XOUT_H + 14] = bursts[-14:]
+        self.regs[R.INT_STATUS] |= R.INT_DATA_RDY
+        if len(self.fifo) > R.FIFO_SIZE:
+            del self.fifo[:len(self.fifo) - R.FIFO_SIZE]
+            self.regs[R.INT_STATUS] |= R.INT_FIFO_OFLOW
         count = len(self.fifo)
         self.regs[R.FIFO_COUNTH] = count >> 8
         self.regs[R.FIFO_COUNTH + 1] = count & 0xFF

@@ -52,6 +52,9 @@ class SimServo:
         self._regs_at = [[r for r in self._table.values() if r.address <= a < r.address + r.size]
                          for a in range(self.family.memory_size)]
         self.mem = bytearray(self.family.memory_size)
+        t = self._table
+        self._r_load, self._r_speed, self._r_position = t["present_load"], t["present_speed"], t["present_position"]
+        self._a_overload, self._a_protection_time = t["overload_torque"].address, t["protection_time"].address
         for name, value in model.defaults.items():
             self._poke(self.family.register(name), value)
         self._poke(self.family.register("model_number"), model.model_number)
@@ -166,7 +169,9 @@ class SimServo:
 
     def _update_sensors(self, t_ns: int, dt: float) -> None:
         ph = self.physics
-        if self._torque_on():
+        mem = self.mem
+        torque_on = mem[40] in (1, 128)
+        if torque_on:
             err = self._target_actual - self.actual
             if self.family is STS:
                 span = self.model.position_max + 1
@@ -174,37 +179,37 @@ class SimServo:
             effort = max(-1.0, min(1.0, err * ph.load_per_count_error + ph.external_load))
         else:
             effort = 0.0
-        limit = self.get("torque_limit") / 1000.0 if self.family is STS else 1.0
-        effort = max(-limit, min(limit, effort))
-        self.set("present_load", int(round(effort * 1000)))
-        self.set("present_speed", int(round(self.velocity)))
-        self.set("present_position", self.present_position())
-        self.set("present_voltage", max(0, min(255, int(round(ph.supply_voltage * 10)))))
+        if self.family is STS:
+            limit = int.from_bytes(mem[48:50], "little") / 1000.0
+            effort = max(-limit, min(limit, effort))
+        self._poke(self._r_load, int(round(effort * 1000)))
+        self._poke(self._r_speed, int(round(self.velocity)))
+        self._poke(self._r_position, self.present_position())
+        volts = ph.supply_voltage * 10
+        mem[62] = max(0, min(255, int(round(volts))))
         # first-order thermal model: heats with effort, cools to ambient (time constant 120 s)
         target_c = ph.ambient_c + 40.0 * abs(effort)
         self.temperature += (target_c - self.temperature) * min(1.0, dt / 120.0)
-        self.set("present_temperature", max(0, min(255, int(round(self.temperature)))))
-        self.mem[66] = 1 if abs(self.velocity) > 1.0 else 0
+        mem[63] = max(0, min(255, int(round(self.temperature))))
+        mem[66] = 1 if abs(self.velocity) > 1.0 else 0
         status = 0
-        volts = ph.supply_voltage * 10
-        if volts < self.get("min_voltage") or volts > self.get("max_voltage"):
+        if volts < mem[15] or volts > mem[14]:        # min / max voltage (0.1 V)
             status |= 0x01
-        if self.temperature > self.get("max_temperature"):
+        if self.temperature > mem[13]:                # max temperature
             status |= 0x04
-        overload_pct = self.get("overload_torque") / 100.0
-        if abs(effort) > overload_pct and self._torque_on():
+        if abs(effort) > mem[self._a_overload] / 100.0 and torque_on:
             if self._overload_since is None:
                 self._overload_since = t_ns
-            if t_ns - self._overload_since >= self.get("protection_time") * 10_000_000:
+            if t_ns - self._overload_since >= mem[self._a_protection_time] * 10_000_000:
                 status |= 0x20
         else:
             self._overload_since = None
         status |= self.faults.error_bits
-        self.mem[65] = status
-        if status & self.get("unloading_condition") & ~self.faults.error_bits:
-            self.mem[40] = 0  # protection: the firmware unloads the motor
+        mem[65] = status
+        if status & mem[19] & ~self.faults.error_bits:   # unloading condition
+            mem[40] = 0  # protection: the firmware unloads the motor
         if self.family is STS:
-            self.set("target_position", self.present_position() if not self._torque_on()
+            self.set("target_position", self.present_position() if not torque_on
                      else int(self._wrap(self._target_actual - self._offset())))
 
     # -- memory writes ---------------------------------------------------------------------------
