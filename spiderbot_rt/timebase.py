@@ -32,15 +32,8 @@ class Clock:
         if dt_ns > 0:
             self.sleep_until_ns(self.now_ns() + dt_ns)
 
-    def now_s(self) -> float:
-        return self.now_ns() / NS_PER_S
-
     def parallel(self, fns: Sequence[Callable[[], T]]) -> list[T]:
         raise NotImplementedError
-
-    @property
-    def simulated(self) -> bool:
-        return False
 
 
 class RealClock(Clock):
@@ -75,10 +68,6 @@ class SimClock(Clock):
         self._now = start_ns
         self._local = threading.local()
         self._lock = threading.Lock()
-
-    @property
-    def simulated(self) -> bool:
-        return True
 
     def now_ns(self) -> int:
         branch = getattr(self._local, "t", None)

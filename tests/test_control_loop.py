@@ -191,3 +191,21 @@ def test_targets_clamped_and_rate_limited(rt):
     run_until(rt, 1.0)
     upper = np.array([j.limits[1] for j in rt.robot.joints])
     assert np.allclose(loop.targets, upper)
+
+
+def test_scripted_fall_on_the_world_clock(rt, world):
+    """A push at t = 5 s tips the body over; the loop faults within the tilt window, torque off."""
+    loop = started(rt)
+    t_push = rt.clock.now_ns() / 1e9 + 1.0
+
+    def fall(w):
+        w.body.pitch = math.radians(80)
+        w.body.rate = np.array([0.0, 3.0, 0.0])
+    world.at(t_push, fall)
+    run_until(rt, 0.9)
+    assert loop.state == State.RUNNING
+    run_until(rt, 2.0)
+    assert loop.state == State.FAULT and "tilt" in loop.faults[0]
+    fault_t = next(t.t_ns for t in loop.transitions if t.new == State.FAULT) / 1e9
+    assert 0 < fault_t - t_push < 0.5  # within the tilt ticks plus the filter's settling
+    assert all(s.get("torque_enable") == 0 for s in world.servos.values())

@@ -18,9 +18,9 @@ class SimCpuMeter:
             wire.transmit = self._wrap(wire.transmit)
         imu = world.imu
         for name in ("read_byte_data", "write_byte_data", "read_i2c_block_data", "i2c_rdwr"):
-            setattr(imu, name, self._wrap(getattr(imu, name), sleeps=True))
+            setattr(imu, name, self._wrap(getattr(imu, name)))
 
-    def _wrap(self, fn, sleeps=False):
+    def _wrap(self, fn):
         def wrapped(*a, **kw):
             t0 = time.thread_time_ns()
             try:

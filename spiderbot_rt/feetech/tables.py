@@ -151,12 +151,6 @@ class Family:
         except KeyError:
             raise KeyError(f"{self.name.upper()} servos have no register {name!r}") from None
 
-    def register_at(self, address: int) -> Register | None:
-        for reg in self.table.values():
-            if reg.address == address:
-                return reg
-        return None
-
 
 STS = Family("sts", big_endian=False, table=STS_TABLE, supports_sync_read=True,
              supports_broadcast_ping=True, memory_size=87)

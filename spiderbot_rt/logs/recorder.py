@@ -16,7 +16,7 @@ import time
 import yaml
 from mcap.writer import CompressionType, Writer
 
-from .schemas import PER_TICK, SCHEMAS
+from .schemas import SCHEMAS
 
 log = logging.getLogger("spiderbot.logs")
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..feetech.bus import FeetechBus, GroupRead
 from ..feetech.errors import BusError, FeetechError
-from ..feetech.tables import BROADCAST_ID, MODELS_BY_NUMBER, STS, decode_error_bits
+from ..feetech.tables import BROADCAST_ID, MODELS_BY_NUMBER, STS
 from ..timebase import Clock, RealClock
 from .config import Config, JointConfig
 
@@ -219,6 +219,3 @@ class Robot:
                 "servos": {sid: s.as_dict() for sid, s in bus.stats.items()},
             }
         return out
-
-    def fault_names(self, bits: int) -> list[str]:
-        return decode_error_bits(bits)

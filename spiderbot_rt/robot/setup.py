@@ -7,9 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..feetech.bus import FeetechBus
-from ..feetech.errors import FeetechError
 from ..feetech.scan import Found, scan
-from ..feetech.tables import BAUD_CODES, BAUD_TO_CODE, EEPROM, FACTORY, Model
+from ..feetech.tables import BAUD_CODES, BAUD_TO_CODE, Model
 
 
 class SetupError(Exception):
@@ -106,10 +105,3 @@ def apply_plan(bus: FeetechBus, sid: int, plan) -> None:
         if bus.read(sid, name) != wanted:
             raise SetupError(f"servo {sid}: {name} reads back {bus.read(sid, name)}, wrote {wanted}")
 
-
-def is_eeprom(model: Model, name: str) -> bool:
-    return model.family.register(name).area in (EEPROM, FACTORY)
-
-
-__all__ = ["SetupError", "only_one", "set_id", "set_baud", "setup_joint", "dump", "restore_plan",
-           "apply_plan", "FeetechError"]

@@ -104,10 +104,6 @@ class SimServo:
         # register 7 in 2 us units; documented as not functional on STS, honoured on SCS
         return 0 if self.family is STS else self.mem[7] * 2000
 
-    @property
-    def locked(self) -> bool:
-        return self.get("lock") != 0
-
     # -- motion model ----------------------------------------------------------------------------
     def _offset(self) -> int:
         return self.get("homing_offset") if self.family is STS else 0
