@@ -57,9 +57,17 @@ safety:
   battery_cutoff_v: 6.6   # 2S LiPo, 3.3 V per cell under load
   battery_ticks: 50
   overrun_limit: 10
-  command_timeout_s: 0.5
+  command_timeout_s: 0.5  # PX4's manual-control loss default
+  stop_ramp_s: 0.5        # on a stale command the velocity ramps to zero over this, then the robot stands
   on_shutdown: sit        # sit | torque_off
-  shutdown_s: 2.0
+  shutdown_s: 2.0         # first half stand, second half lower to sit_pose, then torque off
+  sit_pose:               # femurs up: the body settles onto its belly (unlisted joints: default pose)
+    FL_femur: 0.7
+    ML_femur: 0.7
+    RL_femur: 0.7
+    FR_femur: 0.7
+    MR_femur: 0.7
+    RR_femur: 0.7
 
 control:
   rate_hz: 50

@@ -169,7 +169,11 @@ def test_stale_command_stands_and_estop_latches(rt):
     run_until(rt, 0.1)
     assert loop.state == State.RUNNING
     src.command = Command(fresh=False, source="test")
-    run_until(rt, 0.1)
+    run_until(rt, 0.25)  # the velocity ramps down over stop_ramp_s (0.5 s) while the policy brakes
+    assert loop.state == State.RUNNING
+    a, b = loop.builder.c.offsets()["command"]
+    assert 0.05 < loop.last_obs[a] < 0.2
+    run_until(rt, 0.35)
     assert loop.state == State.STAND
     src.command = Command(estop=True, source="test")
     run_until(rt, 0.1)

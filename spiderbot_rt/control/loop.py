@@ -117,6 +117,10 @@ class ControlLoop:
         self._shutdown_t0 = 0
         self._stop = threading.Event()
         self._ready_sent = False
+        self._stop_since = None
+        self._command_vector = np.zeros(3, dtype=np.float32)
+        self._last_walk = np.zeros(3, dtype=np.float32)
+        self._stand_pose = self.default_pose
         self.last_imu = None
         self.last_state = None
         self.last_command = Command()
@@ -182,8 +186,7 @@ class ControlLoop:
         self.last_imu, self.last_state, self.last_command = imu, rs, cmd
         self._handle_command(cmd)
         obs = self.builder.build(imu.gyro, imu.projected_gravity, rs.position, rs.velocity,
-                                 self.last_action, cmd.vector() if self.state == State.RUNNING
-                                 else np.zeros(3, dtype=np.float32))
+                                 self.last_action, self._command_vector)
         action = None
         if self.state == State.RUNNING:
             action = self.policy.act(obs)
@@ -219,12 +222,29 @@ class ControlLoop:
             self.faults.clear()
             self._begin_standup(f"reset from {cmd.source}")
             return
-        if self.state == State.RUNNING and (not cmd.fresh or cmd.mode != "walk"):
+        walk = cmd.fresh and cmd.mode == "walk"
+        self._stand_pose = self.sit_pose if cmd.fresh and cmd.mode == "sit" else self.default_pose
+        if self.state == State.RUNNING:
+            if walk:
+                self._stop_since = None
+                self._command_vector = self._last_walk = cmd.vector()
+                return
+            # stale or told to stop: ramp the velocity command to zero while the policy keeps
+            # walking, so it brakes as it was trained to; then stand
+            now = self.clock.now_ns()
+            if self._stop_since is None:
+                self._stop_since = now
+            left = 1.0 - (now - self._stop_since) / (self.cfg.safety.stop_ramp_s * 1e9)
+            if left > 0:
+                self._command_vector = self._last_walk * np.float32(left)
+                return
+            self._stop_since = None
             self._go(State.STAND, "command stale" if not cmd.fresh else f"mode {cmd.mode}")
-        elif self.state == State.STAND and cmd.fresh and cmd.mode == "walk":
+        elif self.state == State.STAND and walk:
             self.builder.reset()
             self.last_action[:] = 0
             self._go(State.RUNNING, f"walk command from {cmd.source}")
+        self._command_vector = np.zeros(3, dtype=np.float32)
 
     def _check(self, imu, rs, action) -> None:
         if self.state in (State.FAULT, State.ESTOP, State.INIT, State.IMU_CALIBRATION):
@@ -269,10 +289,12 @@ class ControlLoop:
         if st == State.RUNNING and action is not None:
             return self.builder.targets(action, self.default_pose)
         if st == State.STAND:
-            return self.default_pose
+            return self._stand_pose
         if st == State.SHUTDOWN:
-            elapsed = (self.clock.now_ns() - self._shutdown_t0) / 1e9
-            return self.default_pose if elapsed < self.cfg.safety.shutdown_s / 2 else self.sit_pose
+            # first half: stand; second half: a linear ramp down to the sit pose; then torque off
+            half = self.cfg.safety.shutdown_s / 2
+            a = min(1.0, max(0.0, (self.clock.now_ns() - self._shutdown_t0) / 1e9 - half) / half)
+            return self.default_pose + a * (self.sit_pose - self.default_pose)
         return None
 
     # -- running ----------------------------------------------------------------------------------------

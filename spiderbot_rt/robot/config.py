@@ -178,6 +178,7 @@ class SafetyConfig:
     battery_ticks: int = 50
     overrun_limit: int = 10             # consecutive overruns before FAULT
     command_timeout_s: float = 0.5
+    stop_ramp_s: float = 0.5            # velocity command ramp to zero before standing
     on_shutdown: str = "sit"            # sit | torque_off
     shutdown_s: float = 2.0
     sit_pose: dict[str, float] = field(default_factory=dict)
@@ -434,6 +435,7 @@ def _safety(s: _Section, joints: dict[str, JointConfig]) -> SafetyConfig:
         battery_ticks=s.get("battery_ticks", int, d.battery_ticks, _positive),
         overrun_limit=s.get("overrun_limit", int, d.overrun_limit, _positive),
         command_timeout_s=s.get("command_timeout_s", float, d.command_timeout_s, _positive),
+        stop_ramp_s=s.get("stop_ramp_s", float, d.stop_ramp_s, _non_negative),
         on_shutdown=s.get("on_shutdown", str, d.on_shutdown, _one_of("sit", "torque_off")),
         shutdown_s=s.get("shutdown_s", float, d.shutdown_s, _positive),
         sit_pose=sit,
