@@ -77,7 +77,8 @@ control:
 
 teleop:
   enabled: true
-  bind: 127.0.0.1         # any other address needs key_file, or allow_unauthenticated: true
+  bind: ""                # "": loopback, or all interfaces once key_file is set; any other
+                          # address without a key needs allow_unauthenticated: true
   port: 8830
   key_file: ""
 

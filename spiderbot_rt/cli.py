@@ -187,16 +187,20 @@ def servo_read(sid, registers, model_name, port, bus_name, baud, config_path):
 @click.argument("register")
 @click.argument("value", type=int)
 @click.option("--model", "model_name", default=None)
+@click.option("--yes", is_flag=True, help="do not ask")
 @_with_bus_options
-def servo_write(sid, register, value, model_name, port, bus_name, baud, config_path):
+def servo_write(sid, register, value, model_name, yes, port, bus_name, baud, config_path):
     """Write one register by name (EEPROM registers are unlocked and re-locked)."""
     config = _load(config_path)
     model = _model_arg(config, model_name, sid, bus_name)
     with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
         try:
-            model.family.register(register)
+            reg = model.family.register(register)
         except KeyError as e:
             raise click.BadParameter(str(e.args[0]))
+        current = bus.read(sid, register)
+        where = "EEPROM, unlocked and re-locked" if reg.area != "ram" else "RAM"
+        _confirm([f"servo {sid} {register} ({where}): {current} -> {value}"] if current != value else [], yes)
         bus.write(sid, register, value)
         click.echo(f"{register} := {value}")
 
@@ -463,7 +467,9 @@ def replay_policy(file, policy_path, config_path):
     from .logs.replay import metadata, policy_divergence
     config = _load(config_path)
     path = policy_path or metadata(file).get("session", {}).get("policy_file")
-    r = policy_divergence(file, rtm.load_policy(config, path))
+    r = policy_divergence(file, rtm.load_policy(config, path),
+                          progress=lambda i: click.echo(f"\r{i} observations", nl=False, err=True))
+    click.echo("", err=True)
     click.echo(f"{r['steps']} steps; max |diff| {r.get('overall_max', 0):.6f}")
     for j, v in r["max_abs"].items():
         click.echo(f"  {j:10s} max {v:.6f}  mean {r['mean_abs'][j]:.6f}")

@@ -95,7 +95,7 @@ def test_servo_ping_read_write_cli():
     assert "1: model 1295 (sc15)" in r.output and "2: model 777 (st3215)" in r.output and "77: no reply" in r.output
     r = run("read", "2", "present_position", "lock")
     assert r.exit_code == 0 and "present_position (56): 2048" in r.output and "lock (55): 1" in r.output
-    r = run("write", "2", "max_temperature", "60")
+    r = run("write", "2", "max_temperature", "60", "--yes")
     assert r.exit_code == 0 and "max_temperature := 60" in r.output
     r = run("read", "2", "no_such_register")
     assert r.exit_code == 2 and "STS servos have no register 'no_such_register'" in r.output

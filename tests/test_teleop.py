@@ -216,3 +216,12 @@ def test_gamepad_mapping_deadzone_and_deadman():
     assert normalise(0, 0, 255) == pytest.approx(-1.0, abs=0.01)
     assert command_from_axes(0.0, -1.0, 0.5, deadman=True) == (0.5, -0.0, -0.25)
     assert command_from_axes(0.0, -1.0, 0.5, deadman=False) == (0.0, 0.0, 0.0)
+
+
+def test_default_bind_is_loopback_without_key_and_all_interfaces_with_one(key_file):
+    srv = TeleopServer(TeleopConfig(port=0))
+    assert srv.address[0] == "127.0.0.1"
+    srv.sock.close()
+    srv = TeleopServer(TeleopConfig(port=0, key_file=key_file))
+    assert srv.address[0] == "0.0.0.0"
+    srv.sock.close()

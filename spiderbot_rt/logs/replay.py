@@ -53,10 +53,12 @@ def info(path: str) -> dict:
             "messages": dict(counts), "states": states, "faults": faults}
 
 
-def policy_divergence(path: str, policy) -> dict:
+def policy_divergence(path: str, policy, progress=None) -> dict:
     """Feed every logged observation (while the policy was active) to ``policy``; compare actions."""
     diffs = []
-    for _, _, msg in iter_json(path, ["/policy"]):
+    for i, (_, _, msg) in enumerate(iter_json(path, ["/policy"])):
+        if progress and i % 500 == 0:
+            progress(i)
         if not msg.get("active"):
             continue
         obs = np.array(msg["observation"], dtype=np.float32)

@@ -196,7 +196,7 @@ class ControlConfig:
 @dataclass(frozen=True)
 class TeleopConfig:
     enabled: bool = True
-    bind: str = "127.0.0.1"
+    bind: str = ""              # "" = loopback, or all interfaces when a key is configured
     port: int = 8830
     key_file: str = ""
     allow_unauthenticated: bool = False

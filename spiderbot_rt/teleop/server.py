@@ -31,13 +31,15 @@ class TeleopServer:
         self.fallback = fallback
         self.clock_ns = clock_ns
         self.key = load_key(config.key_file) if config.key_file else None
-        if self.key is None and config.bind not in ("127.0.0.1", "::1", "localhost"):
+        # loopback unless a key is configured; anything else without a key needs an explicit opt-in
+        bind = config.bind or ("0.0.0.0" if self.key is not None else "127.0.0.1")
+        if self.key is None and bind not in ("127.0.0.1", "::1", "localhost"):
             if not config.allow_unauthenticated:
-                raise PermissionError(f"teleop bind {config.bind} without a key: set teleop.key_file, or "
+                raise PermissionError(f"teleop bind {bind} without a key: set teleop.key_file, or "
                                       "allow_unauthenticated: true to accept anyone on the network")
-            log.warning("teleop listening on %s WITHOUT authentication", config.bind)
-        self.sock = socket.socket(socket.AF_INET6 if ":" in config.bind else socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((config.bind, config.port))
+            log.warning("teleop listening on %s WITHOUT authentication", bind)
+        self.sock = socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((bind, config.port))
         self.sock.settimeout(0.1)
         self.address = self.sock.getsockname()
         self.rejects: collections.Counter = collections.Counter()
