@@ -267,3 +267,18 @@ def test_motion_is_speed_limited(mixed, clock):
     pos = bus.read(2, "present_position")
     assert 2048 + 250 < pos < 2048 + 350
     assert bus.read(2, "present_speed") > 2000
+
+
+def test_lost_id_change_keeps_the_old_id_locked(mixed):
+    wire, bus = mixed
+    servo = wire.servo(4)
+    original = servo._write_memory
+
+    def refuse_id(address, data):
+        if address == 5:
+            return True  # acknowledged as written, but the firmware kept its ID (a flaky EEPROM)
+        return original(address, data)
+    servo._write_memory = refuse_id
+    with pytest.raises(ServoTimeout, match="keeps ID 4"):
+        bus.write(4, "id", 14)
+    assert servo.servo_id == 4 and servo.get("lock") == 1 and 4 in bus.servos

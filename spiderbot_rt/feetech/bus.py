@@ -269,13 +269,19 @@ class FeetechBus:
         lock = model.family.register("lock")
         self.write_raw(servo_id, lock.address, b"\x00")
         new_id = servo_id
+        unconfirmed = False
         try:
             if name == "id":
+                target = int(value)
                 self._send(protocol.write(servo_id, reg.address, data))
-                new_id = int(value)
-                self._exchange_tail({new_id: 0, servo_id: 0})
-                if new_id != servo_id and servo_id in self.servos:
-                    self.servos[new_id] = self.servos.pop(servo_id)
+                frames, _ = self._exchange_tail({target: 0, servo_id: 0})
+                # the reply comes from the new ID; if it was lost, the new ID must answer a PING
+                if target in frames or self.ping(target) is not None:
+                    new_id = target
+                    if target != servo_id and servo_id in self.servos:
+                        self.servos[target] = self.servos.pop(servo_id)
+                else:
+                    unconfirmed = True  # still the old ID: re-lock it there, then report
             elif name == "baud_rate":
                 self.write_raw(servo_id, reg.address, data)
                 self.set_baud(BAUD_CODES[int(value)])
@@ -285,6 +291,9 @@ class FeetechBus:
                     (self.silent_writes.add if int(value) == 0 else self.silent_writes.discard)(servo_id)
         finally:
             self.write_raw(new_id, lock.address, b"\x01")
+        if unconfirmed:
+            raise ServoTimeout(f"ID change to {value} not confirmed; the servo keeps ID {servo_id}",
+                               servo_id=servo_id)
 
     def _exchange_tail(self, expected: dict[int, int]) -> tuple[dict[int, protocol.Frame], set[int]]:
         """Collect a reply to a packet already sent, accepting any of several IDs (used by ID changes)."""
