@@ -236,8 +236,8 @@ def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no
     config = _load(config_path)
     summary = daemon.run(config, sim=sim, policy_path=policy_path, duration=duration, log_dir=log_dir,
                          record=not no_log, fixed=(vx, vy, wz), teleop=not no_teleop,
-                         status=None if quiet else (lambda loop: click.echo(_status_line(loop), nl=False,
-                                                                           err=True)))
+                         status=None if quiet or not sys.stderr.isatty() else
+                         (lambda loop: click.echo(_status_line(loop), nl=False, err=True)))
     click.echo("", err=True)
     click.echo(daemon.format_summary(summary))
     sys.exit(0 if summary["final_state"] == "SHUTDOWN" and not summary["crashed"] else 1)

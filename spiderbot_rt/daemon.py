@@ -14,7 +14,10 @@ log = logging.getLogger("spiderbot")
 
 def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
         fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None) -> dict:
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    # on a terminal the live status line is redrawn in place: each log line first clears it
+    prefix = "\r\x1b[K" if sys.stderr.isatty() else ""
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=prefix + "%(levelname)s %(name)s: %(message)s")
     from .service.notify import SdNotifier
     from .timebase import RealClock
     clock = clock or RealClock()
