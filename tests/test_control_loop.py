@@ -213,3 +213,19 @@ def test_scripted_fall_on_the_world_clock(rt, world):
     fault_t = next(t.t_ns for t in loop.transitions if t.new == State.FAULT) / 1e9
     assert 0 < fault_t - t_push < 0.5  # within the tilt ticks plus the filter's settling
     assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+
+def test_reset_is_refused_while_a_servo_is_silent(rt, world):
+    loop = started(rt)
+    src = FixedCommand(Command(source="test"))
+    loop.commands = src
+    world.servos["ML_coxa"].faults.no_reply = -1
+    run_until(rt, 0.5)
+    assert loop.state == State.FAULT
+    src.command = Command(reset=True, source="test")
+    run_until(rt, 0.1)
+    assert loop.state == State.FAULT and "reset refused" in loop.faults[-1]
+    assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+    world.servos["ML_coxa"].faults.no_reply = 0
+    run_until(rt, 0.1)
+    assert loop.state in (State.STANDUP, State.RUNNING)

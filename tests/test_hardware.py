@@ -72,3 +72,31 @@ def test_wrong_model_is_named(world, config, clock):
     r = Robot(config.with_ports(world.port_urls()), clock)
     with pytest.raises(RobotError, match=r"FL_coxa \(bus left, ID 1\): found a st3215, expected sc15"):
         r.configure()
+
+
+def test_activate_never_moves_to_a_stale_goal(world, robot, clock):
+    """A goal left from an earlier run must not be what torque-on moves to, even if a goal packet is lost."""
+    servo = world.servos["RL_femur"]
+    servo.set("goal_position", 3500)  # the last target of a previous session
+    servo._target_actual = servo._goal_to_actual(3500)
+    original = servo.handle
+    dropped = {"n": 0}
+
+    def lose_the_sync_write(frame, t):
+        if frame.code == 0x83 and dropped["n"] == 0:
+            dropped["n"] += 1
+            return None  # the SYNC_WRITE of goal := present is corrupted on the wire for this servo
+        return original(frame, t)
+    servo.handle = lose_the_sync_write
+    robot.activate(0.3)
+    clock.advance_ns(10**9)
+    assert dropped["n"] == 1
+    assert servo.actual == pytest.approx(2048, abs=1)  # it held its pose
+    assert servo.get("goal_position") == 2048
+
+
+def test_activate_refuses_without_every_position(world, robot):
+    world.servos["FR_coxa"].faults.no_reply = -1
+    with pytest.raises(RobotError, match="cannot enable torque: no position from FR_coxa"):
+        robot.activate()
+    assert all(s.get("torque_enable") == 0 for s in world.servos.values())

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..feetech.tables import decode_error_bits
-from ..robot.hardware import Robot
+from ..robot.hardware import Robot, RobotError
 from ..timebase import Clock
 from .observation import ObservationBuilder
 from .policy import Policy
@@ -219,8 +219,13 @@ class ControlLoop:
             self._go(State.ESTOP, f"e-stop from {cmd.source}")
             return
         if cmd.reset and self.state in (State.ESTOP, State.FAULT) and not cmd.estop:
-            self.faults.clear()
-            self._begin_standup(f"reset from {cmd.source}")
+            try:
+                self._begin_standup(f"reset from {cmd.source}")
+                self.faults.clear()
+            except RobotError as e:  # e.g. a servo still silent: stay latched, say why
+                self.robot.deactivate()
+                self.state = State.ESTOP if self.state == State.ESTOP else State.FAULT
+                self.faults.append(f"reset refused: {e}")
             return
         walk = cmd.fresh and cmd.mode == "walk"
         self._stand_pose = self.sit_pose if cmd.fresh and cmd.mode == "sit" else self.default_pose

@@ -100,14 +100,24 @@ class Robot:
         return problems
 
     def activate(self, torque_limit: float = 1.0) -> None:
-        """Torque on, holding the present pose: goal := present first, so nothing jumps."""
+        """Torque on, holding the present pose. A servo's goal register still holds its last target from
+        an earlier run, so goal := present is written first, read back, and only then torque goes on;
+        a servo that cannot be brought to that state stops the activation (torque stays off)."""
         state = self.read()
+        for _ in range(2):
+            if state.responded.all():
+                break
+            state = self.read()
+        missing = [n for n, ok in zip(self.names, state.responded) if not ok]
+        if missing:
+            raise RobotError(f"cannot enable torque: no position from {', '.join(missing)}")
         for name, bus in self.buses.items():
-            goals = {}
-            for i, j in self._by_bus[name]:
-                if state.responded[i]:
-                    goals[j.id] = int(state.counts[i])
-            bus.sync_write("goal_position", goals)
+            goals = {j.id: int(state.counts[i]) for i, j in self._by_bus[name]}
+            bus.sync_write("goal_position", goals)  # no reply: read back
+            seen = bus.read_group(["goal_position"]).values
+            for sid, goal in goals.items():
+                if seen.get(sid, {}).get("goal_position") != goal:
+                    bus.write(sid, "goal_position", goal)  # acknowledged write, retried by the bus
         self.set_torque_limit(torque_limit)
         for bus in self.buses.values():
             bus.write_raw(BROADCAST_ID, 40, b"\x01")  # torque_enable is register 40 on both families
