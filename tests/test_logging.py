@@ -40,6 +40,9 @@ def test_message_counts_match_tick_count(config, clock, world, tmp_path):
     assert info["messages"]["/servo_health"] >= loop.tick // 10 - 1
     meta = replay.metadata(path)
     assert "joint_names" in meta["policy"] and "yaml" in meta["config"]
+    js = next(m for _, _, m in replay.iter_json(path, ["/joint_states"]))
+    assert set(js) >= {"timestamp", "name", "position", "velocity", "load", "counts"}
+    assert len(js["name"]) == len(js["position"]) == len(js["load"]) == 12
 
 
 def test_replay_policy_zero_divergence_and_perturbed_nonzero(config, clock, world, tmp_path):

@@ -87,6 +87,7 @@ class Recorder:
                imu.accel.copy(), imu.gyro.copy(), imu.temperature_c, imu.projected_gravity.copy(), imu.healthy,
                imu.reason, imu.samples,
                rs.position.copy(), rs.velocity.copy(), rs.counts.copy(), rs.responded.copy(),
+               [h.load for h in rs.health.values()],
                cmd.vx, cmd.vy, cmd.wz, cmd.mode, cmd.source, cmd.sequence, cmd.fresh,
                loop.last_obs.copy(), loop.last_raw_action.copy(), loop.inference_ns, loop.state.value,
                loop.targets.copy())
@@ -184,13 +185,14 @@ class Recorder:
         kind, t = item[0], item[1]
         if kind == "tick":
             (_, t, tick, sched, actual, phases, overruns, acc, gyr, temp, grav, healthy, reason, samples,
-             pos, vel, counts, responded, vx, vy, wz, mode, source, seq, fresh, obs, action, inf_ns,
+             pos, vel, counts, responded, load, vx, vy, wz, mode, source, seq, fresh, obs, action, inf_ns,
              state, targets) = item
             self._write("/imu", t, {"accel": _lst(acc), "gyro": _lst(gyr), "temperature": temp,
                                     "projected_gravity": _lst(grav), "healthy": healthy, "reason": reason,
                                     "samples": samples})
             self._write("/joint_states", t, {"name": self._joint_names, "position": _lst(pos),
-                                             "velocity": _lst(vel), "counts": [int(c) for c in counts],
+                                             "velocity": _lst(vel), "load": _lst(load),
+                                             "counts": [int(c) for c in counts],
                                              "responded": [bool(r) for r in responded]})
             self._write("/command", t, {"vx": vx, "vy": vy, "wz": wz, "mode": mode, "source": source,
                                         "sequence": seq, "fresh": fresh, "tick": tick})
