@@ -229,3 +229,25 @@ def test_reset_is_refused_while_a_servo_is_silent(rt, world):
     world.servos["ML_coxa"].faults.no_reply = 0
     run_until(rt, 0.1)
     assert loop.state in (State.STANDUP, State.RUNNING)
+
+
+def test_estop_during_shutdown_drops_torque_and_still_finishes(rt, world):
+    loop = started(rt)
+    src = FixedCommand(Command(source="test"))
+    loop.commands = src
+    loop.request_stop()
+    loop._begin_shutdown()
+    src.command = Command(estop=True, source="test")  # the operator hits e-stop while it sits down
+    run_until(rt, 0.1)
+    assert loop.state == State.SHUTDOWN
+    assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+    assert rt.clock.now_ns() - loop._shutdown_t0 >= rt.config.safety.shutdown_s * 1e9  # nothing left to ramp
+
+
+def test_estop_held_while_stopping_does_not_loop(rt):
+    """The run loop ends even when e-stop is latched and a stop is requested (SIGTERM)."""
+    rt.loop.commands = FixedCommand(Command(estop=True, source="test"))
+    rt.loop.run(duration_s=5.0)
+    assert rt.loop.state == State.SHUTDOWN
+    states = [t.new for t in rt.loop.transitions]
+    assert states.count(State.SHUTDOWN) == 1

@@ -215,6 +215,12 @@ class ControlLoop:
         return reading
 
     def _handle_command(self, cmd: Command) -> None:
+        if self.state == State.SHUTDOWN:
+            if cmd.estop and self.robot.active:  # stopping already: an e-stop only drops torque now
+                self.robot.deactivate()
+                self.faults.append(f"e-stop from {cmd.source} during shutdown")
+                self._shutdown_t0 -= int(self.cfg.safety.shutdown_s * 1e9)
+            return
         if cmd.estop and self.state != State.ESTOP:
             self._go(State.ESTOP, f"e-stop from {cmd.source}")
             return
