@@ -10,7 +10,7 @@ import threading
 
 import click
 
-from .robot.yamlsrc import ConfigError
+from .yamlsrc import ConfigError
 
 
 def _load(config_path: str | None):

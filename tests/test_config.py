@@ -3,7 +3,7 @@
 import pytest
 
 from spiderbot_rt.robot.config import JOINT_NAMES, load_config
-from spiderbot_rt.robot.yamlsrc import ConfigError
+from spiderbot_rt.yamlsrc import ConfigError
 
 from conftest import CONFIG
 

@@ -215,7 +215,7 @@ def test_malformed_imu_calibration_file_is_named(world, config, clock, tmp_path)
     p = tmp_path / "imu_cal.yaml"
     p.write_text("accel_offset: [0, 0]\n")
     dev = MPU6050(world.imu, config.imu, clock)
-    from spiderbot_rt.robot.yamlsrc import ConfigError
+    from spiderbot_rt.yamlsrc import ConfigError
     with pytest.raises(ConfigError, match="imu_cal.yaml:1: accel_offset: expected"):
         dev.start(str(p))
 

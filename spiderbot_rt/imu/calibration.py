@@ -46,9 +46,8 @@ def load(path: str):
     """(offset, scale) or None when there is no file; a malformed file is an error naming it."""
     if not path or not os.path.exists(path):
         return None
-    from ..robot.config import _Section
-    from ..robot.yamlsrc import load_yaml
-    root = _Section(load_yaml(path), "", path)
+    from ..yamlsrc import Section, load_yaml
+    root = Section(load_yaml(path), "", path)
     out = []
     for key, default in (("accel_offset", [0, 0, 0]), ("accel_scale", [1, 1, 1])):
         v = root.get(key, list, default)

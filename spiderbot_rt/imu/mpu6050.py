@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..robot.config import ImuConfig
 from ..timebase import Clock
 from . import registers as R
 from .attitude import MahonyFilter
@@ -69,7 +68,8 @@ def errno_name(e: int) -> str:
 
 
 class MPU6050:
-    def __init__(self, bus, config: ImuConfig, clock: Clock):
+    def __init__(self, bus, config, clock: Clock):
+        """``config`` has the fields of the robot description's ``imu`` section (robot.config.ImuConfig)."""
         self.bus = bus
         self.cfg = config
         self.clock = clock

@@ -15,8 +15,8 @@ import tempfile
 
 import yaml
 
-from .config import Config, JointConfig, _Section
-from .yamlsrc import ConfigError, load_yaml
+from ..yamlsrc import ConfigError, Section, load_yaml
+from .config import Config, JointConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,7 +30,7 @@ class JointCalibration:
 def load_calibration(path: str) -> dict[str, JointCalibration]:
     if not path or not os.path.exists(path):
         return {}
-    root = _Section(load_yaml(path), "", path)
+    root = Section(load_yaml(path), "", path)
     joints = root.section("joints")
     out = {}
     for name in joints.node:

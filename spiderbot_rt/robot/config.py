@@ -12,79 +12,9 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from ..feetech.tables import BAUD_CODES, MAX_ID, Model, model_by_name
-from .yamlsrc import ConfigError, Node, load_yaml
+from ..yamlsrc import ConfigError, Section, load_yaml
 
-_REQUIRED = object()
 JOINT_NAMES = tuple(f"{leg}_{part}" for leg in ("FL", "ML", "RL", "FR", "MR", "RR") for part in ("coxa", "femur"))
-
-
-class _Section:
-    """Typed access to one mapping, with the dotted key path for errors and unknown-key detection."""
-
-    def __init__(self, node: Any, prefix: str, path: str):
-        if node is None:
-            node = Node()
-            node.key_lines = {}
-        if not isinstance(node, dict):
-            raise ConfigError(path, getattr(node, "line", None), prefix or "<root>", "expected a mapping")
-        self.node, self.prefix, self.path = node, prefix, path
-        self.used: set[str] = set()
-
-    def key(self, k: str) -> str:
-        return f"{self.prefix}.{k}" if self.prefix else k
-
-    def line(self, k: str | None = None) -> int | None:
-        if isinstance(self.node, Node):
-            return self.node.line_of(k) if k else self.node.line
-        return None
-
-    def error(self, k: str | None, problem: str) -> ConfigError:
-        return ConfigError(self.path, self.line(k), self.key(k) if k else (self.prefix or "<root>"), problem)
-
-    def get(self, k: str, kind: type | tuple, default: Any = _REQUIRED,
-            check: Callable[[Any], str | None] | None = None) -> Any:
-        self.used.add(k)
-        if k not in self.node or self.node[k] is None:
-            if default is _REQUIRED:
-                raise self.error(None, f"missing required key {k!r}") if k not in self.node else \
-                    self.error(k, "must not be empty")
-            return default
-        v = self.node[k]
-        if kind is float and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if isinstance(v, bool) and bool not in kinds:
-            raise self.error(k, f"expected {_kind_name(kind)}, got {v!r}")
-        if not isinstance(v, kinds):
-            raise self.error(k, f"expected {_kind_name(kind)}, got {type(v).__name__} {v!r}")
-        if isinstance(v, float) and not math.isfinite(v):
-            raise self.error(k, f"must be finite, got {v!r}")
-        if check is not None:
-            problem = check(v)
-            if problem:
-                raise self.error(k, problem)
-        return v
-
-    def section(self, k: str, required: bool = False) -> "_Section":
-        self.used.add(k)
-        if k not in self.node and required:
-            raise self.error(None, f"missing required section {k!r}")
-        return _Section(self.node.get(k), self.key(k), self.path)
-
-    def items(self):
-        return self.node.items()
-
-    def finish(self) -> None:
-        unknown = [k for k in self.node if k not in self.used]
-        if unknown:
-            raise self.error(unknown[0], "unknown key (check spelling; see config/spiderbot.yaml)")
-
-
-def _kind_name(kind) -> str:
-    kinds = kind if isinstance(kind, tuple) else (kind,)
-    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false", list: "a list",
-             dict: "a mapping"}
-    return " or ".join(names.get(k, k.__name__) for k in kinds)
 
 
 def _positive(v) -> str | None:
@@ -267,7 +197,7 @@ class Config:
 
 
 def load_config(path: str, text: str | None = None) -> Config:
-    root = _Section(load_yaml(path, text), "", path)
+    root = Section(load_yaml(path, text), "", path)
     root.get("robot", str, "spiderbot")
     buses = _buses(root.section("buses", required=True))
     joints = _joints(root.section("joints", required=True), buses)
@@ -288,7 +218,7 @@ def load_config(path: str, text: str | None = None) -> Config:
     return cfg
 
 
-def _buses(s: _Section) -> dict[str, BusConfig]:
+def _buses(s: Section) -> dict[str, BusConfig]:
     out = {}
     if not s.node:
         raise s.error(None, "at least one bus is required")
@@ -305,7 +235,7 @@ def _buses(s: _Section) -> dict[str, BusConfig]:
     return out
 
 
-def _joints(s: _Section, buses: dict[str, BusConfig]) -> dict[str, JointConfig]:
+def _joints(s: Section, buses: dict[str, BusConfig]) -> dict[str, JointConfig]:
     out: dict[str, JointConfig] = {}
     seen: dict[tuple[str, int], str] = {}
     for name in s.node:
@@ -344,7 +274,7 @@ def _joints(s: _Section, buses: dict[str, BusConfig]) -> dict[str, JointConfig]:
     return out
 
 
-def _imu(s: _Section) -> ImuConfig:
+def _imu(s: Section) -> ImuConfig:
     d = ImuConfig()
     mounting = s.get("mounting", list, None)
     m = d.mounting
@@ -390,7 +320,7 @@ def _rotation_problem(m) -> str | None:
     return None
 
 
-def _policy(s: _Section, joints: dict[str, JointConfig]) -> PolicyConfig:
+def _policy(s: Section, joints: dict[str, JointConfig]) -> PolicyConfig:
     passive = []
     pj = s.section("passive_joints")
     for name in pj.node:
@@ -414,7 +344,7 @@ def _policy(s: _Section, joints: dict[str, JointConfig]) -> PolicyConfig:
     return cfg
 
 
-def _safety(s: _Section, joints: dict[str, JointConfig]) -> SafetyConfig:
+def _safety(s: Section, joints: dict[str, JointConfig]) -> SafetyConfig:
     d = SafetyConfig()
     sit = {}
     sit_s = s.section("sit_pose")
@@ -444,7 +374,7 @@ def _safety(s: _Section, joints: dict[str, JointConfig]) -> SafetyConfig:
     return cfg
 
 
-def _control(s: _Section) -> ControlConfig:
+def _control(s: Section) -> ControlConfig:
     aff = s.get("cpu_affinity", list, [])
     if not all(isinstance(c, int) and c >= 0 for c in aff):
         raise s.error("cpu_affinity", "expected a list of CPU numbers")
@@ -458,7 +388,7 @@ def _control(s: _Section) -> ControlConfig:
     return cfg
 
 
-def _teleop(s: _Section) -> TeleopConfig:
+def _teleop(s: Section) -> TeleopConfig:
     d = TeleopConfig()
     cfg = TeleopConfig(
         enabled=s.get("enabled", bool, d.enabled),
@@ -473,7 +403,7 @@ def _teleop(s: _Section) -> TeleopConfig:
     return cfg
 
 
-def _logging(s: _Section) -> LoggingConfig:
+def _logging(s: Section) -> LoggingConfig:
     d = LoggingConfig()
     cfg = LoggingConfig(
         dir=s.get("dir", str, d.dir),
@@ -488,7 +418,7 @@ def _logging(s: _Section) -> LoggingConfig:
     return cfg
 
 
-def _sim(s: _Section) -> SimConfig:
+def _sim(s: Section) -> SimConfig:
     d = SimConfig()
     bias = s.get("imu_gyro_bias_dps", list, list(d.imu_gyro_bias_dps))
     if len(bias) != 3 or not all(isinstance(b, (int, float)) for b in bias):
