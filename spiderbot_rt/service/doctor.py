@@ -28,11 +28,14 @@ def _ports(config, sim: bool) -> list[Check]:
     out = []
     for name, bus in config.buses.items():
         port = bus.port
-        if port.startswith("sim://"):
-            from ..sim.port import registered_buses
-            ok = port[6:] in registered_buses()
-            out.append(Check(f"port {name}", PASS if ok else FAIL,
-                             f"{port} (simulated)" if ok else f"{port}: no simulated bus (use --sim)"))
+        if "://" in port:  # a pyserial URL (sim://, socket://, ...): can it be opened?
+            import serial
+            try:
+                serial.serial_for_url(port, baudrate=bus.baud).close()
+                out.append(Check(f"port {name}", PASS, port))
+            except (serial.SerialException, ValueError, OSError) as e:
+                hint = " (use --sim)" if port.startswith("sim://") else ""
+                out.append(Check(f"port {name}", FAIL, f"{port}: {e}{hint}"))
         elif not os.path.exists(port):
             out.append(Check(f"port {name}", FAIL, f"{port} does not exist (board unplugged? udev rules "
                                                    "installed? see firmware_notes/uno-q-setup.md)"))
