@@ -144,7 +144,7 @@ def test_servo_fault_bits(rt, world, bits, name):
 
 def test_low_battery_faults(rt, world):
     loop = started(rt)
-    world.battery.offset_v = 2.0  # 8.2 V pack sags to ~6.1 V
+    world.sag(2.0)  # the 8.2 V pack sags to about 6.1 V
     run_until(rt, 3.0)
     assert loop.state == State.FAULT and "battery" in loop.faults[0]
 

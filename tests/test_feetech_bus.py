@@ -146,7 +146,7 @@ def test_scs_firmware_ignores_sync_read(clock):
 def test_partial_sync_read_keeps_good_replies_and_retries_only_missing(mixed):
     wire, bus = mixed
     tap = Tap(wire)
-    wire.servo(4).faults.no_reply = 1
+    wire.servo(4).inject(no_reply=1)
     g = bus.read_group(["present_position"], [2, 4, 6])
     assert set(g.values) == {2, 4, 6} and not g.missing
     syncs = [p for p in tap.packets if p[4] == protocol.Instruction.SYNC_READ]
@@ -168,14 +168,14 @@ def test_missing_servo_costs_a_derived_timeout_not_34ms(mixed, clock):
 
 def test_corrupted_reply_is_counted_and_retried(mixed):
     wire, bus = mixed
-    wire.servo(3).faults.corrupt_reply = 1
+    wire.servo(3).inject(corrupt=1)
     assert bus.read(3, "present_position") == 512
     assert bus.stats[3].checksum_errors == 1 and bus.stats[3].retries == 1
 
 
 def test_truncated_reply_times_out_then_retries(mixed):
     wire, bus = mixed
-    wire.servo(2).faults.truncate_reply = -1
+    wire.servo(2).inject(truncate=-1)
     with pytest.raises(ServoTimeout) as e:
         bus.read(2, "present_position")
     assert e.value.servo_id == 2 and bus.stats[2].timeouts == 3
@@ -198,7 +198,7 @@ def test_voltage_sag_sets_voltage_bit(mixed):
 
 def test_duplicate_ids_collide(mixed):
     wire, bus = mixed
-    wire.add(SimServo(ST3215, 2, position=100))  # a second fresh servo with the same ID
+    wire.duplicate(2)  # a second fresh servo with the same ID
     with pytest.raises(ServoTimeout):
         bus.read(2, "present_position")
     assert bus.stats[2].checksum_errors + bus.stats[2].timeouts == 3
@@ -206,7 +206,7 @@ def test_duplicate_ids_collide(mixed):
 
 def test_wrong_baud_servo_is_silent(mixed):
     wire, bus = mixed
-    wire.servo(4).mem[6] = 4  # servo left at 115200
+    wire.servo(4).wrong_baud(115_200)  # servo left at 115200
     assert bus.ping(4) is None
     bus.set_baud(115_200)
     assert bus.ping(4) == 0

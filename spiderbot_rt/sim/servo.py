@@ -100,6 +100,23 @@ class SimServo:
     def baud(self) -> int:
         return BAUD_CODES.get(self.mem[6], 0)
 
+    # -- fault injection ------------------------------------------------------------------------------
+    def inject(self, *, no_reply: int = 0, corrupt: int = 0, truncate: int = 0, error_bits: int | None = None) -> None:
+        """Faults on the next N replies (-1: until cleared): no reply, a corrupted byte, a reply cut
+        short; ``error_bits`` are ORed into every status byte until set back to 0."""
+        self.faults.no_reply = no_reply or self.faults.no_reply
+        self.faults.corrupt_reply = corrupt or self.faults.corrupt_reply
+        self.faults.truncate_reply = truncate or self.faults.truncate_reply
+        if error_bits is not None:
+            self.faults.error_bits = error_bits
+
+    def clear_faults(self) -> None:
+        self.faults = InjectedFaults()
+
+    def wrong_baud(self, baud: int) -> None:
+        """The servo was left at another baud (as if set up elsewhere): it hears only that baud."""
+        self.mem[6] = _baud_code(baud)
+
     def return_delay_ns(self) -> int:
         # register 7 in 2 us units; documented as not functional on STS, honoured on SCS
         return 0 if self.family is STS else self.mem[7] * 2000

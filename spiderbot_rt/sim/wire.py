@@ -52,6 +52,13 @@ class SimWire:
         self.servos.append(servo)
         return servo
 
+    def duplicate(self, servo_id: int, position: float | None = None) -> SimServo:
+        """Fault: a second servo of the same model answering to ``servo_id`` (two fresh servos on a bus)."""
+        original = self.servo(servo_id)
+        twin = SimServo(original.model, servo_id, baud=original.baud,
+                        position=original.actual + 500 if position is None else position)
+        return self.add(twin)
+
     def servo(self, servo_id: int) -> SimServo:
         for s in self.servos:
             if s.servo_id == servo_id:

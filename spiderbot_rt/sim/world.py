@@ -98,6 +98,10 @@ class SimWorld:
         self.update()
         return self.body.rotation(), self.body.rate, self.body.lin_acc
 
+    def sag(self, volts: float) -> None:
+        """Fault: the battery's terminal voltage drops by ``volts`` (a failing cell, a long cable)."""
+        self.battery.offset_v = volts
+
     def port_urls(self) -> dict[str, str]:
         return {name: f"sim://{name}" for name in self.wires}
 
