@@ -62,15 +62,19 @@ def _wait_for_signal() -> None:
 
 @main.command("sim-bus")
 @config_option
-def sim_bus(config_path):
+@click.option("--bus", "only", multiple=True, help="serve only this bus (repeatable; default all)")
+def sim_bus(config_path, only):
     """Serve the simulated buses on pseudo-terminals: prints '<bus> <pty>' per bus, serves until SIGINT."""
     from .sim.pty_server import PtyBus
     from .sim.world import SimWorld
     from .timebase import RealClock
     config = _load(config_path)
     world = SimWorld(config, RealClock(), register=False)
+    unknown = [b for b in only if b not in world.wires]
+    if unknown:
+        raise click.BadParameter(f"no bus {unknown[0]!r} ({', '.join(world.wires)})", param_hint="--bus")
     servers = [PtyBus(name, wire, config.buses[name].baud, world.clock).start()
-               for name, wire in world.wires.items()]
+               for name, wire in world.wires.items() if not only or name in only]
     for s in servers:
         click.echo(f"{s.name} {s.path}")
     sys.stdout.flush()

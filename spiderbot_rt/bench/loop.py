@@ -124,24 +124,27 @@ def _cpu_by_phase(config, seconds: float) -> dict:
 
 
 class PtyBuses:
-    """The simulated servo buses in a separate process (``spiderbot-rt sim-bus``) on pseudo-terminals,
-    so that in real time the emulator does not share the daemon's interpreter lock, as real servos
-    don't. The daemon then drives real file descriptors through pyserial."""
+    """The simulated servo buses in separate processes (``spiderbot-rt sim-bus --bus NAME``, one per
+    bus) on pseudo-terminals, so that in real time the emulators share neither the daemon's interpreter
+    lock nor each other's, as real servos don't. The daemon drives real file descriptors via pyserial."""
 
-    def __init__(self, config_path: str):
+    def __init__(self, config_path: str, buses):
         import subprocess
         import sys
-        self.proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "sim-bus", "--config",
-                                      config_path], stdout=subprocess.PIPE, text=True)
+        self.procs = []
         self.ports = {}
-        for _ in range(2):
-            line = self.proc.stdout.readline().split()
+        for bus in buses:
+            p = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "sim-bus", "--config", config_path,
+                                  "--bus", bus], stdout=subprocess.PIPE, text=True)
+            self.procs.append(p)
+            line = p.stdout.readline().split()
             if len(line) == 2:
                 self.ports[line[0]] = line[1]
 
     def close(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=10)
+        for p in self.procs:
+            p.terminate()
+            p.wait(timeout=10)
 
 
 def _realtime(config, rate_hz: float, seconds: float, ports: dict) -> dict:
@@ -191,7 +194,7 @@ def run(config, seconds: float = 10.0) -> dict:
     out["imu_i2c_ms_at_limit"] = imu_i2c_s(cfg, limit) * 1e3
     sustained = 0.0
     sweep = []
-    buses = PtyBuses(config.path)
+    buses = PtyBuses(config.path, list(config.buses))
     try:
         out["realtime_50hz"] = _realtime(cfg, 50.0, seconds, buses.ports)
         for frac in (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0):
