@@ -8,7 +8,8 @@ the box. It holds the stand pose when the command is zero and steps a tripod gai
 * phase: an oscillator whose state is the previous raw action of the FL leg (coxa ~ cos, femur ~ sin),
   read back through the ``actions`` observation term, normalised and rotated by one step per tick;
 * amplitude gate g = clip(|command| / 0.1, 0, 1): zero command -> zero action -> default pose;
-* coxa of leg i: tripod sign s_i * cos(phase) * (vx term + side * wz term); femur: s_i * g * sin(phase).
+* coxa of leg i: -s_i * cos(phase) * (vx term + side * wz term) (FL: -g * cos(phase), it carries the
+  phase); femur: s_i * g * sin(phase). A leg swings forward while lifted and back in stance.
 
 Usage: python tools/make_demo_policy.py [OUT.onnx]   (needs the ``onnx`` package: pip install onnx)
 """
@@ -39,7 +40,7 @@ ACTION_SCALE = 0.5
 def build() -> onnx.ModelProto:
     fl_c, fl_f = JOINTS.index("FL_coxa"), JOINTS.index("FL_femur")
     sel = np.zeros((OBS_DIM, 2), np.float32)      # obs -> (p, q) = last FL action / amplitude
-    sel[ACT0 + fl_c, 0] = 1.0 / A_COXA
+    sel[ACT0 + fl_c, 0] = -1.0 / A_COXA  # FL coxa carries -A*g*cos(phase), like its tripod group
     sel[ACT0 + fl_f, 1] = 1.0 / B_FEMUR
     seed = np.array([[1e-3, 0.0]], np.float32)    # restarts the oscillator from rest
     rot = np.array([[math.cos(OMEGA), math.sin(OMEGA)], [-math.sin(OMEGA), math.cos(OMEGA)]], np.float32)
@@ -53,7 +54,7 @@ def build() -> onnx.ModelProto:
         s = TRIPOD[leg]
         femur_gain[0, f] = s * B_FEMUR
         if leg == "FL":
-            fl_coxa_gain[0, c] = A_COXA  # the phase carrier: amplitude g only
+            fl_coxa_gain[0, c] = -A_COXA  # the phase carrier: amplitude g only, sign of its group
         else:
             w_coxa[0, c] = -s * A_COXA / 0.5             # vx: stance legs sweep back
             w_coxa[2, c] = -s * SIDE[leg] * A_COXA / 0.5  # wz: the sides sweep opposite
