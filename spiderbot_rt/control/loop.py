@@ -108,6 +108,7 @@ class ControlLoop:
         self.transitions: list[Transition] = []
         self.faults: list[str] = []
         self.monitor = Monitor()
+        self._servo_keys = [f"servo:{n}" for n in robot.names]
         self.stats = LoopStats()
         self.last_action = np.zeros(policy.contract.act_dim, dtype=np.float32)
         self.targets = np.zeros(n)
@@ -272,12 +273,13 @@ class ControlLoop:
             return self.fault(f"tilt {tilt:.0f} deg > {s.max_tilt_deg:g} for {s.tilt_ticks} ticks")
         if m.check("imu", not imu.healthy, s.tilt_ticks):
             return self.fault(f"IMU unhealthy: {imu.reason}")
-        for i, name in enumerate(self.robot.names):
-            if m.check(f"servo:{name}", not rs.responded[i], s.unresponsive_ticks):
-                return self.fault(f"servo {name} unresponsive for {s.unresponsive_ticks} ticks")
-            bits = [b for b in decode_error_bits(int(rs.error_bits[i])) if b in s.fault_bits]
-            if bits:
-                return self.fault(f"servo {name} reports {', '.join(bits)}")
+        for i, key in enumerate(self._servo_keys):
+            if m.check(key, not rs.responded[i], s.unresponsive_ticks):
+                return self.fault(f"servo {self.robot.names[i]} unresponsive for {s.unresponsive_ticks} ticks")
+            if rs.error_bits[i]:
+                bits = [b for b in decode_error_bits(int(rs.error_bits[i])) if b in s.fault_bits]
+                if bits:
+                    return self.fault(f"servo {self.robot.names[i]} reports {', '.join(bits)}")
         volts = [h.voltage for h in rs.health.values() if math.isfinite(h.voltage)]
         if volts:
             self.battery_v = min(volts)
