@@ -931,7 +931,8 @@ def calibrate_range(config_path, sim, seconds, margin, yes):
 @config_option
 @click.option("--sim", is_flag=True)
 @click.option("--step", type=float, default=0.1, help="rad")
-@click.option("--yes", is_flag=True, help="accept the measured sign without asking (sim/testing)")
+@click.option("--yes", is_flag=True, help="do not ask: only checks that each joint moves (the encoder always "
+              "agrees with the command, so only a person can see the sign is wrong)")
 def calibrate_direction(config_path, sim, step, yes):
     """Nudge each joint +step (low torque) and confirm it moved the policy's positive way."""
     import time as _t
@@ -942,8 +943,11 @@ def calibrate_direction(config_path, sim, step, yes):
     try:
         for j in robot.joints:
             moved = cal.nudge(robot, j.name, step, settle=lambda: robot.clock.sleep_ns(400_000_000))
+            if abs(moved) < step / 4:
+                raise cal.CalibrationError(f"{j.name} moved only {moved:+.3f} rad of {step} (blocked? torque "
+                                           "limit too low? not powered?)")
             if yes:
-                ok = moved > 0
+                ok = True
             else:
                 hint = "coxa: positive = leg swings forward (counter-clockwise seen from above)" \
                     if "coxa" in j.name else "femur: positive = foot lifts"
