@@ -76,3 +76,50 @@ def test_tables_match_the_notes():
 def test_error_bits_decode():
     assert decode_error_bits(0x25) == ["voltage", "overheat", "overload"]
     assert decode_error_bits(0x40) == ["reserved(0x40)"]
+
+
+def test_parser_never_raises_and_always_progresses_on_garbage():
+    import random
+    rng = random.Random(5)
+    frames = 0
+    for _ in range(3000):
+        buf = bytes(rng.choice([0xFF, 0xFE, 0x00, rng.randrange(256)]) for _ in range(rng.randrange(0, 40)))
+        if rng.random() < 0.3:
+            buf += protocol.status_packet(rng.randrange(0, 253), 0, bytes(rng.randrange(256) for _ in range(4)))
+        pos = 0
+        while pos < len(buf):
+            r = protocol.parse_frame(buf, pos)
+            if r.frame is None and not r.bad_checksum:
+                break
+            assert r.consumed > 0
+            pos += r.consumed
+            frames += r.frame is not None
+    assert frames > 500  # the embedded valid packets are found
+
+
+def test_bus_survives_random_line_noise(clock):
+    import random
+    from spiderbot_rt.feetech.bus import FeetechBus
+    from spiderbot_rt.feetech.errors import ServoTimeout
+    from spiderbot_rt.sim.port import register_bus, unregister_bus
+    from spiderbot_rt.sim.servo import SimServo
+    from spiderbot_rt.sim.wire import SimWire
+    wire = SimWire([SimServo(ST3215, 2), SimServo(SC15, 3)])
+    register_bus("noisy", wire, clock)
+    bus = FeetechBus.open("sim://noisy", servos={2: ST3215, 3: SC15})
+    rng = random.Random(9)
+    ok = 0
+    try:
+        for _ in range(300):
+            wire.faults.noise_bytes = rng.randrange(0, 12)
+            wire.servo(2).inject(corrupt=rng.random() < 0.2)
+            try:
+                g = bus.read_group(["present_position"])
+                ok += len(g.values)
+                for sid, v in g.values.items():
+                    assert v["present_position"] == (2048 if sid == 2 else 512)  # never a wrong value
+            except ServoTimeout:
+                pass
+    finally:
+        unregister_bus("noisy")
+    assert ok > 400
