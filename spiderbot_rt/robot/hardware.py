@@ -172,6 +172,7 @@ class Robot:
         for i, j in enumerate(self.joints):
             if responded[i]:
                 self._position[i] = j.to_rad(counts[i])
+                # present_speed is in counts/s (documented for STS; assumed for the SC15, unverified)
                 self._velocity[i] = j.direction * speeds[i] / j.counts_per_rad
                 self.health[j.name].error_bits = int(error_bits[i])
         self._last_counts = counts
