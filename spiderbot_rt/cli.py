@@ -67,7 +67,8 @@ def sim_bus(config_path, only):
     """Serve the simulated buses on pseudo-terminals: prints '<bus> <pty>' per bus, serves until SIGINT."""
     from .sim.pty_server import PtyBus
     from .sim.world import SimWorld
-    from .timebase import RealClock
+    from .timebase import RealClock, reduce_timer_slack
+    reduce_timer_slack()  # replies due at the modelled time, not 50 us later
     config = _load(config_path)
     world = SimWorld(config, RealClock(), register=False)
     unknown = [b for b in only if b not in world.wires]
@@ -1050,11 +1051,12 @@ def bench_bus(config_path, ticks, as_json):
 @bench.command("loop")
 @config_option
 @click.option("--seconds", type=float, default=10.0)
+@click.option("--pty", is_flag=True, help="emulate the servos in sim-bus processes over ptys")
 @click.option("--json", "as_json", is_flag=True)
-def bench_loop(config_path, seconds, as_json):
+def bench_loop(config_path, seconds, pty, as_json):
     """Control-loop CPU by phase, lateness at 50 Hz, and the highest sustained rate vs the bus model."""
     from .bench import loop as b
-    r = b.run(_load(config_path), seconds)
+    r = b.run(_load(config_path), seconds, pty)
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
 
 

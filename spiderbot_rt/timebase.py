@@ -19,6 +19,17 @@ T = TypeVar("T")
 NS_PER_S = 1_000_000_000
 
 
+def reduce_timer_slack(ns: int = 1000) -> bool:
+    """Linux rounds a SCHED_OTHER thread's sleeps up by its timer slack (50 us by default); a control
+    loop and a bus emulator want wake-ups on time. Per thread and inherited by threads created later,
+    so call it before starting any. Returns False where it is not available."""
+    try:
+        import ctypes
+        return ctypes.CDLL(None, use_errno=True).prctl(29, ns, 0, 0, 0) == 0  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
 class Clock:
     """Interface: a monotonic clock that can sleep and run branches in parallel."""
 

@@ -15,7 +15,7 @@ from ..feetech.tables import STS
 from ..robot.config import Config
 from ..robot.hardware import POSITION_SPEED, Robot
 from ..sim.world import SimWorld
-from ..timebase import RealClock
+from ..timebase import RealClock, reduce_timer_slack
 
 READ_LEN = 4  # present_position + present_speed
 
@@ -114,6 +114,7 @@ def _sdk_ticks(config: Config, world: SimWorld, n: int, meter=None) -> tuple[lis
 
 
 def run(config: Config, ticks: int = 300) -> dict:
+    reduce_timer_slack()  # as the daemon does (setup_realtime): wake-ups on time, for both clients
     clock = RealClock()
     world = SimWorld(config, clock)
     robot = Robot(config.with_ports(world.port_urls()), clock)

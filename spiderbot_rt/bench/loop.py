@@ -151,10 +151,13 @@ def _realtime(config, rate_hz: float, seconds: float, ports: dict) -> dict:
     # the sweep measures overruns instead of faulting on them
     cfg = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz),
                               safety=dataclasses.replace(config.safety, overrun_limit=10**9))
-    cfg = cfg.with_ports(ports)
     clock = RealClock()
-    world = SimWorld(cfg, clock, register=False)  # only its IMU is used; the servos are in sim-bus
-    world.wires = {}
+    if ports:  # servos in sim-bus processes; only the world's IMU is used here
+        cfg = cfg.with_ports(ports)
+        world = SimWorld(cfg, clock, register=False)
+    else:      # servos emulated in this process, on sim:// ports, as `run --sim` does
+        world = SimWorld(cfg, clock)
+        cfg = cfg.with_ports(world.port_urls())
     from ..control.loop import ControlLoop
     from ..imu.mpu6050 import MPU6050
     from ..robot.hardware import Robot
@@ -181,9 +184,14 @@ def _realtime(config, rate_hz: float, seconds: float, ports: dict) -> dict:
     finally:
         robot.deactivate()
         robot.close()
+        world.close()
 
 
-def run(config, seconds: float = 10.0) -> dict:
+def run(config, seconds: float = 10.0, pty: bool = False) -> dict:
+    """``pty``: emulate the servos in separate sim-bus processes over pseudo-terminals (no shared
+    interpreter lock, but two process hops per exchange) instead of in-process sim:// ports."""
+    from ..timebase import reduce_timer_slack
+    reduce_timer_slack()  # as the daemon does; the sim-bus processes do the same
     cfg = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
     out = {"machine": machine()}
     out.update(_cpu_by_phase(cfg, seconds))
@@ -194,17 +202,20 @@ def run(config, seconds: float = 10.0) -> dict:
     out["imu_i2c_ms_at_limit"] = imu_i2c_s(cfg, limit) * 1e3
     sustained = 0.0
     sweep = []
-    buses = PtyBuses(config.path, list(config.buses))
+    buses = PtyBuses(config.path, list(config.buses)) if pty else None
+    out["emulator"] = "sim-bus processes over ptys" if pty else "in-process sim:// ports"
     try:
-        out["realtime_50hz"] = _realtime(cfg, 50.0, seconds, buses.ports)
-        for frac in (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0):
+        ports = buses.ports if buses else None
+        out["realtime_50hz"] = _realtime(cfg, 50.0, seconds, ports)
+        for frac in (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0):
             rate = round(limit * frac, 1)
-            r = _realtime(cfg, rate, 3.0, buses.ports)
+            r = _realtime(cfg, rate, 3.0, ports)
             sweep.append(r)
             if r["state"] == "RUNNING" and r["ticks"] and r["overruns"] <= 0.02 * r["ticks"]:
                 sustained = rate
     finally:
-        buses.close()
+        if buses:
+            buses.close()
     out["rate_sweep"] = sweep
     out["sustained_rate_hz"] = sustained
     out["sustained_over_limit"] = sustained / limit
@@ -239,7 +250,7 @@ def report(r: dict) -> str:
              f"  tick CPU, waits and the emulator's CPU excluded: p50 {r['tick_cpu_ms_p50']:.3f} ms, "
              f"p99 {r['tick_cpu_ms_p99']:.3f} ms",
              "  by phase (p50 ms): " + ", ".join(f"{k} {v:.3f}" for k, v in r["phase_cpu_ms_p50"].items()),
-             f"  real time at 50 Hz: lateness p50 {rt['lateness_ms_p50']:.3f} ms, p99 {rt['lateness_ms_p99']:.3f} ms, "
+             f"  real time ({r['emulator']}) at 50 Hz: lateness p50 {rt['lateness_ms_p50']:.3f} ms, p99 {rt['lateness_ms_p99']:.3f} ms, "
              f"{rt['overruns']} overruns in {rt['ticks']} ticks, tick wall p50 {rt['work_ms_p50']:.2f} ms",
              f"  bus timing model: {', '.join(f'{b} {v:.2f} ms' for b, v in r['bus_model_tick_ms'].items())} per tick"
              f" -> limit {r['bus_model_limit_hz']:.0f} Hz (the IMU's I2C drain, {r['imu_i2c_ms_at_limit']:.2f} ms, "

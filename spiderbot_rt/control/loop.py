@@ -386,7 +386,10 @@ class ControlLoop:
 
 def setup_realtime(priority: int, cpus: tuple[int, ...], lock_memory: bool) -> list[str]:
     """SCHED_FIFO, CPU affinity, mlockall and gc freezing where permitted; returns warnings, never raises."""
+    from ..timebase import reduce_timer_slack
     warnings = []
+    if not reduce_timer_slack():
+        warnings.append("timer slack not reduced (prctl unavailable): sleeps may wake ~50 us late")
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
