@@ -8,6 +8,7 @@ import pytest
 
 import spiderbot_rt.sim  # noqa: F401  registers sim://
 from spiderbot_rt.robot.config import load_config
+from spiderbot_rt.robot.hardware import Robot
 from spiderbot_rt.sim.world import SimWorld
 from spiderbot_rt.timebase import SimClock
 
@@ -30,3 +31,12 @@ def world(config, clock):
     w = SimWorld(config, clock)
     yield w
     w.close()
+
+
+@pytest.fixture
+def robot(world, config, clock):
+    """The Robot configured (buses open, servos verified) on the simulated world's ports."""
+    r = Robot(config.with_ports(world.port_urls()), clock)
+    r.configure()
+    yield r
+    r.close()

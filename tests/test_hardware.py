@@ -6,14 +6,6 @@ import pytest
 from spiderbot_rt.robot.hardware import Robot, RobotError
 
 
-@pytest.fixture
-def robot(world, config, clock):
-    r = Robot(config.with_ports(world.port_urls()), clock)
-    r.configure()
-    yield r
-    r.close()
-
-
 def test_read_reports_radians_in_policy_convention(world, robot):
     world.servos["FR_femur"].actual = 2048 - 326  # right side: direction -1
     world.servos["FL_coxa"].actual = 512 + 136.5

@@ -130,14 +130,6 @@ def test_dump_and_restore_round_trip(bench_wire):
     assert restore_plan(bus, 2, ST3215, image) == []
 
 
-@pytest.fixture
-def robot(world, config, clock):
-    r = Robot(config.with_ports(world.port_urls()), clock)
-    r.configure()
-    yield r
-    r.close()
-
-
 def test_calibration_round_trips_to_identical_joint_angles(world, config, clock, robot, tmp_path):
     rng = np.random.default_rng(3)
     for s in world.servos.values():  # the reference pose is off the nominal zeros
