@@ -129,8 +129,11 @@ def test_persistent_i2c_errors_reinitialise_boundedly(world, imu, clock):
     r = run(imu, clock, 2.0)
     assert not r.healthy
     assert 1 <= imu.health.reinits <= 5
+    r = run(imu, clock, 5.0)  # errors go on: no more attempts than the bound
+    assert not r.healthy and imu.health.reinits == 5
     world.imu.faults.count = 0
-    assert "gave up" in imu.health.reason or not run(imu, clock, 0.1).healthy or imu.health.reinits <= 5
+    assert run(imu, clock, 0.1).healthy  # the bus is back: reads resume without another re-init
+    assert imu.health.reinits == 5
 
 
 def test_frozen_data_detected(world, imu, clock):

@@ -27,6 +27,21 @@ def make_server(clock, key_file=""):
     return srv
 
 
+@pytest.fixture
+def link(clock):
+    """``link(key_file="")`` -> (server, client socket) on loopback; both closed after the test."""
+    opened = []
+
+    def make(key_file=""):
+        srv, c = make_server(clock, key_file), client()
+        opened.append((srv, c))
+        return srv, c
+    yield make
+    for srv, c in opened:
+        c.close()
+        srv.sock.close()
+
+
 def client():
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.settimeout(2.0)
@@ -40,64 +55,44 @@ def send_and_wait(srv, sock, data):
     return srv.handle(payload, addr)
 
 
-def test_command_accepted_clamped_and_answered(clock):
-    srv = make_server(clock)
-    c = client()
-    try:
-        assert send_and_wait(srv, c, b'{"seq": 1, "vx": 0.9, "wz": -0.2}')
-        status = json.loads(c.recv(4096))
-        assert status["ack"] == 1
-        cmd = srv.latest(clock.now_ns())
-        assert cmd.fresh and cmd.vx == 0.5 and cmd.wz == pytest.approx(-0.2)
-    finally:
-        c.close()
-        srv.sock.close()
+def test_command_accepted_clamped_and_answered(clock, link):
+    srv, c = link()
+    assert send_and_wait(srv, c, b'{"seq": 1, "vx": 0.9, "wz": -0.2}')
+    status = json.loads(c.recv(4096))
+    assert status["ack"] == 1
+    cmd = srv.latest(clock.now_ns())
+    assert cmd.fresh and cmd.vx == 0.5 and cmd.wz == pytest.approx(-0.2)
 
 
-def test_timeout_zeroes_the_command(clock):
-    srv = make_server(clock)
-    c = client()
-    try:
-        send_and_wait(srv, c, b'{"seq": 1, "vx": 0.3}')
-        clock.advance_ns(400_000_000)
-        assert srv.latest(clock.now_ns()).vx == 0.3
-        clock.advance_ns(200_000_000)
-        cmd = srv.latest(clock.now_ns())
-        assert not cmd.fresh and cmd.vx == 0 and cmd.mode == "stand"
-    finally:
-        c.close()
-        srv.sock.close()
+def test_timeout_zeroes_the_command(clock, link):
+    srv, c = link()
+    send_and_wait(srv, c, b'{"seq": 1, "vx": 0.3}')
+    clock.advance_ns(400_000_000)
+    assert srv.latest(clock.now_ns()).vx == 0.3
+    clock.advance_ns(200_000_000)
+    cmd = srv.latest(clock.now_ns())
+    assert not cmd.fresh and cmd.vx == 0 and cmd.mode == "stand"
 
 
-def test_old_and_duplicate_sequence_rejected(clock):
-    srv = make_server(clock)
-    c = client()
-    try:
-        assert send_and_wait(srv, c, b'{"seq": 5, "vx": 0.1}')
-        assert not send_and_wait(srv, c, b'{"seq": 5, "vx": 0.4}')
-        assert not send_and_wait(srv, c, b'{"seq": 3, "vx": 0.4}')
-        assert send_and_wait(srv, c, b'{"seq": 6, "vx": 0.2}')
-        assert srv.rejects["duplicate_seq"] == 1 and srv.rejects["old_seq"] == 1
-        assert srv.latest(clock.now_ns()).vx == 0.2
-    finally:
-        c.close()
-        srv.sock.close()
+def test_old_and_duplicate_sequence_rejected(clock, link):
+    srv, c = link()
+    assert send_and_wait(srv, c, b'{"seq": 5, "vx": 0.1}')
+    assert not send_and_wait(srv, c, b'{"seq": 5, "vx": 0.4}')
+    assert not send_and_wait(srv, c, b'{"seq": 3, "vx": 0.4}')
+    assert send_and_wait(srv, c, b'{"seq": 6, "vx": 0.2}')
+    assert srv.rejects["duplicate_seq"] == 1 and srv.rejects["old_seq"] == 1
+    assert srv.latest(clock.now_ns()).vx == 0.2
 
 
-def test_hmac_required_when_key_set(clock, key_file):
-    srv = make_server(clock, key_file)
+def test_hmac_required_when_key_set(clock, key_file, link):
+    srv, c = link(key_file)
     key = load_key(key_file)
-    c = client()
-    try:
-        assert not send_and_wait(srv, c, b'{"seq": 1, "vx": 0.3}')
-        bad = encode(TeleopCommand(2, vx=0.3), b"wrong key wrong key wrong key!!!")
-        assert not send_and_wait(srv, c, bad)
-        assert send_and_wait(srv, c, encode(TeleopCommand(3, vx=0.3), key))
-        assert srv.rejects["unauthenticated"] == 1 and srv.rejects["bad_hmac"] == 1
-        assert srv.latest(clock.now_ns()).vx == 0.3
-    finally:
-        c.close()
-        srv.sock.close()
+    assert not send_and_wait(srv, c, b'{"seq": 1, "vx": 0.3}')
+    bad = encode(TeleopCommand(2, vx=0.3), b"wrong key wrong key wrong key!!!")
+    assert not send_and_wait(srv, c, bad)
+    assert send_and_wait(srv, c, encode(TeleopCommand(3, vx=0.3), key))
+    assert srv.rejects["unauthenticated"] == 1 and srv.rejects["bad_hmac"] == 1
+    assert srv.latest(clock.now_ns()).vx == 0.3
 
 
 def test_world_readable_key_refused(tmp_path):
@@ -115,19 +110,14 @@ def test_non_loopback_bind_needs_key_or_explicit_opt_in():
     srv.sock.close()
 
 
-def test_estop_latches_until_reset(clock):
-    srv = make_server(clock)
-    c = client()
-    try:
-        send_and_wait(srv, c, b'{"seq": 1, "estop": true}')
-        send_and_wait(srv, c, b'{"seq": 2, "vx": 0.2}')
-        assert srv.latest(clock.now_ns()).estop
-        send_and_wait(srv, c, b'{"seq": 3, "reset": true}')
-        cmd = srv.latest(clock.now_ns())
-        assert not cmd.estop and cmd.reset
-    finally:
-        c.close()
-        srv.sock.close()
+def test_estop_latches_until_reset(clock, link):
+    srv, c = link()
+    send_and_wait(srv, c, b'{"seq": 1, "estop": true}')
+    send_and_wait(srv, c, b'{"seq": 2, "vx": 0.2}')
+    assert srv.latest(clock.now_ns()).estop
+    send_and_wait(srv, c, b'{"seq": 3, "reset": true}')
+    cmd = srv.latest(clock.now_ns())
+    assert not cmd.estop and cmd.reset
 
 
 def test_random_datagrams_raise_nothing_and_loop_stays_on_time(config, clock, world):
