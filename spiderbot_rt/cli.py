@@ -720,16 +720,13 @@ class _FreshServos:
         from .timebase import SimClock
         self.clock = SimClock()  # a rehearsal need not wait for timeouts in real time
         self.wires = {b: SimWire() for b in config.buses}
-        self.done: list = []
         for name, w in self.wires.items():
             register_bus(f"fresh-{name}", w, self.clock)
 
     def connect(self, joint) -> None:
         from .sim.servo import SimServo
         for w in self.wires.values():
-            for s in w.servos:
-                self.done.append(s)  # already set up: unplugged for the next one
-            w.servos.clear()
+            w.servos.clear()  # the ones already set up are unplugged for the next one
         self.wires[joint.bus].add(SimServo(joint.model, 1))
 
     def url(self, bus: str) -> str:

@@ -33,8 +33,10 @@ def minimum_bytes(config: Config, bus: str) -> int:
     return total
 
 
-def model_time_s(config: Config, bus: str) -> float:
-    """Wire + turnaround + USB time of the read half of a tick on one bus (the write does not block)."""
+def model_time_s(config: Config, bus: str, *, write: bool = False, health_bytes: int = 0) -> float:
+    """Wire + turnaround + USB time of the read half of a tick on one bus. ``write`` adds the SYNC_WRITE's
+    wire time (the host does not wait for it, but the next tick's read queues behind it);
+    ``health_bytes`` widens one single READ (the loop's round-robin health registers)."""
     t = config.sim
     baud = config.buses[bus].baud
     byte = 10.0 / baud
@@ -47,6 +49,10 @@ def model_time_s(config: Config, bus: str) -> float:
     if n_sts:
         total += usb + (8 + n_sts) * byte + n_sts * (turn + (6 + READ_LEN) * byte + 20e-6)
     total += n_scs * (usb + (8 + 6 + READ_LEN) * byte + turn)
+    if n_scs:
+        total += health_bytes * byte
+    if write:
+        total += (8 + 3 * len(joints)) * byte
     return total
 
 

@@ -16,29 +16,16 @@ import numpy as np
 
 from .. import runtime
 from ..control.loop import Command, FixedCommand
-from ..feetech.tables import STS
 from ..sim.world import SimWorld
 from ..timebase import RealClock, SimClock
+from .bus import model_time_s
 from .common import SimCpuMeter, machine, pct
 
 
 def bus_limit_hz(config) -> tuple[float, dict]:
-    """Per tick and bus: sync write (wire only; the host does not wait) + SYNC_READ of the STS servos
-    + one READ per SCS servo (4 bytes, one of them widened by 4 health bytes), each exchange paying the
-    USB round trip and the servo turnaround. The slower bus sets the limit."""
-    t = config.sim
-    per_bus = {}
-    for name, bc in config.buses.items():
-        byte = 10.0 / bc.baud
-        usb, turn = 2 * t.usb_latency_us * 1e-6, t.turnaround_us * 1e-6
-        joints = config.joints_on(name)
-        sts = [j for j in joints if j.model.family is STS]
-        scs = [j for j in joints if j.model.family is not STS]
-        total = (8 + 3 * len(joints)) * byte
-        if sts:
-            total += usb + (8 + len(sts)) * byte + len(sts) * (turn + 10 * byte + 20e-6)
-        total += sum(usb + 18 * byte + turn for _ in scs) + (4 * byte if scs else 0)
-        per_bus[name] = total
+    """The rate the bus timing model allows: per bus the loop's tick (grouped read with the health
+    registers on one single READ, plus the sync write); the slower bus sets the limit."""
+    per_bus = {name: model_time_s(config, name, write=True, health_bytes=4) for name in config.buses}
     return 1.0 / max(per_bus.values()), per_bus
 
 

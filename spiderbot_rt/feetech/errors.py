@@ -22,21 +22,8 @@ class ProtocolError(FeetechError):
     """A malformed packet, or a request that the protocol cannot express."""
 
 
-class ChecksumError(ProtocolError):
-    """A status packet arrived whose checksum does not match."""
-
-
 class ServoTimeout(FeetechError, TimeoutError):
     """No (complete) status packet arrived before the deadline derived from baud and packet length."""
-
-
-class ServoFault(FeetechError):
-    """The servo answered, with error bits set in its status byte."""
-
-    def __init__(self, message: str, servo_id: int | None = None, sent: bytes | None = None,
-                 error_bits: int = 0):
-        super().__init__(message, servo_id, sent)
-        self.error_bits = error_bits
 
 
 class BusError(FeetechError):

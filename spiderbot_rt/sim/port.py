@@ -31,11 +31,6 @@ def unregister_bus(name: str) -> None:
         _BUSES.pop(name, None)
 
 
-def registered_buses() -> dict[str, tuple[SimWire, Clock]]:
-    with _LOCK:
-        return dict(_BUSES)
-
-
 class SimSerial(SerialBase):
     """``sim://NAME[?turnaround_us=..&usb_latency_us=..]``; the query overrides the bus's timing."""
 
