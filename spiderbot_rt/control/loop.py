@@ -96,11 +96,8 @@ class ControlLoop:
         lower = np.array([j.limits[0] for j in robot.joints])
         upper = np.array([j.limits[1] for j in robot.joints])
         self.shaper = TargetShaper(lower, upper, config.safety.max_step_rad)
-        self.default_pose = np.zeros(n)
+        self.default_pose = policy.contract.default_for(robot.names)
         idx = {name: i for i, name in enumerate(robot.names)}
-        for name, q in zip(policy.contract.joint_names, policy.contract.default_joint_pos):
-            if name in idx:
-                self.default_pose[idx[name]] = q
         self.sit_pose = self.default_pose.copy()
         for name, q in config.safety.sit_pose.items():
             self.sit_pose[idx[name]] = q
@@ -191,8 +188,8 @@ class ControlLoop:
         action = None
         if self.state == State.RUNNING:
             action = self.policy.act(obs)
-            self.last_obs = obs.copy()
-            self.last_raw_action = action.copy()
+            self.last_obs = obs.copy()       # the builder reuses its buffer
+            self.last_raw_action = action    # onnxruntime returns a new array each run
         t3 = clock.now_ns()
         self.inference_ns = t3 - t2
         self._check(imu, rs, action)

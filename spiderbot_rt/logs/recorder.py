@@ -81,20 +81,24 @@ class Recorder:
         return len(self.queue) + (1 if self._busy else 0)
 
     def tick(self, loop, t0: int) -> None:
+        """Hand the tick over. No copies: every array here is made fresh each tick (the IMU reading,
+        the robot state, the ORT output, the shaped targets, the observation copy) and never written
+        again, so references are enough."""
         imu, rs, cmd = loop.last_imu, loop.last_state, loop.last_command
         rec = ("tick", self.clock_ns(), loop.tick, getattr(loop, "_deadline", t0), t0,
-               dict(getattr(loop, "_phases", {})), loop.stats.overruns,
-               imu.accel.copy(), imu.gyro.copy(), imu.temperature_c, imu.projected_gravity.copy(), imu.healthy,
+               getattr(loop, "_phases", {}), loop.stats.overruns,
+               imu.accel, imu.gyro, imu.temperature_c, imu.projected_gravity, imu.healthy,
                imu.reason, imu.samples,
-               rs.position.copy(), rs.velocity.copy(), rs.counts.copy(), rs.responded.copy(),
+               rs.position, rs.velocity, rs.counts, rs.responded,
                [h.load for h in rs.health.values()],
                cmd.vx, cmd.vy, cmd.wz, cmd.mode, cmd.source, cmd.sequence, cmd.fresh,
-               loop.last_obs.copy(), loop.last_raw_action.copy(), loop.inference_ns, loop.state.value,
-               loop.targets.copy())
+               loop.last_obs, loop.last_raw_action, loop.inference_ns, loop.state.value,
+               loop.targets)
         self._put(rec)
         if loop.tick % self._health_every == 0:
+            # the bus statistics are formatted by the writer thread, not here
             health = {n: (h.load, h.voltage, h.temperature, h.error_bits) for n, h in rs.health.items()}
-            self._put(("health", self.clock_ns(), health, self._robot.bus_stats()))
+            self._put(("health", self.clock_ns(), health))
 
     def state(self, transition, faults) -> None:
         self._put(("state", self.clock_ns(), transition.tick, transition.old.value, transition.new.value,
@@ -207,12 +211,13 @@ class Recorder:
                                        "phases_ms": {k: v / 1e6 for k, v in phases.items()},
                                        "overruns": overruns})
         elif kind == "health":
-            _, t, health, buses = item
+            _, t, health = item
+            buses = self._robot.bus_stats()  # plain counters, read from this thread
             self._write("/servo_health", t, {
                 "joints": {n: {"load": h[0], "voltage": h[1] if h[1] == h[1] else None,
                                "temperature": h[2] if h[2] == h[2] else None, "error_bits": h[3]}
                            for n, h in health.items()},
-                "buses": json.loads(json.dumps(buses, default=str))})
+                "buses": buses})  # json turns the integer servo IDs into keys itself
         elif kind == "state":
             _, t, tick, old, new, reason, faults = item
             self._write("/state", t, {"tick": tick, "from": old, "to": new, "reason": reason, "faults": faults})

@@ -227,6 +227,6 @@ class Robot:
             out[name] = {
                 "bytes_sent": bus.bus_stats.bytes_sent, "bytes_received": bus.bus_stats.bytes_received,
                 "garbage_bytes": bus.bus_stats.garbage_bytes,
-                "servos": {sid: s.as_dict() for sid, s in bus.stats.items()},
+                "servos": {sid: s.as_dict() for sid, s in list(bus.stats.items())},
             }
         return out
