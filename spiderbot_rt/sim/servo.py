@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 from ..feetech import protocol
-from ..feetech.encoding import decode_sign_magnitude, encode_sign_magnitude, from_bytes, to_bytes
+from ..feetech.encoding import decode_register, encode_register, from_bytes
 from ..feetech.protocol import Instruction
 from ..feetech.tables import BAUD_CODES, BROADCAST_ID, EEPROM, FACTORY, STS, Model, Register
 
@@ -47,7 +47,6 @@ class SimServo:
         self.physics = physics or ServoPhysics()
         self.faults = InjectedFaults()
         self._table = self.family.table
-        self._order = "big" if self.family.big_endian else "little"
         # registers touched by a write starting at each address (for EEPROM persistence and side effects)
         self._regs_at = [[r for r in self._table.values() if r.address <= a < r.address + r.size]
                          for a in range(self.family.memory_size)]
@@ -73,18 +72,10 @@ class SimServo:
 
     # -- register access -------------------------------------------------------------------------
     def _poke(self, reg: Register, value: int) -> None:
-        if reg.sign_bit is not None:
-            value = encode_sign_magnitude(value, reg.sign_bit)
-        a = reg.address
-        if reg.size == 1:
-            self.mem[a] = value & 0xFF
-        else:
-            self.mem[a:a + 2] = to_bytes(value, 2, self.family.big_endian)
+        self.mem[reg.address:reg.address + reg.size] = encode_register(reg, self.family.big_endian, value)
 
     def _peek(self, reg: Register) -> int:
-        a = reg.address
-        raw = self.mem[a] if reg.size == 1 else int.from_bytes(self.mem[a:a + 2], self._order)
-        return decode_sign_magnitude(raw, reg.sign_bit) if reg.sign_bit is not None else raw
+        return decode_register(reg, self.family.big_endian, self.mem[reg.address:reg.address + reg.size])
 
     def get(self, name: str) -> int:
         return self._peek(self._table[name])
