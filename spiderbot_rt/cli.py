@@ -139,10 +139,16 @@ bus_options = [
 ]
 
 
-def _with_bus_options(f):
-    for opt in reversed(bus_options):
-        f = opt(f)
-    return f
+def _options(opts):
+    """A decorator applying a shared list of click options, in order."""
+    def decorate(f):
+        for opt in reversed(opts):
+            f = opt(f)
+        return f
+    return decorate
+
+
+_with_bus_options = _options(bus_options)
 
 
 @servo.command("ping")
@@ -632,46 +638,44 @@ def servo_scan(port, bus_name, baud_opt, ids, as_json, config_path):
         click.echo("no servos found (power? baud? try --baud all)")
 
 
-def _single(bus, baud_opt):
+@contextlib.contextmanager
+def _lone_servo(config_path, port, bus_name, baud_opt):
+    """(bus, the one servo found, its model); refused unless exactly one servo answers."""
+    from .feetech.tables import model_by_name
     from .robot.setup import only_one
-    return only_one(bus, _bauds(baud_opt, bus) if baud_opt else None)
+    config = _load(config_path)
+    with _bus_session(config, port, bus_name, None) as bus:
+        found = only_one(bus, _bauds(baud_opt, bus) if baud_opt else None)
+        yield bus, found, model_by_name(found.model)
+
+
+_with_lone_servo_options = _options([click.option("--yes", is_flag=True), click.option("--port", default=None),
+                                     click.option("--bus", "bus_name", default=None), config_option])
 
 
 @servo.command("set-id")
 @click.argument("new_id", type=int)
 @click.option("--baud", "baud_opt", default="all", help="bauds to look for the servo at (default all)")
-@click.option("--yes", is_flag=True)
-@click.option("--port", default=None)
-@click.option("--bus", "bus_name", default=None)
-@config_option
+@_with_lone_servo_options
 def servo_set_id(new_id, baud_opt, yes, port, bus_name, config_path):
     """Give the one connected servo a new ID (refused unless exactly one servo answers)."""
-    from .feetech.tables import model_by_name
     from .robot.setup import set_id
-    config = _load(config_path)
-    with _bus_session(config, port, bus_name, None) as bus:
-        f = _single(bus, baud_opt)
+    with _lone_servo(config_path, port, bus_name, baud_opt) as (bus, f, model):
         _confirm([f"servo ID {f.id} ({f.model}, {f.baud} baud): id {f.id} -> {new_id}"], yes)
-        set_id(bus, f, new_id, model_by_name(f.model))
+        set_id(bus, f, new_id, model)
         click.echo(f"ID {new_id}: written, locked and read back")
 
 
 @servo.command("set-baud")
 @click.argument("baud", type=int)
 @click.option("--search", "baud_opt", default="all", help="bauds to look for the servo at (default all)")
-@click.option("--yes", is_flag=True)
-@click.option("--port", default=None)
-@click.option("--bus", "bus_name", default=None)
-@config_option
+@_with_lone_servo_options
 def servo_set_baud(baud, baud_opt, yes, port, bus_name, config_path):
     """Set the one connected servo's baud (refused unless exactly one servo answers)."""
-    from .feetech.tables import model_by_name
     from .robot.setup import set_baud
-    config = _load(config_path)
-    with _bus_session(config, port, bus_name, None) as bus:
-        f = _single(bus, baud_opt)
+    with _lone_servo(config_path, port, bus_name, baud_opt) as (bus, f, model):
         _confirm([f"servo ID {f.id} ({f.model}): baud {f.baud} -> {baud}"], yes)
-        set_baud(bus, f.id, model_by_name(f.model), baud)
+        set_baud(bus, f.id, model, baud)
         click.echo(f"ID {f.id} now at {baud} baud: written, locked and read back")
 
 
