@@ -60,49 +60,48 @@ def _simulated_io_ms(config, rate_hz: float, seconds: float = 2.0) -> float:
 
 
 def _cpu_by_phase(config, seconds: float) -> dict:
+    """Thread CPU per RUNNING tick and per phase, on the simulated clock (no waits), the emulator's CPU
+    subtracted. The phases that are not wrapped (observation, command handling, safety checks, target
+    shaping) are the remainder, "observe+safety"."""
     clock = SimClock()
     world = SimWorld(config, clock)
     meter = SimCpuMeter(world)
     rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
     loop = rt.loop
-    phases = {p: [] for p in ("imu", "bus_read", "policy", "safety", "write")}  # CPU, not wall
-    totals = []
-    io_ns = []
+    marks: dict[str, int] = {}
+
+    def metered(obj, attr, phase):
+        fn = getattr(obj, attr)
+
+        def wrapped(*a, **kw):
+            t, s = time.thread_time_ns(), meter.ns
+            try:
+                return fn(*a, **kw)
+            finally:
+                marks[phase] = (time.thread_time_ns() - t) - (meter.ns - s)
+        setattr(obj, attr, wrapped)
+
+    metered(rt.imu, "read", "imu")
+    metered(rt.robot, "read", "bus_read")
+    metered(rt.policy, "act", "policy")
+    metered(rt.robot, "write", "write")
+    phases = {p: [] for p in ("imu", "bus_read", "policy", "observe+safety", "write")}  # CPU, not wall
+    totals, io_ns = [], []
     try:
         loop.start()
         nxt = clock.now_ns()
         for _ in range(int((seconds + config.safety.standup_s) * 50)):
             nxt = loop._wait(nxt)
-            c0, s0 = time.thread_time_ns(), meter.ns
-            marks = []
-            # step() with thread-CPU marks around each phase
-            orig = {"imu": rt.imu.read, "bus_read": rt.robot.read, "policy": rt.policy.act,
-                    "write": rt.robot.write}
-            for name, fn in orig.items():
-                def timed(*a, _fn=fn, _name=name, **kw):
-                    t, s = time.thread_time_ns(), meter.ns
-                    try:
-                        return _fn(*a, **kw)
-                    finally:
-                        marks.append((_name, (time.thread_time_ns() - t) - (meter.ns - s)))
-                setattr(rt.imu if name == "imu" else rt.robot if name in ("bus_read", "write") else rt.policy,
-                        {"imu": "read", "bus_read": "read", "policy": "act", "write": "write"}[name], timed)
-            t_sim = clock.now_ns()
+            marks.clear()
+            c0, s0, t_sim = time.thread_time_ns(), meter.ns, clock.now_ns()
             loop.step()
-            if loop.state.value == "RUNNING":
-                io_ns.append(clock.now_ns() - t_sim)  # simulated time: I2C + bus wire, turnaround, USB
-            rt.imu.read, rt.robot.read, rt.policy.act, rt.robot.write = (orig["imu"], orig["bus_read"],
-                                                                         orig["policy"], orig["write"])
-            total = (time.thread_time_ns() - c0) - (meter.ns - s0)
             if loop.state.value != "RUNNING":
                 continue  # the figures are for the policy-running tick
+            io_ns.append(clock.now_ns() - t_sim)  # simulated time: I2C + bus wire, turnaround, USB
+            total = (time.thread_time_ns() - c0) - (meter.ns - s0)
             totals.append(total)
-            seen = dict(marks)
             for p in phases:
-                if p == "safety":
-                    phases[p].append(total - sum(seen.values()))
-                else:
-                    phases[p].append(seen.get(p, 0))
+                phases[p].append(marks.get(p, total - sum(marks.values())))
     finally:
         rt.close()
     return {"tick_cpu_ms_p50": pct(totals, 50) / 1e6, "tick_cpu_ms_p99": pct(totals, 99) / 1e6,
