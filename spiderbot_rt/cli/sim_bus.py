@@ -1,0 +1,35 @@
+"""``sim-bus``: serve the simulated buses on ptys."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from .base import _load, _wait_for_signal, config_option, main
+
+
+@main.command("sim-bus")
+@config_option
+@click.option("--bus", "only", multiple=True, help="serve only this bus (repeatable; default all)")
+def sim_bus(config_path, only):
+    """Serve the simulated buses on pseudo-terminals: prints '<bus> <pty>' per bus, serves until SIGINT."""
+    from ..sim.pty_server import PtyBus
+    from ..sim.world import SimWorld
+    from ..timebase import RealClock, reduce_timer_slack
+    reduce_timer_slack()  # replies due at the modelled time, not 50 us later
+    config = _load(config_path)
+    world = SimWorld(config, RealClock(), register=False)
+    unknown = [b for b in only if b not in world.wires]
+    if unknown:
+        raise click.BadParameter(f"no bus {unknown[0]!r} ({', '.join(world.wires)})", param_hint="--bus")
+    servers = [PtyBus(name, wire, config.buses[name].baud, world.clock).start()
+               for name, wire in world.wires.items() if not only or name in only]
+    for s in servers:
+        click.echo(f"{s.name} {s.path}")
+    sys.stdout.flush()
+    try:
+        _wait_for_signal()
+    finally:
+        for s in servers:
+            s.stop()
