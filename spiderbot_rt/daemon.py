@@ -13,7 +13,11 @@ log = logging.getLogger("spiderbot")
 
 
 def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
-        fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None) -> dict:
+        fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None, inject=None,
+        latch_file=None) -> dict:
+    """Run the daemon. ``status`` is a TickObserver for the terminal's status line; ``inject`` a fault
+    scenario for the simulator (``sim.scenario``). The summary's ``ended`` says how the run ended
+    (clean, fault, estop) and ``control.loop.EXIT_CODES`` maps it to the process exit code."""
     # on a terminal the live status line is redrawn in place: each log line first clears it
     prefix = "\r\x1b[K" if sys.stderr.isatty() else ""
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
@@ -38,22 +42,18 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     crashed = False
     try:
         rt = runtime.build(config, sim=sim, clock=clock, policy_path=policy_path, commands=commands,
-                           recorder=recorder, notifier=notifier)
-        if server:
-            server.status_source = rt.loop
+                           recorder=recorder, notifier=notifier, observers=[server, status],
+                           latch_file=latch_file)
+        if inject:
+            from .sim.scenario import apply as apply_scenario
+            apply_scenario(rt, inject)
         if recorder:
             recorder.start(rt)
         for w in setup_realtime(config.control.realtime_priority, config.control.cpu_affinity,
                                 config.control.lock_memory and not sim):
             log.warning("%s", w)
         install_signal_handlers(rt.loop)
-        last = [0]
-
-        def on_tick(loop):
-            if status and loop.tick - last[0] >= 25:
-                last[0] = loop.tick
-                status(loop)
-        rt.loop.run(duration, on_tick)
+        rt.loop.run(duration)
     except Exception:
         crashed = True
         log.exception("the control loop crashed; torque is off")
