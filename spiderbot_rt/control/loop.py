@@ -504,8 +504,8 @@ class ControlLoop:
         worst = int(np.argmax(error))
         if m.check("tracking", error[worst] > s.max_tracking_error_rad and st != State.SHUTDOWN,
                    s.tracking_ticks):
-            return self.fault(f"servo {self.robot.names[worst]} tracking error {error[worst]:.2f} rad > "
-                              f"{s.max_tracking_error_rad:g} for {s.tracking_ticks} ticks (jammed or limp)")
+            self.fault(f"servo {self.robot.names[worst]} tracking error {error[worst]:.2f} rad > "
+                       f"{s.max_tracking_error_rad:g} for {s.tracking_ticks} ticks (jammed or limp)")
         return error
 
     def _imu_stale(self, imu) -> bool:

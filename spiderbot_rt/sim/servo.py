@@ -68,6 +68,7 @@ class SimServo:
         self._overload_since: int | None = None
         self.temperature = self.physics.ambient_c
         self.booting_until = 0
+        self.torque_on_count = 0   # times torque went from off to on (the world's record, not the host's)
         self._pending: tuple[int, bytes] | None = None
         self._hold_present()  # the firmware loads goal = present at boot
 
@@ -236,7 +237,10 @@ class SimServo:
                     return False
                 if not touched or touched[-1] is not reg:
                     touched.append(reg)
+        torque_was_on = self._torque_on()
         self.mem[address:end] = data
+        if not torque_was_on and self._torque_on():
+            self.torque_on_count += 1  # ground truth for "torque never came on" checks
         unlocked = self.mem[self._table["lock"].address] == 0
         for reg in touched:
             if reg.area in (EEPROM, FACTORY) and unlocked:

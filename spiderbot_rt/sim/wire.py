@@ -33,6 +33,7 @@ class WireFaults:
     echo: bool = False          # adapter jumpers on "A": the host hears its own request
     noise_bytes: int = 0        # garbage bytes prepended to the next reply stream
     unplugged: bool = False     # the USB adapter is gone: the port raises on every read and write
+    lose_frames: int = 0        # the next N host frames never reach the servos (a noise burst)
     rng: random.Random = field(default_factory=lambda: random.Random(1234))
 
 
@@ -84,6 +85,10 @@ class SimWire:
         out: list[tuple[int, int]] = []
         if self.faults.echo:
             out += [(start + bt * (i + 1) + usb, b) for i, b in enumerate(data)]
+        if self.faults.lose_frames > 0:
+            self.faults.lose_frames -= 1
+            self._wire_free_ns = max(self._wire_free_ns, end_of_request)
+            return out, self._wire_free_ns
         self._rx += data
         cursor = end_of_request
         while True:

@@ -1,0 +1,449 @@
+"""The safety core on the simulated robot, one test per finding of the safety review.
+
+Every claim is checked against the simulated hardware (servo registers, the servos' own count of
+torque-on events, the world's clock), not the daemon's belief; every scenario runs on the simulated clock.
+"""
+
+import errno
+import json
+import math
+
+import numpy as np
+import pytest
+
+from spiderbot_rt import runtime
+from spiderbot_rt.control.loop import Command, FixedCommand
+from spiderbot_rt.control.safety import State, tilt_deg
+from spiderbot_rt.control.supervisor import TABLE, Event, Supervisor, format_table, missing_rows
+from spiderbot_rt.sim.scenario import ScenarioError, apply, parse
+
+
+class Collect:
+    def __init__(self):
+        self.records = []
+
+    def on_tick(self, r):
+        self.records.append(r)
+
+
+def build(config, clock, world, tmp_path, command=None, collect=None):
+    return runtime.build(config, clock=clock, world=world,
+                         commands=FixedCommand(command or Command(vx=0.3, source="test")),
+                         observers=[collect] if collect else (), latch_file=str(tmp_path / "latch.json"))
+
+
+def all_off(world) -> bool:
+    return all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+
+def torque_ons(world) -> int:
+    return sum(s.torque_on_count for s in world.servos.values())
+
+
+def first(loop, state: str):
+    return next((t for t in loop.transitions if t.new == state), None)
+
+
+def running(rt):
+    rt.loop.start()
+    rt.loop.run_for(rt.config.safety.standup_s + 0.3)
+    assert rt.loop.state == State.RUNNING, rt.loop.summary()
+    return rt.loop
+
+
+@pytest.fixture
+def collect():
+    return Collect()
+
+
+@pytest.fixture
+def rt(config, clock, world, tmp_path, collect):
+    r = build(config, clock, world, tmp_path, collect=collect)
+    yield r
+    r.close()
+
+
+# -- the transition table ------------------------------------------------------------------------------
+def test_every_state_event_pair_has_a_row_and_the_table_prints():
+    assert missing_rows() == []
+    text = format_table(include_ignored=True)
+    print(format_table())
+    assert len(text.splitlines()) == 1 + len(State) * len(Event)
+    incomplete = dict(TABLE)
+    del incomplete[(State.FAULT, Event.RESET)]
+    with pytest.raises(ValueError):
+        Supervisor(incomplete)
+
+
+def test_latched_states_leave_only_by_a_checked_reset():
+    for state in (State.FAULT, State.ESTOP):
+        leaving = [e for e in Event if TABLE[(state, e)].new not in (State.FAULT, State.ESTOP)]
+        assert leaving == [Event.RESET]
+        assert TABLE[(state, Event.STOP)].actions[-1].value == "exit"
+
+
+# -- a fault that persists cannot keep the daemon from stopping -------------------------------------------
+def test_persistent_low_battery_during_shutdown_ends_at_once_with_torque_off(rt, world, clock):
+    apply(rt, parse(["5.2s battery volts 6.0"], rt.config))  # counted from before the IMU calibration
+    t0 = clock.now_ns()
+    summary = rt.loop.run(duration_s=4.5)  # stop at 4.5 s; the battery trigger fires 1 s after the sag
+    elapsed = (clock.now_ns() - t0) / 1e9
+    assert summary["ended"] == "fault" and any("battery" in c for c in summary["causes"])
+    assert elapsed < rt.config.imu.bias_seconds + 4.5 + rt.config.safety.shutdown_s + 0.5
+    assert all_off(world)
+    entries = [t.new for t in rt.loop.transitions if t.new != t.old]
+    assert entries.count("SHUTDOWN") == 1 and "FAULT" not in entries  # no FAULT <-> SHUTDOWN ping-pong
+
+
+def test_flat_battery_at_start_never_torques(config, clock, world, tmp_path):
+    rt = build(config, clock, world, tmp_path)
+    apply(rt, parse(["0s battery volts 6.0"], config))
+    try:
+        summary = rt.loop.run(duration_s=3)
+    finally:
+        rt.close()
+    assert summary["ended"] == "fault" and "battery" in summary["causes"][0]
+    assert torque_ons(world) == 0
+
+
+# -- torque authority -----------------------------------------------------------------------------------
+def test_lost_torque_off_frame_is_repeated_until_every_servo_reads_back_off(rt, world):
+    loop = running(rt)
+    loop.commands = FixedCommand(Command(estop=True, source="test"))
+    world.wires["left"].faults.lose_frames = 1   # the broadcast torque-off on the left bus is lost
+    loop.tick_once()
+    assert loop.state == State.ESTOP
+    assert all_off(world)                        # in the very tick of the fault: verified by read-back
+    assert loop.torque_problems == []
+
+
+def test_unplugged_adapter_is_named_as_its_bus_and_the_other_bus_is_off(rt, world):
+    loop = running(rt)
+    world.wires["right"].faults.unplugged = True
+    loop.run_for(0.5)
+    assert loop.state == State.FAULT
+    cause = loop.supervisor.causes[0]
+    assert cause.startswith("bus right: port failed") and "FR_coxa" not in cause
+    left = [j for j, c in rt.config.joints.items() if c.bus == "left"]
+    assert all(world.servos[j].get("torque_enable") == 0 for j in left)
+    assert any("bus right" in p and "unknown" in p for p in loop.torque_problems)
+
+
+def test_torque_on_is_verified_before_standup_counts(rt, world):
+    rt.loop.start()
+    assert rt.loop.state == State.STANDUP
+    assert all(s.get("torque_enable") == 1 for s in world.servos.values())
+    sc15 = [s for s in world.servos.values() if s.model.name == "sc15"]
+    assert all(s.get("goal_speed") > 0 for s in sc15)   # gentle standup by speed on the SC15
+    rt.loop.run_for(rt.config.safety.standup_s + 0.2)
+    assert all(s.get("goal_speed") == 0 for s in world.servos.values())  # full speed once up
+
+
+def test_coxa_standup_is_speed_limited(config, clock, world, tmp_path):
+    world.servos["FL_coxa"].actual = 512 + 0.55 * config.joints["FL_coxa"].counts_per_rad
+    rt = build(config, clock, world, tmp_path)
+    try:
+        rt.loop.start()
+        peak = 0.0
+        for _ in range(int(config.safety.standup_s * 50)):
+            rt.loop.tick_once()
+            peak = max(peak, abs(world.servos["FL_coxa"].velocity))
+        limit = config.safety.standup_speed_rad_s * config.joints["FL_coxa"].counts_per_rad
+        assert 0 < peak <= limit * 1.01
+    finally:
+        rt.close()
+
+
+def test_jammed_joint_faults_on_tracking_error(rt, world):
+    loop = running(rt)
+    world.servos["ML_femur"].faults.jammed = True
+    loop.commands = FixedCommand(Command(mode="sit", source="test"))  # femurs to 0.7 rad: ML cannot follow
+    loop.run_for(2.0)
+    assert loop.state == State.FAULT
+    assert "ML_femur tracking error" in loop.supervisor.causes[0]
+    assert all_off(world)
+
+
+# -- detection -------------------------------------------------------------------------------------------
+def test_imu_brownout_is_stale_data_within_the_tilt_window(rt, world, collect):
+    loop = running(rt)
+    t = loop.tick
+    world.imu.brown_out()
+    loop.run_for(0.5)
+    fault = first(loop, "FAULT")
+    assert fault is not None and "IMU" in fault.reason
+    assert fault.tick - t <= rt.config.safety.tilt_ticks
+    assert all_off(world)
+
+
+def test_one_long_stall_is_a_fault_naming_it(rt, world):
+    loop = running(rt)
+    apply(rt, parse(["0.1s loop stall 1.5"], rt.config))
+    loop.run_for(2.5)
+    assert loop.state == State.FAULT
+    cause = loop.supervisor.causes[0]
+    assert "stall of 15" in cause and "deadlines missed" in cause
+    assert all_off(world)
+
+
+def test_stall_action_warn_only_warns(config, clock, world, tmp_path):
+    import dataclasses
+    config = dataclasses.replace(config, safety=dataclasses.replace(config.safety, stall_action="warn"))
+    rt = build(config, clock, world, tmp_path)
+    try:
+        loop = running(rt)
+        apply(rt, parse(["0.1s loop stall 1.5"], config))
+        loop.run_for(2.5)
+        assert loop.state == State.RUNNING and loop.stalls and "stall" in loop.stalls[0]
+    finally:
+        rt.close()
+
+
+# -- the thresholds, to the tick --------------------------------------------------------------------------
+def _pin(loop, records, condition, limit, max_ticks=400):
+    """Tick by tick until FAULT; return (first tick of the unbroken run of ticks in which the condition
+    held, as the records show it, that ends in the fault; the fault tick)."""
+    start = len(records)
+    for _ in range(max_ticks):
+        loop.tick_once()
+        if loop.state == State.FAULT:
+            break
+    assert loop.state == State.FAULT
+    fault_tick = first(loop, "FAULT").tick
+    held = {r.tick: condition(r, records[i - 1]) for i, r in enumerate(records) if i >= start}
+    assert held.get(fault_tick), "the condition did not hold at the fault"
+    a = fault_tick
+    while held.get(a - 1):
+        a -= 1
+    return a, fault_tick
+
+
+def test_unresponsive_servo_faults_on_exactly_the_limit_tick(rt, world, collect):
+    loop = running(rt)
+    world.servos["RR_femur"].faults.no_reply = -1
+    i = rt.robot.index["RR_femur"]
+    a, f = _pin(loop, collect.records, lambda r, p: not r.joints.responded[i], rt.config.safety.unresponsive_ticks)
+    assert f - a == rt.config.safety.unresponsive_ticks - 1
+    assert "RR_femur unresponsive" in loop.supervisor.causes[0]
+
+
+def test_tilt_faults_on_exactly_the_limit_tick(rt, world, collect):
+    loop = running(rt)
+    world.body.roll = math.radians(70)
+    s = rt.config.safety
+    a, f = _pin(loop, collect.records, lambda r, p: tilt_deg(r.imu.projected_gravity) > s.max_tilt_deg, s.tilt_ticks)
+    assert f - a == s.tilt_ticks - 1
+
+
+def test_battery_faults_on_exactly_the_limit_tick(rt, world, collect):
+    loop = running(rt)
+    world.sag(2.0)
+    s = rt.config.safety
+    a, f = _pin(loop, collect.records, lambda r, p: r.battery_v < s.battery_cutoff_v, s.battery_ticks)
+    assert f - a == s.battery_ticks - 1
+
+
+def test_imu_stale_faults_on_exactly_the_limit_tick(rt, world, collect):
+    loop = running(rt)
+    world.imu.faults.frozen = True
+    s = rt.config.safety
+    def stale(r, p):
+        return r.imu.samples == 0 or (tuple(r.imu.accel), tuple(r.imu.gyro)) == (tuple(p.imu.accel), tuple(p.imu.gyro))
+    a, f = _pin(loop, collect.records, stale, s.imu_stale_ticks)
+    assert f - a == s.imu_stale_ticks - 1
+
+
+def test_tracking_error_faults_on_exactly_the_limit_tick(rt, world, collect):
+    loop = running(rt)
+    world.servos["ML_femur"].faults.jammed = True
+    loop.commands = FixedCommand(Command(mode="sit", source="test"))
+    s = rt.config.safety
+    i = rt.robot.index["ML_femur"]
+    a, f = _pin(loop, collect.records, lambda r, p: r.tracking_error is not None and
+                r.tracking_error[i] > s.max_tracking_error_rad, s.tracking_ticks)
+    assert f - a == s.tracking_ticks - 1
+
+
+@pytest.mark.parametrize("stall_ms,faults", [(210, False), (230, True)])
+def test_stall_limit_is_overrun_limit_deadlines(rt, clock, stall_ms, faults):
+    """overrun_limit = 10: a gap that misses 10 deadlines is tolerated (counted), 11 is a stall."""
+    loop = running(rt)
+    original = loop.robot.read
+    calls = [0]
+
+    def once_slow():
+        calls[0] += 1
+        if calls[0] == 1:
+            clock.advance_ns(stall_ms * 1_000_000)
+        return original()
+    loop.robot.read = once_slow
+    loop.run_for(0.3)
+    assert (loop.state == State.FAULT) == faults, loop.summary()["causes"]
+
+
+# -- signals -----------------------------------------------------------------------------------------------
+def test_stop_during_imu_calibration_never_turns_torque_on(rt, world, clock):
+    t0 = clock.now_ns()
+    world.at(t0 / 1e9 + 0.3, lambda w: rt.loop.request_stop())
+    summary = rt.loop.run(duration_s=10)
+    assert torque_ons(world) == 0 and all_off(world)
+    assert (clock.now_ns() - t0) / 1e9 < 0.3 + 0.5
+    assert summary["ended"] == "clean" and "STANDUP" not in [t.new for t in rt.loop.transitions]
+
+
+def test_stop_during_standup_ends_within_shutdown_time(rt, world, clock):
+    rt.loop.start()
+    rt.loop.run_for(1.0)
+    assert rt.loop.state == State.STANDUP
+    t0 = clock.now_ns()
+    rt.loop.request_stop()
+    rt.loop.run_for(10)
+    assert (clock.now_ns() - t0) / 1e9 <= rt.config.safety.shutdown_s + 0.5
+    assert rt.loop.state == State.SHUTDOWN and all_off(world)
+
+
+def test_second_stop_request_drops_torque_at_once(rt, world, clock):
+    loop = running(rt)
+    loop.request_stop()
+    loop.run_for(0.2)
+    assert loop.state == State.SHUTDOWN and not all_off(world)
+    t0 = clock.now_ns()
+    loop.request_stop()
+    loop.run_for(5)
+    assert (clock.now_ns() - t0) <= 2 * loop.period_ns and all_off(world)
+
+
+# -- reset re-checks, latch across restarts -------------------------------------------------------------
+def test_reset_on_its_back_is_refused_without_torque(rt, world):
+    loop = running(rt)
+    world.body.roll = math.radians(150)   # tipped over, nearly on its back
+    loop.run_for(2.0)
+    assert loop.state == State.FAULT
+    ons = torque_ons(world)
+    loop.commands = FixedCommand(Command(reset=True, source="test"))
+    loop.run_for(0.5)
+    assert loop.state == State.FAULT and torque_ons(world) == ons and all_off(world)
+    assert "tilt" in loop.faults[-1] and "reset refused" in loop.faults[-1]
+    world.body.roll = 0.0
+    loop.run_for(2.0)   # the attitude settles, the held reset passes its re-check
+    assert loop.state in (State.STANDUP, State.STAND, State.RUNNING)
+
+
+def test_reset_with_a_flat_battery_is_refused(rt, world):
+    loop = running(rt)
+    world.sag(2.0)
+    loop.run_for(1.5)
+    assert loop.state == State.FAULT
+    ons = torque_ons(world)
+    loop.commands = FixedCommand(Command(reset=True, source="test"))
+    loop.run_for(1.0)
+    assert loop.state == State.FAULT and torque_ons(world) == ons
+    assert "battery" in loop.faults[-1]
+
+
+def test_latch_survives_a_restart_until_an_explicit_reset(config, tmp_path):
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.timebase import SimClock
+    clock = SimClock()
+    world = SimWorld(config, clock)
+    rt = build(config, clock, world, tmp_path)
+    try:
+        running(rt)
+        world.servos["ML_coxa"].faults.no_reply = -1
+        rt.loop.run_for(0.5)
+        assert rt.loop.state == State.FAULT
+        assert (tmp_path / "latch.json").exists()      # persisted at the fault, not at exit (a crash)
+        assert "ML_coxa" in json.loads((tmp_path / "latch.json").read_text())["causes"][0]
+    finally:
+        rt.close()
+        world.close()
+    # the restarted daemon: a new process, the servo fixed, the same state directory
+    clock = SimClock()
+    world = SimWorld(config, clock)
+    rt = build(config, clock, world, tmp_path, command=Command(source="test"))
+    try:
+        rt.loop.start()
+        rt.loop.run_for(1.0)
+        assert rt.loop.state == State.FAULT and torque_ons(world) == 0
+        assert "latched from an earlier run" in rt.loop.supervisor.causes[-1]
+        rt.loop.commands = FixedCommand(Command(reset=True, source="test"))
+        rt.loop.run_for(0.1)
+        assert rt.loop.state == State.STANDUP and torque_ons(world) == 12
+        assert not (tmp_path / "latch.json").exists()
+    finally:
+        rt.close()
+        world.close()
+
+
+def test_unreadable_latch_file_counts_as_latched(config, clock, world, tmp_path):
+    (tmp_path / "latch.json").write_bytes(b"\x00\xffgarbage")
+    rt = build(config, clock, world, tmp_path)
+    try:
+        rt.loop.start()
+        rt.loop.run_for(0.5)
+        assert rt.loop.state == State.FAULT and torque_ons(world) == 0
+        assert "unreadable" in rt.loop.supervisor.causes[-1]
+    finally:
+        rt.close()
+
+
+# -- IMU errors during calibration, scenario parsing -------------------------------------------------------
+def test_i2c_error_during_gyro_calibration_is_named(rt, world):
+    world.imu.faults.errno, world.imu.faults.count = errno.EIO, 10**9
+    summary = rt.loop.run(duration_s=2)
+    assert summary["ended"] == "fault"
+    assert "I2C" in summary["causes"][0] and "EIO" in summary["causes"][0]
+    assert torque_ons(world) == 0
+
+
+def test_policy_nan_faults_through_the_scenario(rt, world):
+    running(rt)
+    apply(rt, parse(["0.1s policy nan"], rt.config))
+    rt.loop.run_for(0.5)
+    assert rt.loop.state == State.FAULT and "non-finite" in rt.loop.supervisor.causes[0]
+    assert all_off(world)
+
+
+@pytest.mark.parametrize("line", ["5s FL_coax no_reply", "x FL_coxa no_reply", "5s imu melt", "1s battery volts",
+                                  "1s FL_coxa error_bits hot", "1s body tilt nan"])
+def test_bad_fault_lines_are_one_clear_error(config, line):
+    with pytest.raises(ScenarioError) as e:
+        parse([line], config)
+    assert "\n" not in str(e.value)
+
+
+def test_scenario_file(config, tmp_path):
+    f = tmp_path / "s.yaml"
+    f.write_text("- 1s FL_coxa no_reply\n- {at: 500ms, target: battery, fault: sag, value: 1.5}\n")
+    faults = parse([str(f)], config)
+    assert [str(x) for x in faults] == ["0.5s battery sag 1.5", "1s FL_coxa no_reply"]
+    f.write_bytes(b"\x89PNG\x00\x01")
+    with pytest.raises(ScenarioError):
+        parse([str(f)], config)
+
+
+def test_records_are_immutable_and_complete(rt, collect):
+    running(rt)
+    r = collect.records[-1]
+    assert r.state == "RUNNING" and r.torque_on and r.action is not None and r.sent_counts is not None
+    with pytest.raises(ValueError):
+        r.targets[0] = 1.0
+    with pytest.raises(Exception):
+        r.state = "FAULT"
+    assert np.array_equal(r.sent_counts, rt.robot.counts_for(r.targets))
+
+
+def test_reset_needs_the_battery_margin_above_the_cutoff(rt, world):
+    """Between the cutoff (6.6 V) and cutoff + margin (6.8 V) a reset is refused; above it, it passes."""
+    loop = running(rt)
+    loop.commands = FixedCommand(Command(estop=True, source="test"))
+    loop.run_for(0.1)
+    assert loop.state == State.ESTOP
+    world.sag(world.battery.open_circuit_v - 6.7)
+    loop.commands = FixedCommand(Command(reset=True, source="test"))
+    loop.run_for(0.5)
+    assert 6.6 < loop.battery_v < 6.8
+    assert loop.state == State.ESTOP and "battery" in loop.faults[-1]
+    world.sag(world.battery.open_circuit_v - 7.0)
+    loop.run_for(0.5)
+    assert loop.state in (State.STANDUP, State.STAND, State.RUNNING)
