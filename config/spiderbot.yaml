@@ -5,7 +5,7 @@ robot: spiderbot
 calibration_file: calibration.yaml
 
 buses:
-  # One Waveshare board per side. On the robot use the udev names (systemd/99-spiderbot.rules),
+  # One Waveshare board per side. On the robot use the udev names (spiderbot_rt/data/systemd/99-spiderbot.rules),
   # e.g. /dev/spiderbot/servo_left; sim://NAME selects the simulated bus of the same name.
   left:  {port: "sim://left",  baud: 1000000}
   right: {port: "sim://right", baud: 1000000}

@@ -7,6 +7,7 @@ import logging
 import sys
 
 from . import runtime
+from .errors import SpiderbotError
 from .control.loop import Command, FixedCommand, install_signal_handlers, setup_realtime
 
 log = logging.getLogger("spiderbot")
@@ -54,8 +55,10 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
                 last[0] = loop.tick
                 status(loop)
         rt.loop.run(duration, on_tick)
-    except Exception:
+    except Exception as e:
         crashed = True
+        if rt is None and isinstance(e, SpiderbotError):
+            raise  # a start-up refusal: nothing moved; the CLI prints it as one line
         log.exception("the control loop crashed; torque is off")
         raise
     finally:

@@ -1,30 +1,168 @@
-"""Assembles the daemon from a config: the robot (real or simulated), the IMU, the policy, the loop.
+"""The composition root: a config and one sim/real choice -> the robot's I/O, the IMU, the policy, the loop.
 
-Used by ``spiderbot-rt run``, the service, ``doctor`` and ``replay sim``; the simulator is only
-imported when asked for.
+Every command opens hardware through here (``open_io`` for servo/IMU tools, ``build`` for the loop), so
+there is one place that decides what is simulated:
+
+* the config's ports say it: all ``sim://`` -> the simulated robot; all device paths -> the real one;
+  a mix is refused;
+* ``--sim`` (``sim=True``) switches the whole description to its simulated counterpart: every bus to
+  ``sim://<bus>``, the IMU to the simulated MPU-6050 (``simulated_counterpart``).
+
+Only this module, the CLI and tests import ``spiderbot_rt.sim``, and only when a simulated robot is asked
+for; the ``sim://`` pyserial handler is registered here, when simulated ports are about to be opened.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
 
 from .control.loop import ControlLoop
 from .control.policy import Policy
+from .errors import SetupRefused
 from .imu.mpu6050 import MPU6050
 from .robot.hardware import Robot
 from .timebase import Clock, RealClock
 
 DATA_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
+SIM_SCHEME = "sim://"
+
+
+def is_simulated(config, sim: bool = False) -> bool:
+    """The one sim/real choice, from ``--sim`` and the config's ports; refuses descriptions that mix."""
+    if sim:
+        return True
+    simulated = {n: b.port.startswith(SIM_SCHEME) for n, b in config.buses.items()}
+    if any(simulated.values()) and not all(simulated.values()):
+        sim_names = ", ".join(n for n, s in simulated.items() if s)
+        raise SetupRefused(f"{config.path}: buses {sim_names} are sim:// but the others are real ports; "
+                           "describe one robot (or pass --sim for the simulated one)")
+    if all(simulated.values()):
+        return True
+    if config.imu.transport == "sim":
+        raise SetupRefused(f"{config.path}: imu.transport is 'sim' but the buses are real ports; "
+                           "pass --sim for the simulated robot, or set imu.transport: smbus | bridge")
+    return False
+
+
+def simulated_counterpart(config):
+    """The same robot with every bus on ``sim://<bus>`` and the simulated IMU."""
+    c = config.with_ports({n: f"{SIM_SCHEME}{n}" for n in config.buses})
+    return dataclasses.replace(c, imu=dataclasses.replace(c.imu, transport="sim"))
 
 
 def resolve_policy_path(config, override: str | None = None) -> str:
+    from .control.policy import PolicyError
     p = override or config.policy.file
     if not p:
-        raise FileNotFoundError("no policy: set policy.file in the config or pass --policy")
+        raise PolicyError("no policy: set policy.file in the config or pass --policy")
     if p.startswith("builtin:"):
-        return os.path.join(DATA_DIR, p.split(":", 1)[1] + ".onnx")
-    return p if override else config.resolve(p)
+        path = os.path.join(DATA_DIR, p.split(":", 1)[1] + ".onnx")
+        if not os.path.exists(path):
+            known = sorted(f[:-5] for f in os.listdir(DATA_DIR) if f.endswith(".onnx"))
+            raise PolicyError(f"no built-in policy {p!r} (built in: {', '.join('builtin:' + k for k in known)})")
+        return path
+    path = p if override else config.resolve(p)
+    if not os.path.isfile(path):
+        raise PolicyError(f"policy file {path} does not exist")
+    return path
+
+
+def load_policy(config, override: str | None = None) -> Policy:
+    from .control.contract import verify_against_config
+    policy = Policy.load(resolve_policy_path(config, override), set(config.joints), config.policy.contract)
+    verify_against_config(policy.contract, config)
+    return policy
+
+
+@dataclass
+class RobotIO:
+    """The robot's I/O as described: its config (with the ports actually opened), clock, the simulated
+    world when simulated, and what to close. A context manager."""
+
+    config: object
+    clock: Clock
+    simulated: bool
+    world: object = None
+    closers: list = field(default_factory=list)
+    _imu_bus: object = None
+
+    def imu_bus(self):
+        """The IMU's bus (smbus2-shaped): the simulated sensor, /dev/i2c-N, or the UNO Q bridge."""
+        if self._imu_bus is None:
+            if self.world is not None:
+                self._imu_bus = self.world.imu
+            else:
+                from .imu.transports import open_transport
+                self._imu_bus = open_transport(self.config.imu)
+                self.closers.append(self._imu_bus.close)
+        return self._imu_bus
+
+    def imu(self, calibrated: bool = True) -> MPU6050:
+        dev = MPU6050(self.imu_bus(), self.config.imu, self.clock)
+        dev.start(self.config.resolve(self.config.imu.calibration_file) if calibrated else None)
+        return dev
+
+    def bus(self, bus_name: str | None = None, port: str | None = None, baud: int | None = None,
+            servos: dict | None = None):
+        """One FeetechBus: on ``port`` if given, else on the configured ``bus_name`` (default: the first)."""
+        from .errors import InputError
+        from .feetech.bus import FeetechBus
+        if port is None:
+            name = bus_name or next(iter(self.config.buses))
+            if name not in self.config.buses:
+                raise InputError(f"--bus {name}: no such bus in the config ({', '.join(self.config.buses)})")
+            port = self.config.buses[name].port
+            baud = baud or self.config.buses[name].baud
+        elif port.startswith(SIM_SCHEME) and self.world is None:
+            raise SetupRefused(f"{port} is a simulated port: pass --sim (or use a config with sim:// ports)")
+        b = FeetechBus.open(port, baud or 1_000_000, servos or {})
+        self.closers.append(b.close)
+        return b
+
+    def robot(self, *, configure: bool = True, verify: bool = True) -> Robot:
+        r = Robot(self.config, self.clock)
+        self.closers.append(r.close)
+        if configure:
+            r.configure(verify=verify)
+        return r
+
+    def close(self) -> None:
+        for fn in reversed(self.closers):
+            try:
+                fn()
+            except Exception:  # closing must never mask the original error
+                pass
+        self.closers.clear()
+
+    def __enter__(self) -> "RobotIO":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_io(config, *, sim: bool = False, clock: Clock | None = None, world=None, imu: bool = True,
+            sim_clock: bool = False) -> RobotIO:
+    """The robot's I/O from ``config`` and the one sim/real choice. ``sim_clock``: a simulated robot on a
+    simulated clock (rehearsals whose waits should cost no real time); ``imu=False``: servo tools that
+    never touch the IMU, so a missing sensor does not stop them."""
+    simulated = world is not None or is_simulated(config, sim)
+    if not simulated:
+        return RobotIO(config, clock or RealClock(), False)
+    if config.imu.transport != "sim" or any(not b.port.startswith(SIM_SCHEME) for b in config.buses.values()):
+        config = simulated_counterpart(config)
+    closers = []
+    if world is None:
+        from .sim.port import enable_sim_urls
+        from .sim.world import SimWorld
+        from .timebase import SimClock
+        enable_sim_urls()
+        world = SimWorld(config, clock or (SimClock() if sim_clock else RealClock()))
+        closers.append(world.close)
+    return RobotIO(config.with_ports(world.port_urls()), world.clock, True, world, closers)
 
 
 @dataclass
@@ -37,6 +175,7 @@ class Runtime:
     loop: ControlLoop
     world: object = None
     closers: list = field(default_factory=list)
+    simulated: bool = False
 
     def close(self) -> None:
         for fn in reversed(self.closers):
@@ -46,39 +185,72 @@ class Runtime:
                 pass
 
 
-def load_policy(config, override: str | None = None) -> Policy:
-    from .control.contract import verify_against_config
-    policy = Policy.load(resolve_policy_path(config, override), set(config.joints), config.policy.contract)
-    verify_against_config(policy.contract, config)
-    return policy
-
-
 def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path: str | None = None,
           commands=None, recorder=None, notifier=None, world=None) -> Runtime:
-    clock = clock or RealClock()
-    closers = []
-    if sim and world is None:
-        from .sim.world import SimWorld
-        world = SimWorld(config, clock)
-        closers.append(world.close)
-    if world is not None:
-        config = config.with_ports(world.port_urls())
-        imu_bus = world.imu
-    else:
-        from .imu.transports import open_transport
-        imu_bus = open_transport(config.imu)
-        closers.append(imu_bus.close)
-    policy = load_policy(config, policy_path)
-    robot = Robot(config, clock)
-    closers.append(robot.close)
+    """The whole daemon: I/O (real or simulated, see ``open_io``), the policy (checked against the robot
+    before a servo moves), the configured robot, the started IMU, and the loop."""
+    io = open_io(config, sim=sim, clock=clock, world=world)
     try:
-        robot.configure()
-        imu = MPU6050(imu_bus, config.imu, clock)
-        imu.start(config.resolve(config.imu.calibration_file))
+        policy = load_policy(io.config, policy_path)
+        robot = io.robot()
+        imu = io.imu()
     except BaseException:
-        for fn in reversed(closers):
-            fn()
+        io.close()
         raise
-    loop = ControlLoop(config, robot, imu, policy, clock, commands=commands, recorder=recorder,
+    loop = ControlLoop(io.config, robot, imu, policy, io.clock, commands=commands, recorder=recorder,
                        notifier=notifier)
-    return Runtime(config, clock, robot, imu, policy, loop, world, closers)
+    return Runtime(io.config, io.clock, robot, imu, policy, loop, io.world, [io.close], io.simulated)
+
+
+@dataclass
+class FreshServos:
+    """A rehearsal of ``servo setup``: new servos (ID 1, factory settings) connected one at a time to
+    their board, on a simulated clock (timeouts cost no real time)."""
+
+    config: object
+
+    def __post_init__(self):
+        from .sim.port import enable_sim_urls, register_bus
+        from .sim.wire import SimWire
+        from .timebase import SimClock
+        enable_sim_urls()
+        self.clock = SimClock()
+        self.wires = {b: SimWire() for b in self.config.buses}
+        for name, w in self.wires.items():
+            register_bus(f"fresh-{name}", w, self.clock)
+
+    def connect(self, joint) -> None:
+        from .sim.servo import SimServo
+        for w in self.wires.values():
+            w.servos.clear()  # the ones already set up are unplugged for the next one
+        self.wires[joint.bus].add(SimServo(joint.model, 1))
+
+    def url(self, bus: str) -> str:
+        return f"sim://fresh-{bus}"
+
+    def close(self) -> None:
+        from .sim.port import unregister_bus
+        for name in self.wires:
+            unregister_bus(f"fresh-{name}")
+
+
+# -- rehearsals on the simulated robot: what a person's hands would do -------------------------------------
+SENSOR_FACE_ATTITUDE = {"+X up": (0.0, -math.pi / 2), "-X up": (0.0, math.pi / 2), "+Y up": (math.pi / 2, 0.0),
+                        "-Y up": (-math.pi / 2, 0.0), "+Z up": (0.0, 0.0), "-Z up": (math.pi, 0.0)}
+
+
+def turn_simulated_sensor(world, face: str) -> None:
+    """The simulated body turned so that the sensor's ``face`` points up (roll, pitch)."""
+    world.body.roll, world.body.pitch = SENSOR_FACE_ATTITUDE[face]
+
+
+def simulated_hand(world, config, period_s: float = 2.0):
+    """A hand moving every (torque-off) simulated joint through its configured limits plus 0.1 rad, one
+    sweep per ``period_s``: ``move(t_s)`` puts each servo's horn where the hand is at ``t_s``."""
+    def move(t_s: float) -> None:
+        phase = math.sin(2 * math.pi * t_s / period_s)
+        for name, j in config.joints.items():
+            lo, hi = j.limits[0] - 0.1, j.limits[1] + 0.1
+            rad = (lo + hi) / 2 + phase * (hi - lo) / 2
+            world.servos[name].actual = float(j.to_counts(rad))
+    return move

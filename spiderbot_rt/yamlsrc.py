@@ -9,7 +9,10 @@ from typing import Any, Callable
 import yaml
 
 
-class ConfigError(ValueError):
+from .errors import SpiderbotError
+
+
+class ConfigError(SpiderbotError, ValueError):
     """A configuration problem, located: ``path:line: key: problem``."""
 
     def __init__(self, path: str, line: int | None, key: str, problem: str):
@@ -68,6 +71,10 @@ def load_yaml(path: str, text: str | None = None) -> Any:
                 text = f.read()
     except OSError as e:
         raise ConfigError(path, None, "file", e.strerror or str(e)) from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(path, None, "file", f"not a UTF-8 text file (byte {e.start}): a YAML file expected") from None
+    if "\x00" in text:
+        raise ConfigError(path, None, "file", "contains NUL bytes: a YAML file expected")
     loader = _Loader(text)
     loader.name = path
     try:

@@ -6,7 +6,6 @@ import os
 
 import pytest
 
-import spiderbot_rt.sim  # noqa: F401  registers sim://
 from spiderbot_rt.robot.config import load_config
 from spiderbot_rt.robot.hardware import Robot
 from spiderbot_rt.sim.world import SimWorld
@@ -28,7 +27,7 @@ def clock():
 
 @pytest.fixture
 def world(config, clock):
-    w = SimWorld(config, clock)
+    w = SimWorld(config, clock)  # registering its buses teaches pyserial sim:// (nothing does on import)
     yield w
     w.close()
 

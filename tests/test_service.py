@@ -14,7 +14,7 @@ from spiderbot_rt.service.notify import SdNotifier
 
 from conftest import REPO
 
-UNIT = os.path.join(REPO, "systemd", "spiderbot-rt.service")
+UNIT = os.path.join(REPO, "spiderbot_rt", "data", "systemd", "spiderbot-rt.service")
 
 
 @pytest.fixture
@@ -107,8 +107,8 @@ def test_doctor_cli_exit_codes():
     r = CliRunner().invoke(main, ["doctor", "--sim", "--config", CONFIG])
     assert r.exit_code == 0, r.output
     assert "all checks passed" in r.output
-    r = CliRunner().invoke(main, ["doctor", "--config", CONFIG])  # sim:// ports without --sim
-    assert r.exit_code == 1 and "no simulated bus" in r.output
+    r = CliRunner().invoke(main, ["doctor", "--config", CONFIG])  # sim:// ports: the simulated robot, no --sim
+    assert r.exit_code == 0 and "all checks passed" in r.output, r.output
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
@@ -165,6 +165,22 @@ def test_installed_config_points_at_state_and_logs_directories():
     cfg = load_config("/etc/spiderbot/spiderbot.yaml", text)
     assert cfg.resolve(cfg.calibration_file) == "/var/lib/spiderbot/calibration.yaml"
     assert cfg.resolve(cfg.logging.dir) == "/var/log/spiderbot"
+
+
+def test_install_uses_the_packaged_hardware_template_and_refuses_a_simulated_config():
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from spiderbot_rt.robot.config import load_config
+    from spiderbot_rt.service.install import HARDWARE_CONFIG, RULES_SRC, UNIT_SRC, _installed_config
+    from conftest import CONFIG
+    assert os.path.isfile(UNIT_SRC) and os.path.isfile(RULES_SRC)  # packaged with spiderbot_rt, not three dirs up
+    cfg = load_config("/etc/spiderbot/spiderbot.yaml", _installed_config(HARDWARE_CONFIG))
+    assert {b.port for b in cfg.buses.values()} == {"/dev/spiderbot/servo_left", "/dev/spiderbot/servo_right"}
+    assert cfg.imu.transport == "bridge"
+    rules = open(RULES_SRC).read()
+    assert "spiderbot/servo_left" in rules and "spiderbot/servo_right" in rules  # the names the template uses
+    r = CliRunner().invoke(main, ["service", "install", "--dry-run", "--config", CONFIG])
+    assert r.exit_code == 2 and "simulated robot" in r.output and "Traceback" not in r.output
 
 
 def test_torque_off_all_reaches_every_servo(config):

@@ -258,9 +258,18 @@ def test_cli_calibrate_range_and_direction(tmp_path):
     import shutil
     cfg = tmp_path / "robot.yaml"
     shutil.copy(CONFIG, cfg)
-    # nothing moves in the simulator while recording: the range command refuses to save nonsense
-    r = CliRunner().invoke(main, ["calibrate", "range", "--sim", "--seconds", "0.3", "--yes", "--config", str(cfg)])
-    assert r.exit_code == 2 and "did not move" in r.output
+    # the rehearsal: a simulated hand sweeps every joint 0.1 rad past its configured limits; the proposal
+    # keeps the margin inside what the encoders saw
+    r = CliRunner().invoke(main, ["calibrate", "range", "--sim", "--seconds", "2", "--yes", "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    from spiderbot_rt.robot.calibration import load_calibration
+    from spiderbot_rt.robot.config import load_config
+    conf = load_config(str(cfg))
+    cal = load_calibration(str(tmp_path / "calibration.yaml"), conf)
+    for name, j in conf.joints.items():
+        lo, hi = cal[name].limits
+        assert abs(lo - (j.limits[0] - 0.05)) < 0.02 and abs(hi - (j.limits[1] + 0.05)) < 0.02, (name, lo, hi)
+    (tmp_path / "calibration.yaml").unlink()
     r = CliRunner().invoke(main, ["calibrate", "direction", "--sim", "--yes", "--config", str(cfg)])
     assert r.exit_code == 0, r.output  # every simulated joint moves the configured way: nothing to flip
     assert "nothing to change" in r.output

@@ -1,15 +1,25 @@
-"""The root group and what every command group shares: config loading, option lists, errors."""
+"""The root group and what every command group shares: config loading, option lists, errors.
+
+Errors: a ``SpiderbotError`` (and click's own usage errors) become one ``error: ...`` line and exit 2;
+an ``OSError`` (a file the user named) too; anything else is a bug: one ``internal error`` line that
+names the file holding the traceback, exit 1.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import datetime
+import os
 import signal
 import sys
 import threading
+import traceback
 
 import click
 
-from ..yamlsrc import ConfigError
+from ..errors import SpiderbotError
+
+CONTEXT_SETTINGS = {"show_default": True, "help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
 def _load(config_path: str | None):
@@ -18,37 +28,78 @@ def _load(config_path: str | None):
     return load_robot_config(config_path or default_config_path())
 
 
+def crash_log_path() -> str:
+    state = os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state")
+    return os.path.join(state, "spiderbot", "internal-error.log")
+
+
+def _write_crash_log(argv) -> str:
+    path = crash_log_path()
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "a") as f:
+            f.write(f"--- {datetime.datetime.now().isoformat(timespec='seconds')} spiderbot-rt "
+                    f"{' '.join(argv or [])}\n{traceback.format_exc()}\n")
+        return path
+    except OSError:  # no writable state directory: the traceback goes to stderr after all
+        traceback.print_exc()
+        return "stderr above"
+
+
+def error_lines(e: BaseException) -> list[str]:
+    """``error: ...`` once per problem the exception reports (one, except for multi-problem files)."""
+    if isinstance(e, OSError) and not isinstance(e, SpiderbotError):
+        where = f"{e.filename}: " if e.filename else ""
+        return [f"error: {where}{e.strerror or e}"]
+    text = str(e).strip() or type(e).__name__
+    return [f"error: {line}" for line in text.splitlines() if line.strip()]
+
+
 class _Group(click.Group):
-    """Turn expected errors into one clear line and a non-zero exit instead of a traceback."""
+    """The root group: every way a command can end is mapped to a line and an exit code here."""
 
-    def invoke(self, ctx):
-        from ..control.contract import ContractError
-        from ..control.policy import PolicyError
-        from ..feetech.errors import FeetechError
-        from ..imu.mpu6050 import ImuError
-        from ..robot.hardware import RobotError
-        from ..robot.calibrate import CalibrationError
-        from ..robot.setup import SetupError
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        argv = list(sys.argv[1:] if args is None else args)
         try:
-            return super().invoke(ctx)
-        except (ConfigError, FeetechError, RobotError, SetupError, ImuError, PolicyError, ContractError,
-                CalibrationError) as e:
-            click.echo(f"error: {e}", err=True)
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.Exit as e:
+            sys.exit(e.exit_code)
+        except click.Abort:
+            click.echo("aborted", err=True)
+            sys.exit(1)
+        except click.ClickException as e:  # usage errors: one line, with where to look for help
+            hint = f" (see '{e.ctx.command_path} --help')" if getattr(e, "ctx", None) else ""
+            click.echo(f"error: {e.format_message()}{hint}", err=True)
+            sys.exit(2 if e.exit_code in (1, 2) else e.exit_code)
+        except (SpiderbotError, OSError) as e:
+            for line in error_lines(e):
+                click.echo(line, err=True)
             sys.exit(2)
-        except OSError as e:
-            click.echo(f"error: {e.filename or ''}{': ' if e.filename else ''}{e.strerror or e}", err=True)
-            sys.exit(2)
+        except KeyboardInterrupt:
+            click.echo("interrupted", err=True)
+            sys.exit(130)
+        except Exception as e:
+            where = _write_crash_log(argv)
+            click.echo(f"internal error: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
+                       f"(a bug: traceback in {where})", err=True)
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
 
 
-@click.group(cls=_Group)
+@click.group(cls=_Group, context_settings=CONTEXT_SETTINGS)
 @click.version_option(package_name="spiderbot_rt")
 def main():
     """Spiderbot onboard runtime: servo buses, IMU, ONNX policy at 50 Hz, teleop, logs."""
 
 
 config_option = click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+                             show_default=False,
                              help="robot description YAML (default: $SPIDERBOT_CONFIG, "
                                   "/etc/spiderbot/spiderbot.yaml, or the packaged config)")
+sim_option = click.option("--sim", is_flag=True,
+                          help="use the simulated robot: the whole description switched to its simulated "
+                               "counterpart (also implied by a config whose ports are sim://)")
+json_option = click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
 
 
 def _wait_for_signal() -> None:
@@ -59,40 +110,22 @@ def _wait_for_signal() -> None:
         pass
 
 
-
-def _open_bus(config, port: str | None, bus_name: str | None, baud: int | None, servos: dict | None = None):
-    """A FeetechBus on --port or on the configured --bus; sim:// ports get a simulated robot."""
-    from ..feetech.bus import FeetechBus
-    if port is None:
-        name = bus_name or next(iter(config.buses))
-        if name not in config.buses:
-            raise click.BadParameter(f"no bus {name!r} in the config ({', '.join(config.buses)})")
-        port = config.buses[name].port
-        baud = baud or config.buses[name].baud
-    world = None
-    if port.startswith("sim://"):
-        from ..sim.world import SimWorld
-        from ..timebase import RealClock
-        world = SimWorld(config, RealClock())
-    return FeetechBus.open(port, baud or 1_000_000, servos or {}), world
-
-
 @contextlib.contextmanager
-def _bus_session(config, port: str | None, bus_name: str | None, baud: int | None, servos: dict | None = None):
-    """A bus for one command, closed (with its simulated robot, for sim:// ports) however it ends."""
-    bus, world = _open_bus(config, port, bus_name, baud, servos)
-    try:
-        yield bus
-    finally:
-        bus.close()
-        if world:
-            world.close()
+def _bus_session(config, port: str | None, bus_name: str | None, baud: int | None, servos: dict | None = None,
+                 sim: bool = False):
+    """A bus for one command (--port, or the configured --bus), closed however the command ends."""
+    from .. import runtime
+    with runtime.open_io(config, sim=sim, imu=False) as io:
+        yield io.bus(bus_name, port, baud, servos)
 
 
 def _model_arg(config, model_name: str | None, sid: int, port_bus: str | None):
     from ..feetech.tables import model_by_name
     if model_name:
-        return model_by_name(model_name)
+        try:
+            return model_by_name(model_name)
+        except KeyError as e:
+            raise click.BadParameter(str(e.args[0]), param_hint="--model") from None
     for j in config.joints.values():
         if j.id == sid and (port_bus is None or j.bus == port_bus):
             return j.model
@@ -100,9 +133,13 @@ def _model_arg(config, model_name: str | None, sid: int, port_bus: str | None):
 
 
 bus_options = [
-    click.option("--port", default=None, help="serial port or sim://NAME (default: the configured bus)"),
-    click.option("--bus", "bus_name", default=None, help="configured bus name"),
-    click.option("--baud", type=int, default=None),
+    click.option("--port", default=None, show_default=False,
+                 help="serial port or sim://NAME (default: the configured bus's port)"),
+    click.option("--bus", "bus_name", default=None, show_default=False,
+                 help="configured bus name (default: the first bus)"),
+    click.option("--baud", type=click.IntRange(1), default=None, show_default=False,
+                 help="baud rate (default: the configured bus's)"),
+    sim_option,
     config_option,
 ]
 
@@ -117,7 +154,6 @@ def _options(opts):
 
 
 _with_bus_options = _options(bus_options)
-
 
 
 def _confirm(lines: list[str], yes: bool, question: str = "Write these changes?", header: str = "") -> None:
@@ -141,8 +177,24 @@ def _bauds(baud_opt: str | None, bus) -> list[int]:
     if baud_opt == "all":
         return list(BAUD_CODES.values())
     try:
-        return [int(b) for b in baud_opt.split(",")]
+        bauds = [int(b) for b in baud_opt.split(",")]
     except ValueError:
-        raise click.BadParameter("a baud, a comma-separated list, or 'all'", param_hint="--baud")
+        raise click.BadParameter("a baud, a comma-separated list, or 'all'", param_hint="--baud") from None
+    bad = [b for b in bauds if b not in BAUD_CODES.values()]
+    if bad:
+        raise click.BadParameter(f"{bad[0]} is not a Feetech baud ({', '.join(map(str, BAUD_CODES.values()))})",
+                                 param_hint="--baud")
+    return bauds
 
 
+def id_range(text: str) -> range:
+    """'5', '0-20' -> a range of servo IDs, checked against 0..253."""
+    from ..feetech.tables import MAX_ID
+    lo, _, hi = text.partition("-")
+    try:
+        r = range(int(lo), int(hi or lo) + 1)
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: expected an ID or a range like 0-20", param_hint="--ids") from None
+    if not r or r.start < 0 or r.stop - 1 > MAX_ID:
+        raise click.BadParameter(f"{text!r}: IDs are 0..{MAX_ID}, low-high", param_hint="--ids")
+    return r

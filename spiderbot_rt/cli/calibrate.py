@@ -1,13 +1,25 @@
-"""``calibrate ...``: joint zeros, ranges, directions."""
+"""``calibrate ...``: joint zeros, ranges, directions (procedures in ``robot.calibrate``)."""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import sys
 
 import click
 
-from .base import _confirm, _load, config_option, main
+from .base import _confirm, _load, config_option, json_option, main, sim_option
 
+REFERENCE_POSE = """\
+reference pose (every joint at 0 rad, the policy's zero):
+
+   seen from above                      seen from the side
+        front                          body  ___________
+    FL \\     / FR      coxa: leg       ====|___________|====   femur: thigh level,
+   ML --[===]-- MR      square to the       femur  --o        o--      horizontal
+    RL /     \\ RR      body side (mid)                |        |   tibia: vertical
+                                                    _|_      _|_   (the 4-bar keeps it so)
+"""
 
 
 @main.group()
@@ -15,46 +27,45 @@ def calibrate():
     """Joint calibration (written to the calibration file, not the robot description)."""
 
 
-def _calibration_robot(config_path, sim):
+@contextlib.contextmanager
+def _calibration_session(config_path, sim):
+    """(io, config, robot, calibration path, the calibration in force). A simulated robot runs on a
+    simulated clock: a rehearsal's waits (settling after a nudge) cost no real time."""
+    from .. import runtime
+    from ..robot.calibrate import merge
     from ..robot.calibration import calibration_path, load_calibration
-    from ..robot.hardware import Robot
-    from ..timebase import RealClock
     config = _load(config_path)
     path = calibration_path(config)
     if not path:
         raise click.UsageError("the config has no calibration_file")
-    world = None
-    clock = RealClock()
-    if sim:
-        from ..sim.world import SimWorld
-        from ..timebase import SimClock
-        clock = SimClock()  # a rehearsal: waits (settling after a nudge) cost no real time
-        world = SimWorld(config, clock)
-        config = config.with_ports(world.port_urls())
-    robot = Robot(config, clock)
-    robot.configure()
-    from ..robot.calibrate import merge
-    # the calibration in force: the file where it has an entry, the robot description elsewhere
-    return config, robot, world, path, merge(load_calibration(path), config)
+    with runtime.open_io(config, sim=sim, imu=False, sim_clock=True) as io:
+        robot = io.robot()
+        # the calibration in force: the file where it has an entry, the robot description elsewhere
+        yield io, io.config, robot, path, merge(load_calibration(path, config), config)
 
 
-def _finish(robot, world):
-    robot.close()
-    if world:
-        world.close()
+def _save(path, old, new, yes):
+    from ..robot import calibrate as cal
+    from ..robot.calibration import save_calibration
+    _confirm(cal.diff(old, new), yes, header=f"calibration file {path}:")
+    save_calibration(path, new)
+    click.echo(f"wrote {path}")
 
 
 @calibrate.command("zero")
 @config_option
-@click.option("--sim", is_flag=True)
+@sim_option
 @click.option("--homing-offset", is_flag=True, help="ST3215: store the zero in the servo's EEPROM")
-@click.option("--yes", is_flag=True)
+@click.option("--yes", is_flag=True, help="do not ask for confirmation")
 def calibrate_zero(config_path, sim, homing_offset, yes):
-    """With the robot in the reference pose, each joint's counts become its zero."""
+    """With the robot held in the reference pose (see below), each joint's counts become its zero.
+
+    \b
+    Reference pose: every joint at 0 rad in the policy's convention. Coxa: the leg square to the body
+    side; femur: the thigh horizontal; tibia: vertical (the 4-bar keeps it so)."""
     from ..robot import calibrate as cal
-    from ..robot.calibration import save_calibration
-    config, robot, world, path, old = _calibration_robot(config_path, sim)
-    try:
+    with _calibration_session(config_path, sim) as (io, config, robot, path, old):
+        click.echo(REFERENCE_POSE)
         if not yes:
             click.confirm("Is the robot held in the reference pose (torque off)?", abort=True)
         robot.deactivate()
@@ -64,94 +75,94 @@ def calibrate_zero(config_path, sim, homing_offset, yes):
         zeros = cal.zero(robot, homing_offset)
         new = cal.merge(old, config, zero={n: c.zero for n, c in zeros.items()},
                         homing_offset={n: c.homing_offset for n, c in zeros.items()})
-        _confirm(cal.diff(old, new), yes, header=f"calibration file {path}:")
-        save_calibration(path, new)
-        click.echo(f"wrote {path}")
-    finally:
-        _finish(robot, world)
+        _save(path, old, new, yes)
+
+
+def _range_table(rec, robot, now) -> str:
+    import numpy as np
+    lines = [f"{'joint':9s} {'min':>7} {'now':>7} {'max':>7}  (rad)"]
+    for i, name in enumerate(robot.names):
+        lo, hi = rec.lo[i], rec.hi[i]
+        lines.append(f"{name:9s} {lo if np.isfinite(lo) else float('nan'):+7.3f} {now[i]:+7.3f} "
+                     f"{hi if np.isfinite(hi) else float('nan'):+7.3f}")
+    return "\n".join(lines)
 
 
 @calibrate.command("range")
 @config_option
-@click.option("--sim", is_flag=True)
-@click.option("--seconds", type=float, default=0.0, help="record this long instead of until Enter")
-@click.option("--margin", type=float, default=0.05, help="rad kept inside the recorded extremes")
-@click.option("--yes", is_flag=True)
+@click.option("--sim", is_flag=True, help="rehearse on the simulated robot: a simulated hand moves every joint")
+@click.option("--seconds", type=click.FloatRange(0), default=0.0,
+              help="record this long instead of until Enter (a --sim rehearsal: 4 s when 0)")
+@click.option("--margin", type=click.FloatRange(0, 0.5), default=0.05, help="rad kept inside the recorded extremes")
+@click.option("--yes", is_flag=True, help="do not ask for confirmation")
 def calibrate_range(config_path, sim, seconds, margin, yes):
-    """Move every joint by hand through its range; propose limits with a margin; save after a diff."""
+    """Move every joint by hand through its range (live min/now/max table); propose limits; save after a diff."""
     import threading as _th
-    import time as _t
+    from .. import runtime
     from ..robot import calibrate as cal
-    from ..robot.calibration import save_calibration
-    config, robot, world, path, old = _calibration_robot(config_path, sim)
-    try:
+    with _calibration_session(config_path, sim) as (io, config, robot, path, old):
         robot.deactivate()
         rec = cal.RangeRecorder(robot)
         stop = _th.Event()
+        hand = runtime.simulated_hand(io.world, config) if io.world is not None else None
+        if hand and seconds <= 0:
+            seconds = 4.0
         if seconds <= 0:
             click.echo("torque is off: move every joint through its full range, then press Enter")
             _th.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
-        end = _t.monotonic() + seconds
-        while not stop.is_set() and (seconds <= 0 or _t.monotonic() < end):
-            rec.sample()
-            _t.sleep(0.02)
-        proposal = rec.proposal(margin)
-        new = cal.merge(old, config, limits=proposal)
-        _confirm(cal.diff(old, new), yes, header=f"calibration file {path}:")
-        save_calibration(path, new)
-        click.echo(f"wrote {path}")
-    finally:
-        _finish(robot, world)
+        live = sys.stdout.isatty()
+        t0 = io.clock.now_ns()
+        n = 0
+        while not stop.is_set() and (seconds <= 0 or io.clock.now_ns() - t0 < seconds * 1e9):
+            if hand:
+                hand((io.clock.now_ns() - t0) / 1e9)
+            now = rec.sample()
+            if live and n % 10 == 0:
+                table = _range_table(rec, robot, now)
+                click.echo(("\x1b[%dA" % (table.count("\n") + 1) if n else "") + table)
+            n += 1
+            io.clock.sleep_ns(20_000_000)
+        if not live:
+            click.echo(_range_table(rec, robot, rec.last))
+        _save(path, old, cal.merge(old, config, limits=rec.proposal(margin)), yes)
 
 
 @calibrate.command("direction")
 @config_option
-@click.option("--sim", is_flag=True)
-@click.option("--step", type=float, default=0.1, help="rad")
+@sim_option
+@click.option("--step", type=click.FloatRange(0.02, 0.5), default=0.1, help="nudge size, rad")
 @click.option("--yes", is_flag=True, help="do not ask: only checks that each joint moves (the encoder always "
               "agrees with the command, so only a person can see the sign is wrong)")
 def calibrate_direction(config_path, sim, step, yes):
     """Nudge each joint +step (low torque) and confirm it moved the policy's positive way."""
     from ..robot import calibrate as cal
-    from ..robot.calibration import save_calibration
-    config, robot, world, path, old = _calibration_robot(config_path, sim)
-    flips = {}
-    try:
-        for j in robot.joints:
-            moved = cal.nudge(robot, j.name, step, settle=lambda: robot.clock.sleep_ns(400_000_000))
-            if abs(moved) < step / 4:
-                raise cal.CalibrationError(f"{j.name} moved only {moved:+.3f} rad of {step} (blocked? torque "
-                                           "limit too low? not powered?)")
-            if yes:
-                ok = True
-            else:
-                hint = "coxa: positive = leg swings forward (counter-clockwise seen from above)" \
-                    if "coxa" in j.name else "femur: positive = foot lifts"
-                ok = click.confirm(f"{j.name} moved {moved:+.3f} rad. Was that the positive direction? ({hint})",
-                                   default=True)
-            if not ok:
-                flips[j.name] = -j.direction
-        new = cal.merge(old, config, direction=flips)
-        _confirm(cal.diff(old, new), yes, header=f"calibration file {path}:")
-        save_calibration(path, new)
-        click.echo(f"wrote {path}")
-    finally:
-        robot.deactivate()
-        _finish(robot, world)
+    with _calibration_session(config_path, sim) as (io, config, robot, path, old):
+        flips = {}
+        try:
+            for j in robot.joints:
+                moved = cal.check_moves(robot, j.name, step, settle=lambda: robot.clock.sleep_ns(400_000_000))
+                ok = yes or click.confirm(f"{j.name} moved {moved:+.3f} rad. Was that the positive direction? "
+                                          f"({cal.positive_direction_hint(j.name)})", default=True)
+                if not ok:
+                    flips[j.name] = -j.direction
+        finally:
+            robot.deactivate()
+        _save(path, old, cal.merge(old, config, direction=flips), yes)
 
 
 @calibrate.command("verify")
 @config_option
-@click.option("--sim", is_flag=True)
-def calibrate_verify(config_path, sim):
+@sim_option
+@json_option
+def calibrate_verify(config_path, sim, as_json):
     """Compare the servos' EEPROM settings and the calibration with the files."""
     from ..robot import calibrate as cal
-    config, robot, world, path, old = _calibration_robot(config_path, sim)
-    try:
+    with _calibration_session(config_path, sim) as (io, config, robot, path, old):
         problems = cal.verify(robot, config, old)
-    finally:
-        _finish(robot, world)
-    for p in problems:
-        click.echo(f"MISMATCH {p}")
-    click.echo(f"{len(problems)} mismatch(es)" if problems else "servos match the files")
+    if as_json:
+        click.echo(json.dumps({"calibration_file": path, "mismatches": problems}, indent=2))
+    else:
+        for p in problems:
+            click.echo(f"MISMATCH {p}")
+        click.echo(f"{len(problems)} mismatch(es)" if problems else "servos match the files")
     sys.exit(1 if problems else 0)

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import sys
 
 import click
 
-from .base import _load, config_option, main
-
+from .base import _load, config_option, json_option, main
 
 
 @main.group()
@@ -16,18 +16,28 @@ def policy():
 
 
 @policy.command("inspect")
-@click.argument("file", type=click.Path(dir_okay=False))
+@click.argument("file")
 @config_option
-def policy_inspect(file, config_path):
-    """Print the observation/action contract of FILE and check it against the robot."""
+@json_option
+def policy_inspect(file, config_path, as_json):
+    """Print the observation/action contract of FILE (a path or builtin:NAME) and check it against the robot."""
+    from .. import runtime
     from ..control.contract import ContractError, verify_against_config
     from ..control.policy import Policy
     config = _load(config_path)
-    p = Policy.load(file, set(config.joints), config.policy.contract)
-    click.echo(p.contract.describe())
+    p = Policy.load(runtime.resolve_policy_path(config, file), set(config.joints), config.policy.contract)
+    problem = None
     try:
         verify_against_config(p.contract, config)
-        click.echo("matches the robot description")
     except ContractError as e:
-        click.echo(str(e))
-        sys.exit(1)
+        problem = str(e)
+    if as_json:
+        c = p.contract
+        click.echo(json.dumps({"file": p.path, "obs_dim": c.obs_dim, "action_joint_names": list(c.action_joint_names),
+                               "observation_terms": {k: list(v) for k, v in c.offsets().items()},
+                               "metadata": {k: str(v) for k, v in p.metadata.items()},
+                               "matches_robot": problem is None, "problem": problem}, indent=2))
+    else:
+        click.echo(p.contract.describe())
+        click.echo("matches the robot description" if problem is None else problem)
+    sys.exit(0 if problem is None else 1)

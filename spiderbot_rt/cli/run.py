@@ -2,46 +2,72 @@
 
 from __future__ import annotations
 
+import errno
+import json
+import math
 import sys
 
 import click
 
-from .base import _load, config_option, main
+from ..errors import SetupRefused
+from .base import _load, config_option, json_option, main, sim_option
+
+STATUS_WIDTH = 79  # an 80-column terminal: the cursor's column stays free so the line never wraps
 
 
+def status_line(state: str, tick: int, rate_hz: float, late_p99_ms: float, overruns: int, battery_v: float,
+                vx: float, vy: float, wz: float) -> str:
+    """One line that fits 80 columns, e.g.
+    ``RUNNING  t 12345  50 Hz  p99  1.23 ms  ovr 0  8.12 V  cmd +0.20 +0.00 +0.00``."""
+    bat = f"{battery_v:4.2f} V" if math.isfinite(battery_v) else "   - V"
+    line = (f"{state[:8]:8s} t{tick:7d} {rate_hz:3.0f} Hz  p99 {late_p99_ms:5.2f} ms  ovr {overruns:<4d} "
+            f"{bat}  cmd {vx:+.2f} {vy:+.2f} {wz:+.2f}")
+    return line[:STATUS_WIDTH]
 
-def _status_line(loop) -> str:
+
+def _loop_status(loop) -> str:
     st = loop.stats
     late = st.lateness_ns[-50:]
-    rate = 1e9 / loop.period_ns
     p99 = (sorted(late)[int(0.99 * (len(late) - 1))] / 1e6) if late else 0.0
-    bat = f"{loop.battery_v:.2f} V" if loop.battery_v == loop.battery_v else "-"
     c = loop.last_command
-    return (f"\r{loop.state.value:9s} tick {loop.tick:6d}  {rate:.0f} Hz  late p99 {p99:5.2f} ms  "
-            f"overruns {st.overruns}  battery {bat}  cmd {c.vx:+.2f} {c.vy:+.2f} {c.wz:+.2f}   ")
+    return "\r" + status_line(loop.state.value, loop.tick, 1e9 / loop.period_ns, p99, st.overruns, loop.battery_v,
+                              c.vx, c.vy, c.wz) + "\x1b[K"
 
 
 @main.command()
 @config_option
-@click.option("--sim", is_flag=True, help="run on the simulated robot (servos, IMU, battery)")
-@click.option("--policy", "policy_path", default=None, type=click.Path(dir_okay=False),
+@sim_option
+@click.option("--policy", "policy_path", default=None, type=click.Path(dir_okay=False), show_default=False,
               help="ONNX policy (default: policy.file from the config)")
-@click.option("--duration", type=float, default=None, help="seconds, then a graceful shutdown")
-@click.option("--log-dir", default=None, type=click.Path(file_okay=False), help="MCAP session logs here")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None, show_default=False,
+              help="seconds, then a graceful shutdown (default: until SIGINT/SIGTERM)")
+@click.option("--log-dir", default=None, type=click.Path(file_okay=False), show_default=False,
+              help="MCAP session logs here (default: logging.dir from the config)")
 @click.option("--no-log", is_flag=True, help="do not record an MCAP log")
-@click.option("--vx", type=float, default=0.0, help="fixed command when teleop is off")
-@click.option("--vy", type=float, default=0.0)
-@click.option("--wz", type=float, default=0.0)
+@click.option("--vx", type=float, default=0.0, help="fixed forward command when teleop is off, m/s")
+@click.option("--vy", type=float, default=0.0, help="fixed sideways command when teleop is off, m/s")
+@click.option("--wz", type=float, default=0.0, help="fixed yaw-rate command when teleop is off, rad/s")
 @click.option("--no-teleop", is_flag=True, help="ignore UDP teleop; use the fixed command")
 @click.option("--quiet", is_flag=True, help="no live status line")
-def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no_teleop, quiet):
+@json_option
+def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no_teleop, quiet, as_json):
     """Run the 50 Hz control loop: stand up, walk on commands, shut down on SIGINT/SIGTERM."""
     from .. import daemon
     config = _load(config_path)
-    summary = daemon.run(config, sim=sim, policy_path=policy_path, duration=duration, log_dir=log_dir,
-                         record=not no_log, fixed=(vx, vy, wz), teleop=not no_teleop,
-                         status=None if quiet or not sys.stderr.isatty() else
-                         (lambda loop: click.echo(_status_line(loop), nl=False, err=True)))
-    click.echo("", err=True)
-    click.echo(daemon.format_summary(summary))
+    try:
+        summary = daemon.run(config, sim=sim, policy_path=policy_path, duration=duration, log_dir=log_dir,
+                             record=not no_log, fixed=(vx, vy, wz), teleop=not no_teleop,
+                             status=None if quiet or as_json or not sys.stderr.isatty() else
+                             (lambda loop: click.echo(_loop_status(loop), nl=False, err=True)))
+    except OSError as e:
+        if e.errno == errno.EADDRINUSE:
+            t = config.teleop
+            raise SetupRefused(f"teleop UDP port {t.bind or '127.0.0.1'}:{t.port} is in use (another "
+                               "spiderbot-rt running?): stop it, set teleop.port, or pass --no-teleop") from None
+        raise
+    if as_json:
+        click.echo(json.dumps(summary, indent=2, default=str))
+    else:
+        click.echo("", err=True)
+        click.echo(daemon.format_summary(summary))
     sys.exit(0 if summary["final_state"] == "SHUTDOWN" and not summary["crashed"] else 1)

@@ -2,36 +2,34 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import sys
 
 import click
 
-from .base import _load, config_option, main
-
+from .base import _load, config_option, json_option, main, sim_option
 
 
 @main.command()
 @config_option
-@click.option("--sim", is_flag=True, help="check against the simulated robot")
-def doctor(config_path, sim):
+@sim_option
+@json_option
+def doctor(config_path, sim, as_json):
     """Check ports, servos, IMU, policy, log directory, real-time permission and CPU governor."""
+    from .. import runtime
     from ..service.doctor import FAIL, format_table, run_checks
     config = _load(config_path)
-    world = None
-    if sim:
-        from ..sim.world import SimWorld
-        from ..timebase import RealClock
-        world = SimWorld(config, RealClock())
-        config = config.with_ports(world.port_urls())
-    try:
-        checks = run_checks(config, imu_bus=world.imu if world else None, sim=sim,
-                            clock=world.clock if world else None)
-    finally:
-        if world:
-            world.close()
-    click.echo(format_table(checks))
+    with runtime.open_io(config, sim=sim, imu=False) as io:
+        checks = run_checks(io.config, imu_bus=io.world.imu if io.world else None, sim=io.simulated,
+                            clock=io.clock if io.world else None)
     failed = [c for c in checks if c.status == FAIL]
-    click.echo(f"{len(failed)} check(s) failed" if failed else "all checks passed")
+    if as_json:
+        click.echo(json.dumps({"checks": [dataclasses.asdict(c) for c in checks], "failed": len(failed)},
+                              indent=2))
+    else:
+        click.echo(format_table(checks))
+        click.echo(f"{len(failed)} check(s) failed" if failed else "all checks passed")
     sys.exit(1 if failed else 0)
 
 
@@ -41,17 +39,18 @@ def service():
 
 
 @service.command("install")
-@config_option
-@click.option("--dry-run", is_flag=True)
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None, show_default=False,
+              help="robot description to install into /etc/spiderbot (default: the packaged hardware template, "
+                   "udev port names and the UNO Q bridge IMU)")
+@click.option("--dry-run", is_flag=True, help="print the steps, change nothing")
 def service_install(config_path, dry_run):
     """venv in /opt/spiderbot, config in /etc/spiderbot, unit and udev rules, reload systemd and udev."""
-    from ..robot.config import default_config_path
     from ..service.install import execute, install_steps
-    sys.exit(execute(install_steps(config_path or default_config_path()), dry_run, click.echo))
+    sys.exit(execute(install_steps(config_path), dry_run, click.echo))
 
 
 @service.command("uninstall")
-@click.option("--dry-run", is_flag=True)
+@click.option("--dry-run", is_flag=True, help="print the steps, change nothing")
 def service_uninstall(dry_run):
     """Stop, disable and remove the service (config, calibration and logs are kept)."""
     from ..service.install import execute, uninstall_steps

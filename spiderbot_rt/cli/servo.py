@@ -9,7 +9,7 @@ import sys
 import click
 
 from .base import (_bauds, _bus_session, _confirm, _load, _model_arg, _options, _with_bus_options, config_option,
-                   main)
+                   id_range, json_option, main, sim_option)
 
 
 
@@ -19,15 +19,16 @@ def servo():
 
 
 @servo.command("ping")
-@click.argument("ids", type=int, nargs=-1, required=True)
-@click.option("--model", "model_name", default=None, help="servo model if the ID is not configured")
+@click.argument("ids", type=click.IntRange(0, 253), nargs=-1, required=True)
+@click.option("--model", "model_name", default=None, show_default=False,
+              help="servo model sc15|st3215 (default: the configured joint's)")
 @_with_bus_options
-def servo_ping(ids, model_name, port, bus_name, baud, config_path):
+def servo_ping(ids, model_name, port, bus_name, baud, sim, config_path):
     """PING servo IDs and print their model number."""
     from ..feetech.tables import MODELS_BY_NUMBER, decode_error_bits
     config = _load(config_path)
     failed = False
-    with _bus_session(config, port, bus_name, baud) as bus:
+    with _bus_session(config, port, bus_name, baud, sim=sim) as bus:
         for sid in ids:
             err = bus.ping(sid)
             if err is None:
@@ -43,35 +44,43 @@ def servo_ping(ids, model_name, port, bus_name, baud, config_path):
 
 
 @servo.command("read")
-@click.argument("sid", type=int)
+@click.argument("sid", type=click.IntRange(0, 253))
 @click.argument("registers", nargs=-1, required=True)
-@click.option("--model", "model_name", default=None)
+@click.option("--model", "model_name", default=None, show_default=False,
+              help="servo model sc15|st3215 (default: the configured joint's)")
 @_with_bus_options
-def servo_read(sid, registers, model_name, port, bus_name, baud, config_path):
-    """Read registers by name, e.g. 'servo read 2 present_position present_voltage'."""
+def servo_read(sid, registers, model_name, port, bus_name, baud, sim, config_path):
+    """Read registers by name, e.g. 'servo read 2 present_position present_voltage' (raw, and in
+    physical units: rad at the configured joint, V, C, %)."""
+    from ..robot.units import physical
     config = _load(config_path)
     model = _model_arg(config, model_name, sid, bus_name)
-    with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
+    joint = next((j for j in config.joints.values() if j.id == sid and bus_name in (None, j.bus)
+                  and j.model is model), None)
+    with _bus_session(config, port, bus_name, baud, {sid: model}, sim=sim) as bus:
         for name in registers:
             try:
                 reg = model.family.register(name)
             except KeyError as e:
                 raise click.BadParameter(str(e.args[0]))
-            click.echo(f"{name} ({reg.address}): {bus.read(sid, name)}")
+            raw = bus.read(sid, name)
+            unit = physical(name, raw, model, joint)
+            click.echo(f"{name} ({reg.address}): {raw}" + (f"  = {unit}" if unit else ""))
 
 
 @servo.command("write")
-@click.argument("sid", type=int)
+@click.argument("sid", type=click.IntRange(0, 253))
 @click.argument("register")
 @click.argument("value", type=int)
-@click.option("--model", "model_name", default=None)
-@click.option("--yes", is_flag=True, help="do not ask")
+@click.option("--model", "model_name", default=None, show_default=False,
+              help="servo model sc15|st3215 (default: the configured joint's)")
+@click.option("--yes", is_flag=True, help="do not ask for confirmation")
 @_with_bus_options
-def servo_write(sid, register, value, model_name, yes, port, bus_name, baud, config_path):
+def servo_write(sid, register, value, model_name, yes, port, bus_name, baud, sim, config_path):
     """Write one register by name (EEPROM registers are unlocked and re-locked)."""
     config = _load(config_path)
     model = _model_arg(config, model_name, sid, bus_name)
-    with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
+    with _bus_session(config, port, bus_name, baud, {sid: model}, sim=sim) as bus:
         try:
             reg = model.family.register(register)
         except KeyError as e:
@@ -85,25 +94,23 @@ def servo_write(sid, register, value, model_name, yes, port, bus_name, baud, con
 
 @servo.command("torque")
 @click.argument("state", type=click.Choice(["on", "off"]))
-@click.argument("ids", type=int, nargs=-1)
+@click.argument("ids", type=click.IntRange(0, 253), nargs=-1)
 @click.option("--all", "all_buses", is_flag=True, help="every configured bus (broadcast; works with missing servos)")
 @click.option("--yes", is_flag=True, help="do not ask (scripts, ExecStopPost)")
 @_with_bus_options
-def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, config_path):
+def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, sim, config_path):
     """Torque on or off: given IDs on one bus, or every servo with --all (broadcast)."""
     from ..feetech.errors import FeetechError
-    from ..feetech.tables import BROADCAST_ID
+    from ..robot.setup import broadcast_torque
     config = _load(config_path)
-    value = b"\x01" if state == "on" else b"\x00"
     if state == "on" and not yes:
         click.confirm("Torque ON: the servos will hold (or move to) their goal positions. Continue?", abort=True)
     if all_buses:
         failed = []
         for name in config.buses:
             try:
-                with _bus_session(config, None, name, None) as bus:
-                    for _ in range(2):  # broadcast has no reply: send twice against a corrupted byte
-                        bus.write_raw(BROADCAST_ID, 40, value)
+                with _bus_session(config, None, name, None, sim=sim) as bus:
+                    broadcast_torque(bus, state == "on")
                 click.echo(f"bus {name}: torque {state} (broadcast)")
             except FeetechError as e:  # one bus down must not keep torque on the other
                 failed.append(f"{name}: {e}")
@@ -112,7 +119,7 @@ def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, config_path):
         sys.exit(1 if failed else 0)
     if not ids:
         raise click.UsageError("give servo IDs or --all")
-    with _bus_session(config, port, bus_name, baud) as bus:
+    with _bus_session(config, port, bus_name, baud, sim=sim) as bus:
         for sid in ids:
             bus.servos[sid] = _model_arg(config, None, sid, bus_name)
             bus.write(sid, "torque_enable", 1 if state == "on" else 0)
@@ -120,88 +127,107 @@ def servo_torque(state, ids, all_buses, yes, port, bus_name, baud, config_path):
 
 
 @servo.command("scan")
-@click.option("--port", default=None)
-@click.option("--bus", "bus_name", default=None)
-@click.option("--baud", "baud_opt", default=None, help="'all' (Feetech's table), a baud, or a list")
-@click.option("--ids", default="0-253", help="ID range, e.g. 0-20")
-@click.option("--json", "as_json", is_flag=True)
+@click.option("--port", default=None, show_default=False, help="scan this port only (default: every configured bus)")
+@click.option("--bus", "bus_name", default=None, show_default=False,
+              help="scan this configured bus only (default: every configured bus)")
+@click.option("--baud", "baud_opt", default=None, show_default=False,
+              help="'all' (Feetech's table), a baud, or a comma-separated list (default: the bus's baud)")
+@click.option("--ids", default="0-253", help="ID or ID range, e.g. 7 or 0-20 (broadcast replies are filtered too)")
+@json_option
+@sim_option
 @config_option
-def servo_scan(port, bus_name, baud_opt, ids, as_json, config_path):
-    """Find every servo: broadcast PING (STS) and an ID sweep (SCS), at one or all bauds."""
+def servo_scan(port, bus_name, baud_opt, ids, as_json, sim, config_path):
+    """Find every servo on every configured bus: broadcast PING (STS) and an ID sweep (SCS)."""
+    from .. import runtime
     from ..feetech.scan import check_against_config, scan
+    from ..feetech.tables import decode_error_bits
     config = _load(config_path)
-    with _bus_session(config, port, bus_name, None) as bus:
-        lo, _, hi = ids.partition("-")
-        id_range = range(int(lo), int(hi or lo) + 1)
-        bauds = _bauds(baud_opt, bus)
-        with click.progressbar(length=len(bauds) * len(id_range), label="scanning", file=sys.stderr) as bar:
-            last = [0]
+    ids_ = id_range(ids)
+    if port or bus_name:
+        targets = [(bus_name or next((n for n, b in config.buses.items() if b.port == port), None), port)]
+    else:
+        targets = [(name, None) for name in config.buses]
+    rows = []
+    with runtime.open_io(config, sim=sim, imu=False) as io:
+        for name, p in targets:
+            bus = io.bus(name, p)
+            bauds = _bauds(baud_opt, bus)
+            with click.progressbar(length=len(bauds) * len(ids_), label=f"scanning {name or p}",
+                                   file=sys.stderr) as bar:
+                last = [0]
 
-            def progress(done, total, baud):
-                bar.update(done - last[0])
-                last[0] = done
-            found = scan(bus, bauds, id_range, progress)
-        name = bus_name or next((n for n, b in config.buses.items() if b.port == (port or b.port)), None)
-        if name in config.buses:
-            check_against_config(found, config, name)
+                def progress(done, total, baud):
+                    bar.update(done - last[0])
+                    last[0] = done
+                found = scan(bus, bauds, ids_, progress)
+            joints = {}
+            if name in config.buses:
+                check_against_config(found, config, name)
+                joints = {j.id: j.name for j in config.joints_on(name)}
+            rows += [dict(f.as_dict(), bus=name or p, joint=joints.get(f.id)) for f in found]
     if as_json:
-        click.echo(json.dumps([f.as_dict() for f in found], indent=2))
+        click.echo(json.dumps(rows, indent=2))
         return
-    click.echo(f"{'ID':>3}  {'baud':>7}  {'model':7s} {'fw':5s} {'byte order':20s} {'pos':>5} {'V':>5} {'C':>3}  errors / problems")
-    for f in found:
-        from ..feetech.tables import decode_error_bits
-        errs = ", ".join(decode_error_bits(f.error_bits) + f.problems) or "-"
-        v = f"{f.voltage:.1f}" if f.voltage is not None else "-"
-        click.echo(f"{f.id:3d}  {f.baud:7d}  {f.model:7s} {f.firmware:5s} {f.byte_order:20s} "
-                   f"{f.position if f.position is not None else '-':>5} {v:>5} "
-                   f"{f.temperature if f.temperature is not None else '-':>3}  {errs}")
-    if not found:
+    click.echo(f"{'bus':6s} {'ID':>3}  {'joint':9s} {'baud':>7}  {'model':7s} {'fw':5s} {'order':6s} "
+               f"{'pos':>5} {'V':>5} {'C':>3}  errors / problems")
+    for r in rows:
+        errs = ", ".join(r["errors"] + r["problems"]) or "-"
+        v = f"{r['voltage']:.1f}" if r["voltage"] is not None else "-"
+        order = {"big-endian (SCS)": "SCS BE", "little-endian (STS)": "STS LE"}.get(r["byte_order"], "?")
+        click.echo(f"{str(r['bus'])[:6]:6s} {r['id']:3d}  {r['joint'] or '-':9s} {r['baud']:7d}  {r['model']:7s} "
+                   f"{r['firmware']:5s} {order:6s} {r['position'] if r['position'] is not None else '-':>5} "
+                   f"{v:>5} {r['temperature'] if r['temperature'] is not None else '-':>3}  {errs}")
+    if not rows:
         click.echo("no servos found (power? baud? try --baud all)")
 
 
 @contextlib.contextmanager
-def _lone_servo(config_path, port, bus_name, baud_opt):
+def _lone_servo(config_path, port, bus_name, baud_opt, sim=False):
     """(bus, the one servo found, its model); refused unless exactly one servo answers."""
     from ..feetech.tables import model_by_name
     from ..robot.setup import only_one
     config = _load(config_path)
-    with _bus_session(config, port, bus_name, None) as bus:
+    with _bus_session(config, port, bus_name, None, sim=sim) as bus:
         found = only_one(bus, _bauds(baud_opt, bus) if baud_opt else None)
         yield bus, found, model_by_name(found.model)
 
 
-_with_lone_servo_options = _options([click.option("--yes", is_flag=True), click.option("--port", default=None),
-                                     click.option("--bus", "bus_name", default=None), config_option])
+_with_lone_servo_options = _options([
+    click.option("--yes", is_flag=True, help="do not ask for confirmation"),
+    click.option("--port", default=None, show_default=False, help="serial port (default: the configured bus's)"),
+    click.option("--bus", "bus_name", default=None, show_default=False, help="configured bus (default: the first)"),
+    sim_option, config_option])
 
 
 @servo.command("set-id")
-@click.argument("new_id", type=int)
-@click.option("--baud", "baud_opt", default="all", help="bauds to look for the servo at (default all)")
+@click.argument("new_id", type=click.IntRange(0, 253))
+@click.option("--baud", "baud_opt", default="all", help="bauds to look for the servo at: 'all', a baud or a list")
 @_with_lone_servo_options
-def servo_set_id(new_id, baud_opt, yes, port, bus_name, config_path):
+def servo_set_id(new_id, baud_opt, yes, port, bus_name, sim, config_path):
     """Give the one connected servo a new ID (refused unless exactly one servo answers)."""
     from ..robot.setup import set_id
-    with _lone_servo(config_path, port, bus_name, baud_opt) as (bus, f, model):
+    with _lone_servo(config_path, port, bus_name, baud_opt, sim) as (bus, f, model):
         _confirm([f"servo ID {f.id} ({f.model}, {f.baud} baud): id {f.id} -> {new_id}"], yes)
         set_id(bus, f, new_id, model)
         click.echo(f"ID {new_id}: written, locked and read back")
 
 
 @servo.command("set-baud")
-@click.argument("baud", type=int)
-@click.option("--search", "baud_opt", default="all", help="bauds to look for the servo at (default all)")
+@click.argument("baud", type=click.IntRange(1))
+@click.option("--search", "baud_opt", default="all", help="bauds to look for the servo at: 'all', a baud or a list")
 @_with_lone_servo_options
-def servo_set_baud(baud, baud_opt, yes, port, bus_name, config_path):
+def servo_set_baud(baud, baud_opt, yes, port, bus_name, sim, config_path):
     """Set the one connected servo's baud (refused unless exactly one servo answers)."""
     from ..robot.setup import set_baud
-    with _lone_servo(config_path, port, bus_name, baud_opt) as (bus, f, model):
+    with _lone_servo(config_path, port, bus_name, baud_opt, sim) as (bus, f, model):
         _confirm([f"servo ID {f.id} ({f.model}): baud {f.baud} -> {baud}"], yes)
         set_baud(bus, f.id, model, baud)
         click.echo(f"ID {f.id} now at {baud} baud: written, locked and read back")
 
 
 @servo.command("setup")
-@click.option("--bus", "bus_name", default=None, help="set up only the joints of this bus")
+@click.option("--bus", "bus_name", default=None, show_default=False,
+              help="set up only the joints of this bus (default: every bus)")
 @click.option("--sim-fresh", is_flag=True, help="rehearse on twelve simulated new servos (all ID 1)")
 @click.option("--yes", is_flag=True, help="do not wait for Enter between servos")
 @config_option
@@ -210,7 +236,8 @@ def servo_setup(bus_name, sim_fresh, yes, config_path):
     from ..robot.setup import SetupError, setup_joint
     config = _load(config_path)
     joints = [j for j in config.joints.values() if bus_name in (None, j.bus)]
-    rehearsal = _FreshServos(config) if sim_fresh else None
+    from .. import runtime
+    rehearsal = runtime.FreshServos(config) if sim_fresh else None
     done = []
     try:
         for n, j in enumerate(joints, 1):
@@ -223,7 +250,8 @@ def servo_setup(bus_name, sim_fresh, yes, config_path):
             else:
                 click.prompt(prompt, default="", show_default=False)
             try:
-                with _bus_session(config, rehearsal.url(j.bus) if rehearsal else None, j.bus, None) as bus:
+                with _bus_session(config, rehearsal.url(j.bus) if rehearsal else None, j.bus, None,
+                                  sim=bool(rehearsal)) as bus:
                     r = setup_joint(bus, j, config.buses[j.bus].baud)
                 click.echo(f"  {j.name}: ID {r.old_id} @ {r.old_baud} -> ID {r.new_id} @ {r.baud}, verified")
                 done.append(r)
@@ -236,92 +264,56 @@ def servo_setup(bus_name, sim_fresh, yes, config_path):
     click.echo(f"{len(done)} servo(s) set up")
 
 
-class _FreshServos:
-    """A rehearsal: new servos (ID 1, factory settings), connected one at a time to their board."""
-
-    def __init__(self, config):
-        from ..sim.port import register_bus
-        from ..sim.wire import SimWire
-        from ..timebase import SimClock
-        self.clock = SimClock()  # a rehearsal need not wait for timeouts in real time
-        self.wires = {b: SimWire() for b in config.buses}
-        for name, w in self.wires.items():
-            register_bus(f"fresh-{name}", w, self.clock)
-
-    def connect(self, joint) -> None:
-        from ..sim.servo import SimServo
-        for w in self.wires.values():
-            w.servos.clear()  # the ones already set up are unplugged for the next one
-        self.wires[joint.bus].add(SimServo(joint.model, 1))
-
-    def url(self, bus: str) -> str:
-        return f"sim://fresh-{bus}"
-
-    def close(self) -> None:
-        from ..sim.port import unregister_bus
-        for name in self.wires:
-            unregister_bus(f"fresh-{name}")
-
-
 @servo.command("monitor")
-@click.option("--sim", is_flag=True)
-@click.option("--count", type=int, default=0, help="stop after N refreshes (0: until Ctrl-C)")
-@click.option("--rate", type=float, default=20.0)
+@sim_option
+@click.option("--count", type=click.IntRange(0), default=0, help="stop after N refreshes (0: until Ctrl-C)")
+@click.option("--rate", type=click.FloatRange(0.1, 100), default=20.0, help="refreshes per second")
 @config_option
 def servo_monitor(sim, count, rate, config_path):
     """Live table of every configured joint: counts, radians, load, voltage, temperature, errors."""
     import time as _t
+    from .. import runtime
     from ..feetech.tables import decode_error_bits
-    from ..robot.hardware import Robot
-    from ..timebase import RealClock
     config = _load(config_path)
-    clock = RealClock()
-    world = None
-    if sim:
-        from ..sim.world import SimWorld
-        world = SimWorld(config, clock)
-        config = config.with_ports(world.port_urls())
-    robot = Robot(config, clock)
-    robot.configure(verify=False)
     n = 0
-    try:
-        while count == 0 or n < count:
-            s = robot.read()
-            # one full health sweep per screen: the round robin visits one servo per bus per read
-            lines = [f"{'joint':9s} {'counts':>6} {'rad':>7} {'load':>6} {'V':>5} {'C':>4}  errors"]
-            for i, name in enumerate(robot.names):
-                h = s.health[name]
-                ok = s.responded[i]
-                errs = ", ".join(decode_error_bits(int(s.error_bits[i]))) or "-"
-                lines.append(f"{name:9s} {int(s.counts[i]) if ok else '-':>6} "
-                             f"{s.position[i]:+7.3f} {h.load:+6.2f} {h.voltage:5.1f} {h.temperature:4.0f}  "
-                             f"{errs if ok else 'NO REPLY'}")
-            if count == 0:
-                click.echo("\x1b[H\x1b[2J" + "\n".join(lines))
-            elif n == count - 1:
-                click.echo("\n".join(lines))
-            n += 1
-            _t.sleep(1.0 / rate)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        robot.close()
-        if world:
-            world.close()
+    with runtime.open_io(config, sim=sim, imu=False) as io:
+        robot = io.robot(verify=False)
+        try:
+            while count == 0 or n < count:
+                s = robot.read()
+                # one full health sweep per screen: the round robin visits one servo per bus per read
+                lines = [f"{'joint':9s} {'counts':>6} {'rad':>7} {'load':>6} {'V':>5} {'C':>4}  errors"]
+                for i, name in enumerate(robot.names):
+                    h = s.health[name]
+                    ok = s.responded[i]
+                    errs = ", ".join(decode_error_bits(int(s.error_bits[i]))) or "-"
+                    lines.append(f"{name:9s} {int(s.counts[i]) if ok else '-':>6} "
+                                 f"{s.position[i]:+7.3f} {h.load:+6.2f} {h.voltage:5.1f} {h.temperature:4.0f}  "
+                                 f"{errs if ok else 'NO REPLY'}")
+                if count == 0:
+                    click.echo("\x1b[H\x1b[2J" + "\n".join(lines))
+                elif n == count - 1:
+                    click.echo("\n".join(lines))
+                n += 1
+                _t.sleep(1.0 / rate)
+        except KeyboardInterrupt:
+            pass
 
 
 @servo.command("dump")
-@click.argument("sid", type=int)
-@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None)
-@click.option("--model", "model_name", default=None)
+@click.argument("sid", type=click.IntRange(0, 253))
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, show_default=False,
+              help="write the YAML here (default: stdout)")
+@click.option("--model", "model_name", default=None, show_default=False,
+              help="servo model sc15|st3215 (default: the configured joint's)")
 @_with_bus_options
-def servo_dump(sid, output, model_name, port, bus_name, baud, config_path):
+def servo_dump(sid, output, model_name, port, bus_name, baud, sim, config_path):
     """The whole register image of one servo as YAML."""
     import yaml
     from ..robot.setup import dump
     config = _load(config_path)
     model = _model_arg(config, model_name, sid, bus_name)
-    with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
+    with _bus_session(config, port, bus_name, baud, {sid: model}, sim=sim) as bus:
         text = yaml.safe_dump(dump(bus, sid, model), sort_keys=False)
     if output:
         with open(output, "w") as f:
@@ -333,22 +325,32 @@ def servo_dump(sid, output, model_name, port, bus_name, baud, config_path):
 
 @servo.command("restore")
 @click.argument("file", type=click.Path(exists=True, dir_okay=False))
-@click.option("--id", "sid", type=int, default=None, help="target ID (default: the image's)")
-@click.option("--yes", is_flag=True)
+@click.option("--id", "sid", type=click.IntRange(0, 253), default=None, show_default=False,
+              help="target ID (default: the image's)")
+@click.option("--yes", is_flag=True, help="do not ask for confirmation")
 @_with_bus_options
-def servo_restore(file, sid, yes, port, bus_name, baud, config_path):
+def servo_restore(file, sid, yes, port, bus_name, baud, sim, config_path):
     """Write back the settings of a dumped image (shows the differences first)."""
-    import yaml
     from ..feetech.tables import model_by_name
     from ..robot.setup import apply_plan, restore_plan
+    from ..errors import InputError
+    from ..yamlsrc import load_yaml
     config = _load(config_path)
-    with open(file) as f:
-        image = yaml.safe_load(f)
-    if not isinstance(image, dict) or "registers" not in image or "model" not in image:
-        raise click.BadParameter(f"{file}: not a servo dump (expected id, model, registers)")
+    image = load_yaml(file)
+    regs = image.get("registers") if isinstance(image, dict) else None
+    if not isinstance(regs, dict) or not all(isinstance(v, int) and not isinstance(v, bool) for v in regs.values()) \
+            or not isinstance(image.get("id"), int) or not isinstance(image.get("model"), str):
+        raise InputError(f"{file}: not a servo dump (expected id: int, model: name, registers: name -> int; "
+                         "see 'servo dump')")
     sid = image["id"] if sid is None else sid
-    model = model_by_name(image["model"])
-    with _bus_session(config, port, bus_name, baud, {sid: model}) as bus:
+    try:
+        model = model_by_name(image["model"])
+    except KeyError as e:
+        raise InputError(f"{file}: model: {e.args[0]}") from None
+    unknown = [n for n in regs if n not in model.family.table]
+    if unknown:
+        raise InputError(f"{file}: registers: {unknown[0]!r} is not a {model.name} register")
+    with _bus_session(config, port, bus_name, baud, {sid: model}, sim=sim) as bus:
         plan = restore_plan(bus, sid, model, image)
         _confirm([f"  servo {sid} {name}: {cur} -> {new}" for name, cur, new in plan], yes)
         apply_plan(bus, sid, plan)

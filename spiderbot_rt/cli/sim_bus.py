@@ -11,25 +11,27 @@ from .base import _load, _wait_for_signal, config_option, main
 
 @main.command("sim-bus")
 @config_option
-@click.option("--bus", "only", multiple=True, help="serve only this bus (repeatable; default all)")
+@click.option("--bus", "only", multiple=True, show_default=False,
+              help="serve only this bus (repeatable; default: every bus)")
 def sim_bus(config_path, only):
     """Serve the simulated buses on pseudo-terminals: prints '<bus> <pty>' per bus, serves until SIGINT."""
+    from .. import runtime
     from ..sim.pty_server import PtyBus
-    from ..sim.world import SimWorld
-    from ..timebase import RealClock, reduce_timer_slack
+    from ..timebase import reduce_timer_slack
     reduce_timer_slack()  # replies due at the modelled time, not 50 us later
     config = _load(config_path)
-    world = SimWorld(config, RealClock(), register=False)
-    unknown = [b for b in only if b not in world.wires]
+    unknown = [b for b in only if b not in config.buses]
     if unknown:
-        raise click.BadParameter(f"no bus {unknown[0]!r} ({', '.join(world.wires)})", param_hint="--bus")
-    servers = [PtyBus(name, wire, config.buses[name].baud, world.clock).start()
-               for name, wire in world.wires.items() if not only or name in only]
-    for s in servers:
-        click.echo(f"{s.name} {s.path}")
-    sys.stdout.flush()
-    try:
-        _wait_for_signal()
-    finally:
+        raise click.BadParameter(f"no bus {unknown[0]!r} ({', '.join(config.buses)})", param_hint="--bus")
+    with runtime.open_io(config, sim=True, imu=False) as io:
+        world = io.world
+        servers = [PtyBus(name, wire, config.buses[name].baud, world.clock).start()
+                   for name, wire in world.wires.items() if not only or name in only]
         for s in servers:
-            s.stop()
+            click.echo(f"{s.name} {s.path}")
+        sys.stdout.flush()
+        try:
+            _wait_for_signal()
+        finally:
+            for s in servers:
+                s.stop()

@@ -19,7 +19,10 @@ KNOWN_TERMS = ("base_lin_vel", "base_ang_vel", "projected_gravity", "joint_pos",
 COMMAND_DIMS = {"twist": 3, "base_velocity": 3}
 
 
-class ContractError(ValueError):
+from ..errors import SpiderbotError
+
+
+class ContractError(SpiderbotError, ValueError):
     """The policy and the robot disagree; the message says exactly what differs."""
 
 

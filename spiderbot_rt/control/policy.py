@@ -9,7 +9,10 @@ import numpy as np
 from .contract import ContractError, PolicyContract, contract_from_config, parse_metadata
 
 
-class PolicyError(Exception):
+from ..errors import SpiderbotError
+
+
+class PolicyError(SpiderbotError):
     pass
 
 

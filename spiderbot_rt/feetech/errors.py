@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 
-class FeetechError(Exception):
+from ..errors import SpiderbotError
+
+
+class FeetechError(SpiderbotError):
     """Base class for every servo-bus error."""
 
     def __init__(self, message: str, servo_id: int | None = None, sent: bytes | None = None):

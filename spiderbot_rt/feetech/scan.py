@@ -91,7 +91,8 @@ def scan(bus: FeetechBus, bauds: list[int] | None = None, ids: range | None = No
             bus.set_baud(baud)
             hits: dict[int, str] = {}
             for sid in bus.broadcast_ping():
-                hits[sid] = "ok"
+                if sid in ids:  # broadcast replies honour the asked range too
+                    hits[sid] = "ok"
             for sid in ids:
                 if sid not in hits:
                     state = _probe(bus, sid)

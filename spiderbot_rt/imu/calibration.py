@@ -58,3 +58,18 @@ def load(path: str):
     if np.any(out[1] <= 0.5) or np.any(out[1] >= 1.5):
         raise root.error("accel_scale", "implausible scale (outside 0.5..1.5); recalibrate")
     return out[0], out[1]
+
+
+def six_face(dev, seconds: float, place, progress=None) -> tuple[np.ndarray, np.ndarray]:
+    """The six-position procedure: ``place(face)`` gets the sensor into each face (a person, or the
+    simulated body turned), ``dev`` averages its raw accel there, and the offset/scale fit follows.
+    ``progress(face, fraction)`` as each average runs."""
+    from ..imu.mpu6050 import ImuError
+    means = {}
+    for face, _, _ in FACES:
+        place(face)
+        means[face] = dev.mean_raw_accel(seconds, (lambda frac, f=face: progress(f, frac)) if progress else None)
+    try:
+        return fit(means)
+    except ValueError as e:
+        raise ImuError(f"six-face calibration: {e}") from None

@@ -27,7 +27,10 @@ MAX_REINITS = 5             # bounded re-initialisation attempts before giving u
 HEALTH_CHECK_NS = 1_000_000_000
 
 
-class ImuError(Exception):
+from ..errors import SpiderbotError
+
+
+class ImuError(SpiderbotError):
     """The IMU cannot be used: absent, unknown part, or it never came up. The message says why."""
 
 

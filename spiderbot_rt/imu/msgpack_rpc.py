@@ -8,7 +8,10 @@ from __future__ import annotations
 import struct
 
 
-class MsgpackError(ValueError):
+from ..errors import SpiderbotError
+
+
+class MsgpackError(SpiderbotError, ValueError):
     pass
 
 

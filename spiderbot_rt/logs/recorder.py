@@ -16,6 +16,7 @@ import time
 import yaml
 from mcap.writer import CompressionType, Writer
 
+from .provenance import open_unique, write_provenance
 from .schemas import SCHEMAS
 
 log = logging.getLogger("spiderbot.logs")
@@ -64,7 +65,8 @@ class Recorder:
         self._joint_names = list(rt.robot.names)
         self._term_slices = {k: list(v) for k, v in rt.policy.contract.offsets().items()}
         self._health_every = max(1, int(round(self.config.control.rate_hz / self.cfg.servo_health_hz)))
-        self._meta = {"policy": rt.policy.metadata, "policy_file": rt.policy.path}
+        self._meta = {"policy": rt.policy.metadata, "policy_file": rt.policy.path,
+                      "simulated": getattr(rt, "simulated", False)}
         self._robot = rt.robot
         self._thread.start()
         handler = _LogHandler(self)
@@ -119,9 +121,7 @@ class Recorder:
 
     # -- writer thread ----------------------------------------------------------------------------------
     def _open(self, t_ns: int) -> None:
-        name = time.strftime("spiderbot-%Y%m%d-%H%M%S", time.gmtime(t_ns / 1e9))
-        path = os.path.join(self.dir, f"{name}-{len(self.files):03d}.mcap")
-        self._fh = open(path, "wb")
+        path, self._fh = open_unique(self.dir, len(self.files))
         w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         w.start(profile="", library="spiderbot_rt")
         self._channels = {}
@@ -134,6 +134,7 @@ class Recorder:
         w.add_metadata("session", {"policy_file": str(self._meta.get("policy_file", "")),
                                    "joint_names": ",".join(self._joint_names),
                                    "observation_terms": json.dumps(self._term_slices)})
+        write_provenance(w, t_ns, self._meta.get("policy_file", ""), self._meta.get("simulated", False))
         self._writer = w
         self.files.append(path)
         self._file_start = t_ns

@@ -17,7 +17,10 @@ from .hardware import Robot
 RANGE_MARGIN_RAD = 0.05
 
 
-class CalibrationError(Exception):
+from ..errors import SpiderbotError
+
+
+class CalibrationError(SpiderbotError):
     """Calibration cannot be done as asked (a joint that did not move, a servo that did not answer)."""
 
 
@@ -50,12 +53,16 @@ class RangeRecorder:
         self.robot = robot
         self.lo = np.full(len(robot.names), np.inf)
         self.hi = np.full(len(robot.names), -np.inf)
+        self.last = np.full(len(robot.names), np.nan)
 
-    def sample(self) -> None:
+    def sample(self) -> np.ndarray:
+        """Read every joint once; returns the positions (nan where a servo did not answer)."""
         s = self.robot.read()
         pos = np.where(s.responded, s.position, np.nan)
         self.lo = np.fmin(self.lo, pos)
         self.hi = np.fmax(self.hi, pos)
+        self.last = pos
+        return pos
 
     def proposal(self, margin: float = RANGE_MARGIN_RAD) -> dict[str, tuple[float, float]]:
         out = {}
@@ -89,6 +96,23 @@ def nudge(robot: Robot, joint_name: str, step_rad: float = 0.1, torque_limit: fl
         return float(moved)
     finally:
         bus.write(j.id, "torque_enable", 0)
+
+
+def check_moves(robot: Robot, joint_name: str, step_rad: float = 0.1, settle=None) -> float:
+    """Nudge one joint; the measured change, or CalibrationError when it moved less than a quarter of
+    the step (blocked, torque limit too low, not powered)."""
+    moved = nudge(robot, joint_name, step_rad, settle=settle)
+    if abs(moved) < step_rad / 4:
+        raise CalibrationError(f"{joint_name} moved only {moved:+.3f} rad of {step_rad} (blocked? torque "
+                               "limit too low? not powered?)")
+    return moved
+
+
+def positive_direction_hint(joint_name: str) -> str:
+    """What the policy's positive direction looks like, for the person watching the nudge."""
+    if "coxa" in joint_name:
+        return "coxa: positive = leg swings forward (counter-clockwise seen from above)"
+    return "femur: positive = foot lifts"
 
 
 def verify(robot: Robot, config: Config, cal: dict[str, JointCalibration]) -> list[str]:

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tempfile
 
@@ -27,23 +28,77 @@ class JointCalibration:
     limits: tuple[float, float] | None = None
 
 
-def load_calibration(path: str) -> dict[str, JointCalibration]:
+class CalibrationFileError(ConfigError):
+    """Every problem of a calibration file at once, one ``path:line: key: problem`` line each."""
+
+    def __init__(self, problems: list[ConfigError]):
+        self.problems = problems
+        first = problems[0]
+        super().__init__(first.path, first.line, first.key, first.problem)
+        self.args = ("\n".join(str(p) for p in problems),)
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+def load_calibration(path: str, config: Config | None = None) -> dict[str, JointCalibration]:
+    """The calibration file, validated like the robot description. With ``config`` each entry is also
+    checked against its joint: known name, zero within the servo's counts, limits inside the range the
+    servo can reach from that zero (limits outside it would defeat the joint-limit clamp)."""
     if not path or not os.path.exists(path):
         return {}
     root = Section(load_yaml(path), "", path)
     joints = root.section("joints")
+    problems: list[ConfigError] = []
     out = {}
+
+    def attempt(fn):
+        try:
+            return fn()
+        except ConfigError as e:
+            problems.append(e)
+            return None
+
     for name in joints.node:
-        j = joints.section(name)
-        lim = j.get("limits", list, None)
-        out[name] = JointCalibration(
-            zero=j.get("zero", int),
-            direction=j.get("direction", int, 1, lambda v: None if v in (1, -1) else "must be 1 or -1"),
-            homing_offset=j.get("homing_offset", int, None),
-            limits=(float(lim[0]), float(lim[1])) if lim else None,
-        )
-        j.finish()
-    root.finish()
+        j = attempt(lambda: joints.section(name))
+        if j is None:
+            continue
+        joint = config.joints.get(name) if config is not None else None
+        if config is not None and joint is None:
+            problems.append(joints.error(name, f"no joint {name!r} in the robot description"))
+            continue
+        pmax = joint.model.position_max if joint else None
+        zero = attempt(lambda: j.get("zero", int, check=lambda v: None if pmax is None or 0 <= v <= pmax
+                                     else f"{v} is outside the servo's counts 0..{pmax}"))
+        direction = attempt(lambda: j.get("direction", int, 1,
+                                          lambda v: None if v in (1, -1) else "must be 1 or -1"))
+        homing = attempt(lambda: j.get("homing_offset", int, None,
+                                       lambda v: None if -2047 <= v <= 2047 else "must be -2047..2047"))
+        lim = attempt(lambda: j.get("limits", list, None))
+        limits = None
+        if lim is not None:
+            if len(lim) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in lim):
+                problems.append(j.error("limits", "expected [min, max] in radians"))
+            else:
+                lo, hi = float(lim[0]), float(lim[1])
+                if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                    problems.append(j.error("limits", f"need finite min < max, got [{lo}, {hi}]"))
+                else:
+                    limits = (lo, hi)
+        if joint is not None and limits is not None and zero is not None and direction is not None:
+            span = dataclasses.replace(joint, zero=zero, direction=direction)
+            reach = sorted((span.to_rad(0), span.to_rad(joint.model.position_max)))
+            outside = [v for v in limits if not reach[0] <= v <= reach[1]]
+            if outside:
+                problems.append(j.error("limits", f"{outside[0]} rad is outside {name}'s physical range "
+                                                  f"[{reach[0]:+.2f}, {reach[1]:+.2f}] rad from zero {zero}"))
+                limits = None
+        attempt(j.finish)
+        if zero is not None and direction is not None:
+            out[name] = JointCalibration(zero=zero, direction=direction, homing_offset=homing, limits=limits)
+    attempt(root.finish)
+    if problems:
+        raise CalibrationFileError(problems)
     return out
 
 
@@ -97,4 +152,4 @@ def load_robot_config(path: str) -> Config:
     """The robot description with its calibration file applied: what every command runs on."""
     from .config import load_config
     config = load_config(path)
-    return apply_calibration(config, load_calibration(calibration_path(config)))
+    return apply_calibration(config, load_calibration(calibration_path(config), config))

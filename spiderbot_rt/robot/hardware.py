@@ -22,7 +22,10 @@ HEALTH = ("present_load", "present_voltage", "present_temperature")
 HEALTH_EVERY = 5  # ticks between separate health READs on a bus without single-READ servos
 
 
-class RobotError(Exception):
+from ..errors import SpiderbotError
+
+
+class RobotError(SpiderbotError):
     """The robot cannot be brought up (missing servo, wrong model, port missing). Message says which."""
 
 

@@ -11,7 +11,10 @@ from ..feetech.scan import Found, scan
 from ..feetech.tables import BAUD_CODES, BAUD_TO_CODE, Model
 
 
-class SetupError(Exception):
+from ..errors import SpiderbotError
+
+
+class SetupError(SpiderbotError):
     pass
 
 
@@ -105,3 +108,14 @@ def apply_plan(bus: FeetechBus, sid: int, plan) -> None:
         if bus.read(sid, name) != wanted:
             raise SetupError(f"servo {sid}: {name} reads back {bus.read(sid, name)}, wrote {wanted}")
 
+
+
+def broadcast_torque(bus: FeetechBus, on: bool, repeats: int = 2) -> None:
+    """Torque on/off for every servo on ``bus`` at once, missing servos or not (broadcast: no reply, so
+    it is sent ``repeats`` times against a corrupted byte). Both families keep torque_enable at one
+    address, so one packet reaches SC15s and ST3215s alike."""
+    from ..feetech.tables import BROADCAST_ID, SCS, STS
+    reg = STS.register("torque_enable")
+    assert SCS.register("torque_enable").address == reg.address
+    for _ in range(repeats):
+        bus.write_raw(BROADCAST_ID, reg.address, bytes((1 if on else 0,)), reply=False)

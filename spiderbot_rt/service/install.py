@@ -16,7 +16,11 @@ ETC = "/etc/spiderbot"
 UNIT = "/etc/systemd/system/spiderbot-rt.service"
 RULES = "/etc/udev/rules.d/99-spiderbot.rules"
 USER = "spiderbot"
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data")
+HARDWARE_CONFIG = os.path.join(DATA, "spiderbot-hardware.yaml")  # udev port names, UNO Q bridge IMU
+UNIT_SRC = os.path.join(DATA, "systemd", "spiderbot-rt.service")
+RULES_SRC = os.path.join(DATA, "systemd", "99-spiderbot.rules")
+REPO = os.path.dirname(os.path.dirname(DATA))  # the source to pip-install when run from a checkout
 
 
 @dataclass
@@ -52,9 +56,31 @@ def _write(path: str, text: str, mode: int = 0o644) -> Callable[[], None]:
     return act
 
 
-def install_steps(config_src: str, source: str = REPO) -> list[Step]:
-    unit = os.path.join(source, "systemd", "spiderbot-rt.service")
-    rules = os.path.join(source, "systemd", "99-spiderbot.rules")
+def _source() -> str:
+    """What to pip-install: this source tree when running from a checkout, else the installed
+    distribution by name at this version."""
+    if os.path.exists(os.path.join(REPO, "pyproject.toml")):
+        return REPO
+    from ..logs.provenance import software_version
+    return f"spiderbot_rt=={software_version()}"
+
+
+def check_real_config(path: str) -> None:
+    """The service drives the real robot: a description of the simulated one cannot start there."""
+    from ..errors import SetupRefused
+    from ..robot.config import load_config
+    cfg = load_config(path)
+    sim_ports = [n for n, b in cfg.buses.items() if b.port.startswith("sim://")]
+    if sim_ports or cfg.imu.transport == "sim":
+        raise SetupRefused(f"{path}: describes the simulated robot (sim:// ports or imu.transport: sim); the "
+                           f"service needs the real one: start from {HARDWARE_CONFIG} (the default)")
+
+
+def install_steps(config_src: str | None = None, source: str | None = None) -> list[Step]:
+    config_src = config_src or HARDWARE_CONFIG
+    check_real_config(config_src)
+    source = source or _source()
+    unit, rules = UNIT_SRC, RULES_SRC
     venv = os.path.join(PREFIX, "venv")
     return [
         Step(f"create system user {USER} (groups dialout, i2c)",

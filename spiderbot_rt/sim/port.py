@@ -21,7 +21,15 @@ _BUSES: dict[str, tuple[SimWire, Clock]] = {}
 _LOCK = threading.Lock()
 
 
+def enable_sim_urls() -> None:
+    """Teach pyserial the ``sim://`` scheme (``serial_for_url`` looks for ``<package>.protocol_sim``).
+    Called where simulated ports are set up (the composition root, a registered bus), not on import."""
+    if "spiderbot_rt.sim" not in serial.protocol_handler_packages:
+        serial.protocol_handler_packages.append("spiderbot_rt.sim")
+
+
 def register_bus(name: str, wire: SimWire, clock: Clock) -> None:
+    enable_sim_urls()  # a registered bus is reachable by its URL, wherever it was built
     with _LOCK:
         _BUSES[name] = (wire, clock)
 

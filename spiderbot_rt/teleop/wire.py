@@ -30,7 +30,10 @@ MODES = ("walk", "stand", "sit")
 LIMITS = {"vx": 0.5, "vy": 0.5, "wz": 0.5}  # the policy's training command ranges
 
 
-class Reject(Exception):
+from ..errors import SpiderbotError
+
+
+class Reject(SpiderbotError):
     """A datagram that is not accepted; ``reason`` is a short counter key."""
 
     def __init__(self, reason: str):
