@@ -51,8 +51,11 @@ def error_lines(e: BaseException) -> list[str]:
     if isinstance(e, OSError) and not isinstance(e, SpiderbotError):
         where = f"{e.filename}: " if e.filename else ""
         return [f"error: {where}{e.strerror or e}"]
-    text = str(e).strip() or type(e).__name__
-    return [f"error: {line}" for line in text.splitlines() if line.strip()]
+    problems = getattr(e, "problems", None)
+    if problems:  # a file with several bad keys: each is its own line
+        return [f"error: {p}" for p in problems]
+    text = " ".join(str(e).split()) or type(e).__name__  # one line, whatever a library put in the message
+    return [f"error: {text}"]
 
 
 class _Group(click.Group):

@@ -235,6 +235,8 @@ def servo_setup(bus_name, sim_fresh, yes, config_path):
     """Guided: connect one servo at a time; each becomes its joint (ID, baud, verified)."""
     from ..robot.setup import SetupError, setup_joint
     config = _load(config_path)
+    if bus_name is not None and bus_name not in config.buses:
+        raise click.BadParameter(f"no bus {bus_name!r} in the config ({', '.join(config.buses)})", param_hint="--bus")
     joints = [j for j in config.joints.values() if bus_name in (None, j.bus)]
     from .. import runtime
     rehearsal = runtime.FreshServos(config) if sim_fresh else None

@@ -7,6 +7,7 @@ import sys
 
 import click
 
+from ..errors import InputError
 from .base import main
 
 
@@ -21,7 +22,11 @@ def teleop(ctx, host, port, key_file, rate):
     """Keyboard teleop: WASD vx/vy, Q/E wz, space stand, x e-stop, r reset."""
     from ..teleop.client import Sender, keyboard
     from ..teleop.wire import load_key
-    ctx.obj = Sender(host, port, load_key(key_file) if key_file else None)
+    try:
+        key = load_key(key_file) if key_file else None
+    except ValueError as e:  # a key too short to be a key: bad input, one line
+        raise InputError(str(e)) from None
+    ctx.obj = Sender(host, port, key)
     if ctx.invoked_subcommand is None:
         if not 20 <= rate <= 50:
             raise click.BadParameter("rate must be 20..50 Hz", param_hint="--rate")
