@@ -43,9 +43,12 @@ class LoggedCommands:
         by_tick: dict[int, Command] = {}
         estops: set[int] = set()
         resets: set[int] = set()
+        shutdown = None
         for topic, t, msg in iter_json(path, ["/command", "/state"]):
             if topic == "/state":
                 reason = msg.get("reason", "")
+                if msg.get("to") == "SHUTDOWN" and shutdown is None:
+                    shutdown = int(msg["tick"])  # the run asked to stop here; what follows is the stop itself
                 if msg.get("to") == "ESTOP" and reason.startswith("e-stop"):
                     estops.add(int(msg["tick"]))
                 elif msg.get("from") in ("ESTOP", "FAULT") and reason.startswith("reset"):
@@ -73,6 +76,8 @@ class LoggedCommands:
         for tick in range(first + skip, last + 1):  # a tick without a logged command keeps the last one
             held = by_tick.get(tick, _held(held))
             self.commands.append(held)
+        self.ticks = (shutdown - first - skip) if shutdown is not None and shutdown > first + skip \
+            else len(self.commands)
         self.estops = sum(1 for c in self.commands if c.estop)
         self.resets = sum(1 for c in self.commands if c.reset)
         self.rate_hz = rate_hz
@@ -88,7 +93,8 @@ class LoggedCommands:
 
     @property
     def duration_s(self) -> float:
-        return len(self.commands) / self.rate_hz
+        """How long the original ran before it was asked to stop (its shutdown is the replay's own)."""
+        return self.ticks / self.rate_hz
 
 
 def _held(c: Command) -> Command:

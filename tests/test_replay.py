@@ -1,0 +1,121 @@
+"""Replay of a known run: `replay info` figures from the tick timestamps, `replay sim` reproducing an e-stop
+and its reset, unique log names, the policy embedded in the log with its hash and provenance."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+
+import pytest
+from click.testing import CliRunner
+
+from spiderbot_rt import runtime
+from spiderbot_rt.cli import main
+from spiderbot_rt.control.loop import Command
+from spiderbot_rt.logs import replay
+from spiderbot_rt.logs.provenance import POLICY_ATTACHMENT, PROVENANCE
+from spiderbot_rt.logs.recorder import Recorder
+
+ESTOP_TICK, RESET_TICK, SECONDS = 300, 360, 10.0
+
+
+@pytest.fixture(scope="module")
+def known_run(tmp_path_factory):
+    """10 s on the simulated clock: walk, e-stop at tick 300, reset at tick 360, walk again."""
+    from conftest import CONFIG
+    from spiderbot_rt.robot.config import load_config
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.timebase import SimClock
+    d = tmp_path_factory.mktemp("known")
+    config = load_config(CONFIG)
+    clock = SimClock()
+    world = SimWorld(config, clock)
+    rec = Recorder(config, str(d / "orig"), clock_ns=clock.now_ns)
+
+    class Operator:
+        def latest(self, now):
+            tick = rt.loop.tick
+            return Command(0.2 if tick > 200 else 0.0, 0.0, 0.0, estop=tick == ESTOP_TICK,
+                           reset=tick == RESET_TICK, source="op", sequence=tick)
+    rt = runtime.build(config, clock=clock, world=world, commands=Operator(), recorder=rec)
+    rec.start(rt)
+    try:
+        rt.loop.run(duration_s=SECONDS)
+    finally:
+        path = rec.close()
+        rt.close()
+        world.close()
+    return {"config": config, "path": path, "loop": rt.loop, "dir": d, "policy": rt.policy.path}
+
+
+def test_info_figures_come_from_the_tick_timestamps(known_run):
+    r = replay.info(known_run["path"])
+    loop = known_run["loop"]
+    assert r["ticks"] == loop.tick
+    assert r["rate_hz"] == 50.0  # the simulated clock keeps every deadline: exactly the configured rate
+    assert r["overruns"] == 0 and r["lateness_ms_p99"] == 0.0
+    assert abs(r["tick_span_s"] - (loop.tick - 1) / 50) < 1e-6
+    assert r["topics"]["/timing"]["count"] == loop.tick and abs(r["topics"]["/timing"]["rate_hz"] - 50) < 0.1
+    assert all(t["schema"] for t in r["topics"].values())
+    assert r["size_bytes"] == os.path.getsize(known_run["path"]) and r["start"] < r["end"]
+    to = [s["to"] for s in r["states"]]
+    assert "ESTOP" in to and to[-1] == "SHUTDOWN"
+    estop = next(s for s in r["states"] if s["to"] == "ESTOP")
+    assert estop["tick"] == ESTOP_TICK and abs(estop["t_s"] - ESTOP_TICK / 50) < 0.03
+    assert r["faults"] == ["e-stop from op"]  # once, not once per state it passed through
+    assert r["state_seconds"]["ESTOP"] == pytest.approx((RESET_TICK - ESTOP_TICK) / 50, abs=0.05)
+    text = CliRunner().invoke(main, ["replay", "info", known_run["path"]]).output
+    for needed in ("Duration:", "Size:", "50.00 Hz achieved", "Topics:", "/timing", "State timeline:", "ESTOP"):
+        assert needed in text
+
+
+def test_replay_sim_reproduces_the_estop_and_the_reset(known_run, tmp_path):
+    from spiderbot_rt.logs.replay_sim import replay_sim
+    out = replay_sim(known_run["config"], known_run["path"], record_dir=str(tmp_path))
+    assert out["replayed_estops"] == 1 and out["replayed_resets"] == 1
+    original = [(t[0], t[2]) for t in known_run["loop"].summary()["transitions"]]
+    replayed = [(t[0], t[2]) for t in out["transitions"]]
+    assert (ESTOP_TICK, "ESTOP") in replayed and replayed == original
+
+
+def test_logs_get_unique_names_even_on_a_simulated_clock(known_run, tmp_path):
+    from spiderbot_rt.logs.provenance import open_unique
+    names = set()
+    for _ in range(3):  # the same second, the same index: three files, none overwritten
+        path, f = open_unique(str(tmp_path), 0)
+        f.close()
+        names.add(path)
+    assert len(names) == 3
+    assert "19700101" not in os.path.basename(known_run["path"])  # named by the wall clock, not the sim clock
+
+
+def test_policy_is_embedded_with_its_hash_and_provenance(known_run):
+    data = replay.attachment(known_run["path"], POLICY_ATTACHMENT)
+    assert data == open(known_run["policy"], "rb").read()
+    prov = replay.metadata(known_run["path"])[PROVENANCE]
+    assert prov["policy_sha256"] == hashlib.sha256(data).hexdigest()
+    assert prov["simulated"] == "true" and prov["software_version"]
+    # the embedded policy replays the log to the bit: a verdict against the threshold
+    r = CliRunner().invoke(main, ["replay", "policy", known_run["path"], "--json"])
+    assert r.exit_code == 0, r.output
+    import json
+    v = json.loads(r.stdout)
+    assert v["verdict"] == "same" and v["steps"] > 100
+
+
+def test_readers_accept_foxglove_joint_states():
+    names, pos, vel, eff = replay.joint_states({"joints": [{"name": "FL_coxa", "position": 0.1, "velocity": 0.2,
+                                                            "effort": 0.3}]})
+    assert (names, pos, vel, eff) == (["FL_coxa"], [0.1], [0.2], [0.3])
+    names, pos, vel, eff = replay.joint_states({"name": ["FL_coxa"], "position": [0.1], "velocity": [0.2],
+                                                "load": [0.3]})
+    assert (names, pos, vel, eff) == (["FL_coxa"], [0.1], [0.2], [0.3])
+
+
+def test_recover_keeps_the_embedded_policy(known_run, tmp_path):
+    data = open(known_run["path"], "rb").read()
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: int(len(data) * 0.8)])
+    out = replay.recover(str(torn), str(tmp_path / "torn.recovered.mcap"))
+    assert out["messages"] > 0 and out["truncated"]
+    assert replay.attachment(out["output"]) == open(known_run["policy"], "rb").read()
