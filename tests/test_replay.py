@@ -119,3 +119,29 @@ def test_recover_keeps_the_embedded_policy(known_run, tmp_path):
     out = replay.recover(str(torn), str(tmp_path / "torn.recovered.mcap"))
     assert out["messages"] > 0 and out["truncated"]
     assert replay.attachment(out["output"]) == open(known_run["policy"], "rb").read()
+
+
+def test_plots_have_units_states_limits_budget_and_cutoff(known_run, tmp_path):
+    from spiderbot_rt.logs.plots import figures, plot
+    figs = figures(known_run["path"])
+    assert set(figs) == {"command.png", "joints.png", "lateness.png", "battery.png"}
+    cmd = figs["command.png"].axes
+    assert [a.get_ylabel() for a in cmd[:3]] == ["vx (m/s)", "vy (m/s)", "wz, yaw rate (rad/s)"]
+    assert any("coxa" in a.get_ylabel() for a in cmd)  # the stepping proxy on its own axis, not on vx's
+    assert cmd[2].get_xlabel().startswith("time")
+    legend = [t.get_text() for t in figs["command.png"].legends[0].get_texts()]
+    assert "RUNNING" in legend and "ESTOP" in legend  # the state bands, named
+    joints = figs["joints.png"].axes
+    fl = next(a for a in joints if a.get_title() == "FL_coxa")
+    assert {round(line.get_ydata()[0], 2) for line in fl.get_lines() if line.get_linestyle() == "--"} == {-0.6, 0.6}
+    assert any(a.get_ylabel() == "|error| (rad)" for a in joints)
+    timing = figs["lateness.png"].axes[0]
+    assert timing.get_xlabel().startswith("time") and any("budget 20 ms" in t.get_text()
+                                                          for t in timing.get_legend().get_texts())
+    bat = figs["battery.png"].axes[0]
+    assert bat.get_ylabel() == "voltage (V)" and any("cutoff 6.6 V" in t.get_text() for t in bat.get_legend().get_texts())
+    import matplotlib.pyplot as plt
+    for f in figs.values():
+        plt.close(f)
+    files = plot(known_run["path"], str(tmp_path))
+    assert len(files) == 4 and all(os.path.getsize(f) > 10_000 for f in files)

@@ -17,8 +17,8 @@ def bench():
 
 @bench.command("bus")
 @config_option
-@click.option("--ticks", type=int, default=300)
-@click.option("--json", "as_json", is_flag=True)
+@click.option("--ticks", type=click.IntRange(1), default=300, help="bus ticks to time")
+@click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
 def bench_bus(config_path, ticks, as_json):
     """One tick of servo I/O on the simulated buses with realistic timing, vs the model and the SDK."""
     from ..bench import bus as b
@@ -28,9 +28,9 @@ def bench_bus(config_path, ticks, as_json):
 
 @bench.command("loop")
 @config_option
-@click.option("--seconds", type=float, default=10.0)
+@click.option("--seconds", type=click.FloatRange(0.5), default=10.0, help="measuring time, s")
 @click.option("--pty", is_flag=True, help="emulate the servos in sim-bus processes over ptys")
-@click.option("--json", "as_json", is_flag=True)
+@click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
 def bench_loop(config_path, seconds, pty, as_json):
     """Control-loop CPU by phase, lateness at 50 Hz, and the highest sustained rate vs the bus model."""
     from ..bench import loop as b
@@ -40,7 +40,7 @@ def bench_loop(config_path, seconds, pty, as_json):
 
 @bench.command("imu")
 @config_option
-@click.option("--json", "as_json", is_flag=True)
+@click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
 def bench_imu(config_path, as_json):
     """IMU read + filter CPU per control tick (FIFO mode)."""
     from ..bench import imu as b
@@ -50,8 +50,8 @@ def bench_imu(config_path, as_json):
 
 @bench.command("log")
 @config_option
-@click.option("--seconds", type=float, default=20.0)
-@click.option("--json", "as_json", is_flag=True)
+@click.option("--seconds", type=click.FloatRange(0.5), default=20.0, help="measuring time, s")
+@click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
 def bench_log(config_path, seconds, as_json):
     """Logging cost per tick in the loop thread, and bytes per hour."""
     from ..bench import logging as b

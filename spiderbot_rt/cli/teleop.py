@@ -13,8 +13,8 @@ from .base import main
 
 
 @main.group(invoke_without_command=True)
-@click.option("--host", default="127.0.0.1")
-@click.option("--port", type=int, default=8830)
+@click.option("--host", default="127.0.0.1", help="the daemon's address")
+@click.option("--port", type=int, default=8830, help="the daemon's teleop UDP port")
 @click.option("--key", "key_file", default=None, type=click.Path(dir_okay=False), help="shared HMAC key file")
 @click.option("--rate", type=float, default=25.0, help="send rate, 20..50 Hz")
 @click.pass_context
@@ -34,12 +34,12 @@ def teleop(ctx, host, port, key_file, rate):
 
 
 @teleop.command("send")
-@click.option("--vx", type=float, default=0.0)
-@click.option("--vy", type=float, default=0.0)
-@click.option("--wz", type=float, default=0.0)
-@click.option("--mode", type=click.Choice(["walk", "stand", "sit"]), default="walk")
-@click.option("--estop", is_flag=True)
-@click.option("--reset", is_flag=True)
+@click.option("--vx", type=float, default=0.0, help="forward, m/s")
+@click.option("--vy", type=float, default=0.0, help="sideways (left +), m/s")
+@click.option("--wz", type=float, default=0.0, help="yaw rate (counter-clockwise +), rad/s")
+@click.option("--mode", type=click.Choice(["walk", "stand", "sit"]), default="walk", help="what the robot should do")
+@click.option("--estop", is_flag=True, help="emergency stop: torque off, latched until --reset")
+@click.option("--reset", is_flag=True, help="clear a latched e-stop or fault (stands up again)")
 @click.option("--duration", type=float, default=0.0, help="keep sending at 25 Hz for this long")
 @click.pass_obj
 def teleop_send(sender, vx, vy, wz, mode, estop, reset, duration):

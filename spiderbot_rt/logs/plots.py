@@ -1,10 +1,16 @@
 """``replay plot``: PNGs of a session (matplotlib is an optional extra: pip install 'spiderbot_rt[plots]').
 
-- command.png: commanded vx, vy, wz next to the achieved proxies the robot measures: yaw rate (gyro z)
-  against wz, and the coxa swing speed (mean |coxa velocity|) against |vx|, |vy|.
-- joints.png: target vs measured position for every joint.
-- lateness.png: histogram of tick lateness.
-- battery.png: the lowest servo input voltage over time.
+Every time axis is seconds since the first tick, shaded by the supervisor's state (RUNNING green, STANDUP
+blue, FAULT red, ESTOP orange, the rest grey), so a 2-minute run reads at a glance:
+
+- command.png: commanded vx and vy (m/s) with the stepping proxy (mean |coxa velocity|, rad/s) on its own
+  right-hand axis; commanded wz against the measured yaw rate (gyro z), both rad/s.
+- joints.png: per joint, target and measured position (rad) with the joint limits, and the tracking error
+  (target - measured, RMS over one second, rad) on a right-hand axis.
+- lateness.png: tick lateness and tick work (ms) over time against the tick budget (1/rate), and the
+  lateness histogram.
+- battery.png: the lowest servo input voltage (V) with the safety cutoff; current (A) and power (W) where
+  the log has a current.
 """
 
 from __future__ import annotations
@@ -13,111 +19,230 @@ import os
 
 import numpy as np
 
-from .replay import iter_json
+from ..errors import SpiderbotError
+from .replay import LogError, iter_json, joint_states, metadata
+
+STATE_COLORS = {"RUNNING": "#2ca02c", "STANDUP": "#9467bd", "STAND": "#1f77b4", "FAULT": "#d62728",
+                "ESTOP": "#ff7f0e"}
+OTHER_STATE = "#7f7f7f"
 
 
-def _series(path: str):
-    data = {"cmd": [], "imu": [], "js": [], "tg": [], "late": [], "bat": []}
-    names = None
+def _series(path: str) -> dict:
+    d = {"cmd": [], "imu": [], "js": [], "tg": [], "timing": [], "bat": [], "names": None}
     t0 = None
     for topic, t, m in iter_json(path, ["/command", "/imu", "/joint_states", "/targets", "/timing",
                                         "/servo_health"]):
         t0 = t if t0 is None else t0
         ts = (t - t0) / 1e9
         if topic == "/command":
-            data["cmd"].append((ts, m["vx"], m["vy"], m["wz"]))
-        elif topic == "/imu":
-            data["imu"].append((ts, *m["gyro"]))
+            d["cmd"].append((ts, m["vx"], m["vy"], m["wz"]))
+        elif topic == "/imu" and m.get("gyro"):
+            d["imu"].append((ts, *m["gyro"]))
         elif topic == "/joint_states":
-            names = m["name"]
-            data["js"].append((ts, m["position"], m["velocity"]))
-        elif topic == "/targets":
-            data["tg"].append((ts, m["position"]))
+            names, pos, vel, _ = joint_states(m)
+            d["names"] = d["names"] or names
+            d["js"].append((ts, [np.nan if x is None else x for x in pos],
+                            [np.nan if x is None else x for x in vel]))
+        elif topic == "/targets" and m.get("position") is not None:
+            d["tg"].append((ts, m["position"]))
         elif topic == "/timing":
-            data["late"].append(m["lateness_ms"])
+            work = sum(v for k, v in (m.get("phases_ms") or {}).items() if k != "sensors")
+            d["timing"].append((ts, m.get("lateness_ms") or 0.0, work, m.get("state", "")))
         elif topic == "/servo_health":
-            volts = [j["voltage"] for j in m["joints"].values() if j.get("voltage")]
-            if volts:
-                data["bat"].append((ts, min(volts)))
-    return data, names or []
+            joints = m.get("joints", {})
+            volts = [j["voltage"] for j in joints.values() if j.get("voltage")]
+            currents = [j["current"] for j in joints.values() if j.get("current") is not None]
+            v = min(volts) if volts else m.get("battery_v")
+            if v:
+                d["bat"].append((ts, v, sum(currents) if currents else np.nan))
+    if not d["timing"]:
+        raise LogError(f"{path}: no /timing messages: nothing to plot")
+    return d
 
 
-def plot(path: str, out_dir: str) -> list[str]:
+def _limits(path: str, names: list[str]) -> tuple[dict[str, tuple[float, float]], float, float]:
+    """Joint limits, battery cutoff and rate from the config the run logged."""
+    import yaml
+    try:
+        cfg = yaml.safe_load(metadata(path).get("config", {}).get("yaml", "")) or {}
+    except yaml.YAMLError:
+        cfg = {}
+    joints = cfg.get("joints", {}) if isinstance(cfg, dict) else {}
+    limits = {n: tuple(joints[n]["limits"]) for n in names if isinstance(joints.get(n), dict) and
+              joints[n].get("limits")}
+    safety = cfg.get("safety", {}) if isinstance(cfg, dict) else {}
+    control = cfg.get("control", {}) if isinstance(cfg, dict) else {}
+    return limits, float(safety.get("battery_cutoff_v", 6.6)), float(control.get("rate_hz", 50.0))
+
+
+def _state_spans(timing) -> list[tuple[float, float, str]]:
+    spans = []
+    for ts, _, _, state in timing:
+        if spans and spans[-1][2] == state:
+            spans[-1][1] = ts
+        else:
+            spans.append([ts, ts, state])
+    return [(a, b, s) for a, b, s in spans]
+
+
+def _shade(ax, spans) -> None:
+    for a, b, s in spans:
+        ax.axvspan(a, max(b, a + 0.02), color=STATE_COLORS.get(s, OTHER_STATE), alpha=0.12, lw=0)
+
+
+def _state_legend(fig, spans) -> None:
+    from matplotlib.patches import Patch
+    seen = list(dict.fromkeys(s for _, _, s in spans))
+    fig.legend(handles=[Patch(color=STATE_COLORS.get(s, OTHER_STATE), alpha=0.3, label=s) for s in seen],
+               loc="lower center", ncol=len(seen), fontsize=8, frameon=False)
+
+
+def figures(path: str) -> dict:
+    """name -> matplotlib Figure (not saved); ``plot`` saves them."""
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise RuntimeError("replay plot needs matplotlib: pip install 'spiderbot_rt[plots]'") from None
-    os.makedirs(out_dir, exist_ok=True)
-    data, names = _series(path)
-    files = []
+        raise SpiderbotError("replay plot needs matplotlib: pip install 'spiderbot_rt[plots]'") from None
+    d = _series(path)
+    names = d["names"] or []
+    limits, cutoff, rate = _limits(path, names)
+    spans = _state_spans(d["timing"])
+    figs = {}
 
-    def save(fig, name):
-        f = os.path.join(out_dir, name)
-        fig.tight_layout()
-        fig.savefig(f, dpi=90)
-        plt.close(fig)
-        files.append(f)
-
-    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    if data["cmd"]:
-        c = np.array(data["cmd"])
-        axes[0].plot(c[:, 0], c[:, 1], label="vx cmd (m/s)")
-        axes[1].plot(c[:, 0], c[:, 2], label="vy cmd (m/s)")
-        axes[2].plot(c[:, 0], c[:, 3], label="wz cmd (rad/s)")
-    if data["imu"]:
-        g = np.array(data["imu"])
-        axes[2].plot(g[:, 0], g[:, 3], label="yaw rate, gyro z (rad/s)", alpha=0.7)
-    if data["js"] and names:
-        t = np.array([x[0] for x in data["js"]])
-        vel = np.array([x[2] for x in data["js"]])
+    # -- command vs achieved ------------------------------------------------------------------------------
+    fig, axes = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
+    if d["cmd"]:
+        c = np.array(d["cmd"])
+        axes[0].plot(c[:, 0], c[:, 1], label="vx commanded", color="C0")
+        axes[1].plot(c[:, 0], c[:, 2], label="vy commanded", color="C0")
+        axes[2].plot(c[:, 0], c[:, 3], label="wz commanded", color="C0")
+    if d["imu"]:
+        g = np.array(d["imu"])
+        axes[2].plot(g[:, 0], g[:, 3], label="yaw rate measured (gyro z)", color="C1", alpha=0.6, lw=0.8)
+    axes[0].set_ylabel("vx (m/s)")
+    axes[1].set_ylabel("vy (m/s)")
+    axes[2].set_ylabel("wz, yaw rate (rad/s)")
+    if d["js"] and names:
+        t = np.array([x[0] for x in d["js"]])
+        vel = np.array([x[2] for x in d["js"]], dtype=float)
         coxa = [i for i, n in enumerate(names) if n.endswith("coxa")]
-        swing = np.abs(vel[:, coxa]).mean(axis=1)
-        axes[0].plot(t, swing, label="mean |coxa velocity| (rad/s), stepping proxy", alpha=0.7)
+        swing = np.nanmean(np.abs(vel[:, coxa]), axis=1)
+        k = max(1, int(rate / 2))  # half-second mean: the stepping envelope, not each step
+        swing = np.convolve(swing, np.ones(k) / k, mode="same")
+        ax2 = axes[0].twinx()
+        ax2.plot(t, swing, color="C2", alpha=0.7, lw=0.8, label="stepping proxy: mean |coxa velocity|")
+        ax2.set_ylabel("mean |coxa vel| (rad/s)", color="C2")
+        ax2.legend(loc="upper left", fontsize=8)
     for ax in axes:
+        _shade(ax, spans)
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("time (s)")
-    fig.suptitle("commanded vs achieved (proxies)")
-    save(fig, "command.png")
+    axes[-1].set_xlabel("time since first tick (s)")
+    fig.suptitle("commanded vs achieved")
+    _state_legend(fig, spans)
+    figs["command.png"] = fig
 
-    if data["js"] and data["tg"]:
+    # -- joints: tracking and limits ------------------------------------------------------------------------
+    if d["js"] and names:
         n = len(names)
-        cols = 4
+        cols = 3
         rows = (n + cols - 1) // cols
-        fig, axes = plt.subplots(rows, cols, figsize=(14, 2.2 * rows), sharex=True)
-        tj = np.array([x[0] for x in data["js"]])
-        pj = np.array([x[1] for x in data["js"]])
-        tt = np.array([x[0] for x in data["tg"]])
-        pt = np.array([x[1] for x in data["tg"]])
+        fig, axes = plt.subplots(rows, cols, figsize=(15, 2.4 * rows), sharex=True)
+        tj = np.array([x[0] for x in d["js"]])
+        pj = np.array([x[1] for x in d["js"]], dtype=float)
+        has_tg = bool(d["tg"])
+        if has_tg:
+            tt = np.array([x[0] for x in d["tg"]])
+            pt = np.array([[np.nan if v is None else v for v in x[1]] for x in d["tg"]], dtype=float)
         for i, ax in enumerate(np.array(axes).reshape(-1)):
             if i >= n:
                 ax.axis("off")
                 continue
-            ax.plot(tt, pt[:, i], label="target", lw=1)
-            ax.plot(tj, pj[:, i], label="measured", lw=1, alpha=0.8)
-            ax.set_title(names[i], fontsize=9)
+            name = names[i]
+            _shade(ax, spans)
+            if has_tg:
+                ax.plot(tt, pt[:, i], label="target", lw=0.8, color="C0")
+            ax.plot(tj, pj[:, i], label="measured", lw=0.8, alpha=0.8, color="C1")
+            if name in limits:
+                for v in limits[name]:
+                    ax.axhline(v, color="k", ls="--", lw=0.8, label="limit" if v == limits[name][0] else None)
+            if has_tg:
+                err = np.interp(tj, tt, pt[:, i]) - pj[:, i]
+                k = max(1, int(rate))  # RMS over one second: readable over minutes, still shows each phase
+                rms = np.sqrt(np.convolve(np.nan_to_num(err) ** 2, np.ones(k) / k, mode="same"))
+                ax2 = ax.twinx()
+                ax2.plot(tj, rms, color="C3", lw=1.0, label="tracking error (1 s RMS)")
+                ax2.set_ylim(bottom=0)
+                ax2.set_ylabel("|error| (rad)", fontsize=7, color="C3")
+                ax2.tick_params(labelsize=7)
+            ax.set_title(name, fontsize=9)
+            ax.set_ylabel("position (rad)", fontsize=8)
+            ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3)
-        axes.reshape(-1)[0].legend(fontsize=7)
-        fig.suptitle("joint targets vs positions (rad)")
-        save(fig, "joints.png")
+        for ax in np.array(axes).reshape(-1)[-cols:]:
+            ax.set_xlabel("time since first tick (s)", fontsize=8)
+        np.array(axes).reshape(-1)[0].legend(fontsize=7, loc="upper left")
+        fig.suptitle("joint targets vs measured positions, limits (dashed), tracking error 1 s RMS (red, right axis)")
+        _state_legend(fig, spans)
+        figs["joints.png"] = fig
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    if data["late"]:
-        ax.hist(data["late"], bins=60)
-    ax.set_xlabel("lateness (ms)")
-    ax.set_ylabel("ticks")
-    ax.set_title("tick lateness")
-    save(fig, "lateness.png")
-
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    if data["bat"]:
-        b = np.array(data["bat"])
-        ax.plot(b[:, 0], b[:, 1])
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("V")
-    ax.set_title("battery (lowest servo input voltage)")
+    # -- timing against the budget ---------------------------------------------------------------------------
+    budget = 1000.0 / rate
+    tm = np.array([(x[0], x[1], x[2]) for x in d["timing"]])
+    fig, (ax, axh) = plt.subplots(1, 2, figsize=(14, 4), gridspec_kw={"width_ratios": [3, 1]})
+    _shade(ax, spans)
+    ax.plot(tm[:, 0], tm[:, 2], lw=0.6, label="tick work", color="C0")
+    ax.plot(tm[:, 0], tm[:, 1], lw=0.6, label="lateness (start after deadline)", color="C1")
+    ax.axhline(budget, color="C3", ls="--", label=f"budget {budget:.0f} ms (1/{rate:.0f} Hz)")
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("time since first tick (s)")
+    ax.set_ylabel("ms")
+    ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
-    save(fig, "battery.png")
+    axh.hist(tm[:, 1], bins=60, color="C1")
+    axh.set_xlabel("lateness (ms)")
+    axh.set_ylabel("ticks")
+    fig.suptitle(f"tick timing: {len(tm)} ticks, lateness p99 {np.percentile(tm[:, 1], 99):.3f} ms")
+    _state_legend(fig, spans)
+    figs["lateness.png"] = fig
+
+    # -- battery -----------------------------------------------------------------------------------------------
+    fig, ax = plt.subplots(figsize=(12, 4))
+    _shade(ax, spans)
+    if d["bat"]:
+        b = np.array(d["bat"], dtype=float)
+        ax.plot(b[:, 0], b[:, 1], label="lowest servo input voltage", color="C0")
+        if np.isfinite(b[:, 2]).any():
+            ax2 = ax.twinx()
+            ax2.plot(b[:, 0], b[:, 2], color="C1", lw=0.8, label="current (A)")
+            ax2.plot(b[:, 0], b[:, 2] * b[:, 1], color="C2", lw=0.8, label="power (W)")
+            ax2.set_ylabel("current (A) / power (W)")
+            ax2.legend(loc="lower right", fontsize=8)
+        else:
+            ax.text(0.01, 0.92, "current and power: not in this log", transform=ax.transAxes, fontsize=8)
+    ax.axhline(cutoff, color="C3", ls="--", label=f"cutoff {cutoff:.1f} V")
+    ax.set_xlabel("time since first tick (s)")
+    ax.set_ylabel("voltage (V)")
+    ax.set_title("battery")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.grid(alpha=0.3)
+    _state_legend(fig, spans)
+    figs["battery.png"] = fig
+    return figs
+
+
+def plot(path: str, out_dir: str) -> list[str]:
+    figs = figures(path)
+    import matplotlib.pyplot as plt
+    os.makedirs(out_dir, exist_ok=True)
+    files = []
+    for name, fig in figs.items():
+        f = os.path.join(out_dir, name)
+        fig.tight_layout(rect=(0, 0.04, 1, 1))
+        fig.savefig(f, dpi=90)
+        plt.close(fig)
+        files.append(f)
     return files
