@@ -39,12 +39,7 @@ def is_simulated(config, sim: bool = False) -> bool:
         sim_names = ", ".join(n for n, s in simulated.items() if s)
         raise SetupRefused(f"{config.path}: buses {sim_names} are sim:// but the others are real ports; "
                            "describe one robot (or pass --sim for the simulated one)")
-    if all(simulated.values()):
-        return True
-    if config.imu.transport == "sim":
-        raise SetupRefused(f"{config.path}: imu.transport is 'sim' but the buses are real ports; "
-                           "pass --sim for the simulated robot, or set imu.transport: smbus | bridge")
-    return False
+    return all(simulated.values())  # real ports; imu.transport: sim still simulates the IMU (see RobotIO)
 
 
 def simulated_counterpart(config):
@@ -94,6 +89,10 @@ class RobotIO:
         if self._imu_bus is None:
             if self.world is not None:
                 self._imu_bus = self.world.imu
+            elif self.config.imu.transport == "sim":
+                # servos on the configured ports (e.g. ``sim-bus`` ptys), the IMU simulated in this process
+                from .sim.world import SimWorld
+                self._imu_bus = SimWorld(self.config, self.clock, register=False).imu
             else:
                 from .imu.transports import open_transport
                 self._imu_bus = open_transport(self.config.imu)

@@ -157,6 +157,20 @@ def test_messages_say_what_and_where(files):
     assert "16" in _check(["teleop", "--key", files["shortkey"], "send"])
 
 
+def test_teleop_port_in_use_names_the_port_and_the_way_out(tmp_path):
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    try:
+        cfg = tmp_path / "robot.yaml"
+        cfg.write_text(open(CONFIG).read().replace("port: 8830", f"port: {port}"))
+        line = _check(["run", "--config", str(cfg), "--no-log", "--duration", "1"])
+    finally:
+        s.close()
+    assert str(port) in line and "--no-teleop" in line
+
+
 def test_calibration_file_lists_every_problem_one_line_each(tmp_path):
     shutil.copy(CONFIG, tmp_path / "spiderbot.yaml")
     (tmp_path / "calibration.yaml").write_text(

@@ -145,3 +145,13 @@ def test_plots_have_units_states_limits_budget_and_cutoff(known_run, tmp_path):
         plt.close(f)
     files = plot(known_run["path"], str(tmp_path))
     assert len(files) == 4 and all(os.path.getsize(f) > 10_000 for f in files)
+
+
+def test_replay_rate_is_playback_speed():
+    import time
+    from spiderbot_rt.logs.replay_sim import ScaledClock
+    clock = ScaledClock(4.0)
+    t0, w0 = clock.now_ns(), time.monotonic()
+    clock.sleep_ns(400_000_000)  # 0.4 s of robot time at 4x
+    wall = time.monotonic() - w0
+    assert clock.now_ns() - t0 >= 400_000_000 and 0.09 < wall < 0.3

@@ -10,15 +10,18 @@ import click
 
 from .base import _confirm, _load, config_option, json_option, main, sim_option
 
-REFERENCE_POSE = """\
+REFERENCE_POSE = r"""
 reference pose (every joint at 0 rad, the policy's zero):
 
-   seen from above                      seen from the side
-        front                          body  ___________
-    FL \\     / FR      coxa: leg       ====|___________|====   femur: thigh level,
-   ML --[===]-- MR      square to the       femur  --o        o--      horizontal
-    RL /     \\ RR      body side (mid)                |        |   tibia: vertical
-                                                    _|_      _|_   (the 4-bar keeps it so)
+  seen from above (front up)            one leg, seen from behind it
+
+     FL  \       /  FR                  body ===o=========o
+          \ ___ /                           coxa   femur  |   femur: thigh horizontal
+   ML -----|   |----- MR                                  |   tibia: vertical
+          /|___|\                                         |   (the 4-bar keeps it so)
+     RL  /       \  RR                                   _|_  foot
+
+  coxa: middle legs straight out, front and rear legs 45 degrees forward / back
 """
 
 
@@ -61,11 +64,11 @@ def calibrate_zero(config_path, sim, homing_offset, yes):
     """With the robot held in the reference pose (see below), each joint's counts become its zero.
 
     \b
-    Reference pose: every joint at 0 rad in the policy's convention. Coxa: the leg square to the body
-    side; femur: the thigh horizontal; tibia: vertical (the 4-bar keeps it so)."""
+    Reference pose: every joint at 0 rad in the policy's convention. Coxa: middle legs straight out,
+    front and rear legs 45 degrees forward / back; femur: the thigh horizontal; tibia vertical."""
     from ..robot import calibrate as cal
     with _calibration_session(config_path, sim) as (io, config, robot, path, old):
-        click.echo(REFERENCE_POSE)
+        click.echo(REFERENCE_POSE.lstrip("\n"))
         if not yes:
             click.confirm("Is the robot held in the reference pose (torque off)?", abort=True)
         robot.deactivate()
