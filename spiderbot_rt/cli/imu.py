@@ -26,7 +26,7 @@ def imu_read(config_path, sim, count, as_json):
     from .. import runtime
     config = _load(config_path)
     with runtime.open_io(config, sim=sim) as io:
-        dev = io.imu(calibrated=False)
+        dev = io.imu()  # with imu.calibration_file applied: what the control loop sees
         click.echo(f"# {dev.part} (WHO_AM_I 0x{dev.whoami:02X}) at 0x{io.config.imu.address:02X}", err=True)
         for _ in range(count):
             io.clock.sleep_ns(100_000_000)
