@@ -75,6 +75,8 @@ def files(tmp_path_factory):
                                .replace('"sim://right"', "/dev/nonexistent-right"))
     p["wrongtype"] = str(d / "wrongtype.yaml")
     open(p["wrongtype"], "w").write(text.replace("rate_hz: 50", "rate_hz: fast"))
+    p["renamed"] = str(d / "renamed.yaml")  # a robot whose joints the policy does not know: contract mismatch
+    open(p["renamed"], "w").write(text.replace("  FL_coxa:  {bus", "  FL_hip:   {bus"))
     p["shortkey"] = str(d / "short.key")
     open(p["shortkey"], "w").write("abc\n")
     os.chmod(p["shortkey"], 0o600)  # private, but far shorter than 16 bytes
@@ -87,7 +89,7 @@ CASES = [
     "run --duration -1", "run --sim --no-log --no-teleop --policy {garbage}",
     "run --sim --no-log --no-teleop --policy {dir}/missing.onnx", "run --config {mixed} --no-log --no-teleop",
     "run --config {badcal}", "run --config {numcal}", "run --config {bincal}",
-    "run --config {imucal} --no-log --no-teleop", "imu read --config {imucal} --count 1 --sim",
+    "run --config {imucal} --no-log --no-teleop", "run --config {renamed} --no-log --no-teleop", "imu read --config {imucal} --count 1 --sim",
     "doctor --config {garbage}", "doctor --config {binary}",
     "service install --dry-run --config {CONFIG}", "service install --dry-run --config {binary}",
     "service uninstall --bogus",
@@ -162,6 +164,7 @@ def test_messages_say_what_and_where(files):
     assert "--ids" in _check(["servo", "scan", "--ids", "abc"])
     assert "9999" in _check(["replay", "sim", files["good_mcap"], "--start-offset", "9999"])
     assert "sim://" in _check(["run", "--config", files["mixed"], "--no-log", "--no-teleop"])
+    assert "not configured: FL_coxa" in _check(["run", "--config", files["renamed"], "--no-log", "--no-teleop"])
     assert "16" in _check(["teleop", "--key", files["shortkey"], "send"])
 
 
