@@ -6,7 +6,9 @@ calibration_file: calibration.yaml
 
 buses:
   # One Waveshare board per side. On the robot use the udev names (spiderbot_rt/data/systemd/99-spiderbot.rules),
-  # e.g. /dev/spiderbot/servo_left; sim://NAME selects the simulated bus of the same name.
+  # e.g. /dev/spiderbot/servo_left; sim://NAME selects the simulated bus of the same name. With every port
+  # sim:// this file describes the simulated robot, IMU included (whatever imu.transport says); the real
+  # robot's description is spiderbot_rt/data/spiderbot-hardware.yaml (what `service install` installs).
   left:  {port: "sim://left",  baud: 1000000}
   right: {port: "sim://right", baud: 1000000}
 
