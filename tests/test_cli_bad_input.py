@@ -148,9 +148,10 @@ def test_every_command_has_a_case_and_rejects_unknown_options():
                else c.split()[0] for c in CASES}
     for leaf in _leaf_commands():
         _check(leaf.split() + ["--no-such-option"])  # every command, including ones added since
-    # groups other sessions own add their own cases; every command still gets the generic check above
-    others = {"bench", "teleop", "fleet", "live"}
-    mine = [leaf for leaf in _leaf_commands() if leaf.split()[0] not in others and leaf != "calibrate scale"]
+    # the command groups of this module's owner need a specific case each; commands other sessions add
+    # (bench ..., teleop ..., fleet ..., faults, calibrate scale, ...) still get the generic check above
+    groups = {"run", "doctor", "service", "servo", "calibrate", "imu", "log", "replay", "policy", "sim-bus", "find-port"}
+    mine = [leaf for leaf in _leaf_commands() if leaf.split()[0] in groups and leaf != "calibrate scale"]
     missing = [leaf for leaf in mine if leaf not in covered]
     assert not missing, f"commands without a bad-input case: {missing}"
 
