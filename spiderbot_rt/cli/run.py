@@ -2,19 +2,34 @@
 
 from __future__ import annotations
 
+import errno
+import json
+import math
 import sys
 
 import click
 
-from .base import _load, config_option, main
+from ..errors import SetupRefused
+from .base import _load, config_option, json_option, main, sim_option
+
+STATUS_WIDTH = 79  # an 80-column terminal: the cursor's column stays free so the line never wraps
 
 
+def status_line(state: str, tick: int, rate_hz: float, late_p99_ms: float, overruns: int, battery_v: float,
+                vx: float, vy: float, wz: float) -> str:
+    """One line that fits 80 columns, e.g.
+    ``RUNNING  t 12345  50 Hz  p99  1.23 ms  ovr 0  8.12 V  cmd +0.20 +0.00 +0.00``."""
+    bat = f"{battery_v:4.2f} V" if math.isfinite(battery_v) else "   - V"
+    line = (f"{state[:8]:8s} t{tick:7d} {rate_hz:3.0f} Hz  p99 {late_p99_ms:5.2f} ms  ovr {overruns:<4d} "
+            f"{bat}  cmd {vx:+.2f} {vy:+.2f} {wz:+.2f}")
+    return line[:STATUS_WIDTH]
 
 class StatusLine:
-    """The terminal's live status line, redrawn twice a second from the tick records (under 80 columns)."""
+    """The terminal's live status line, redrawn twice a second from the tick records."""
 
-    def __init__(self, every: int = 25):
+    def __init__(self, rate_hz: float, every: int = 25):
         self.every = every
+        self.rate_hz = rate_hz
         self.late: list[int] = []
 
     def on_tick(self, r) -> None:
@@ -23,47 +38,61 @@ class StatusLine:
             return
         late, self.late = sorted(self.late), []
         p99 = late[int(0.99 * (len(late) - 1))] / 1e6 if late else 0.0
-        bat = f"{r.battery_v:4.2f}V" if r.battery_v == r.battery_v else "  -  "
         c = r.command
-        click.echo(f"\r{r.state:9.9s} {r.tick:7d} late99 {p99:5.2f}ms ovr {r.overruns:<4d} {bat} "
-                   f"cmd {c.vx:+.2f} {c.vy:+.2f} {c.wz:+.2f}", nl=False, err=True)
+        click.echo("\r" + status_line(r.state, r.tick, self.rate_hz, p99, r.overruns, r.battery_v,
+                                       c.vx, c.vy, c.wz) + "\x1b[K", nl=False, err=True)
 
 
 @main.command()
 @config_option
-@click.option("--sim", is_flag=True, help="run on the simulated robot (servos, IMU, battery)")
-@click.option("--policy", "policy_path", default=None, type=click.Path(dir_okay=False),
+@sim_option
+@click.option("--policy", "policy_path", default=None, type=click.Path(dir_okay=False), show_default=False,
               help="ONNX policy (default: policy.file from the config)")
-@click.option("--duration", type=float, default=None, help="seconds, then a graceful shutdown")
-@click.option("--log-dir", default=None, type=click.Path(file_okay=False), help="MCAP session logs here")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None, show_default=False,
+              help="seconds, then a graceful shutdown (default: until SIGINT/SIGTERM)")
+@click.option("--log-dir", default=None, type=click.Path(file_okay=False), show_default=False,
+              help="MCAP session logs here (default: logging.dir from the config)")
 @click.option("--no-log", is_flag=True, help="do not record an MCAP log")
-@click.option("--vx", type=float, default=0.0, help="fixed command when teleop is off")
-@click.option("--vy", type=float, default=0.0)
-@click.option("--wz", type=float, default=0.0)
+@click.option("--vx", type=float, default=0.0, help="fixed forward command when teleop is off, m/s")
+@click.option("--vy", type=float, default=0.0, help="fixed sideways command when teleop is off, m/s")
+@click.option("--wz", type=float, default=0.0, help="fixed yaw-rate command when teleop is off, rad/s")
 @click.option("--no-teleop", is_flag=True, help="ignore UDP teleop; use the fixed command")
 @click.option("--quiet", is_flag=True, help="no live status line")
 @click.option("--inject", "inject", multiple=True, metavar="'TIME TARGET FAULT [VALUE]'",
               help="simulator only: script a fault, e.g. --inject '5s FL_coxa no_reply' (repeatable), or "
-                   "a YAML scenario file; `spiderbot-rt faults` lists them")
-def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no_teleop, quiet, inject):
+                   "a YAML scenario file (the README lists the faults)")
+@json_option
+def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no_teleop, quiet, inject, as_json):
     """Run the 50 Hz control loop: stand up, walk on commands, shut down on SIGINT/SIGTERM.
 
-    Exit code: 0 clean, 3 ended latched in FAULT, 4 ended latched in ESTOP, 2 refused to start."""
+    Exit code: 0 clean, 3 ended latched in FAULT, 4 ended latched in ESTOP, 2 refused to start,
+    1 internal error."""
     from .. import daemon
     from ..control.loop import EXIT_CODES
     config = _load(config_path)
     scenario = None
     if inject:
-        from ..errors import SpiderbotError
+        from .. import runtime
         from ..sim.scenario import parse
-        if not sim:
-            raise SpiderbotError("--inject scripts faults into the simulator: add --sim")
+        if not runtime.is_simulated(config, sim):
+            raise SetupRefused("--inject scripts faults into the simulator: add --sim")
         scenario = parse(inject, config)
-    summary = daemon.run(config, sim=sim, policy_path=policy_path, duration=duration, log_dir=log_dir,
-                         record=not no_log, fixed=(vx, vy, wz), teleop=not no_teleop,
-                         status=None if quiet or not sys.stderr.isatty() else StatusLine(), inject=scenario)
-    click.echo("", err=True)
-    click.echo(daemon.format_summary(summary))
+    try:
+        summary = daemon.run(config, sim=sim, policy_path=policy_path, duration=duration, log_dir=log_dir,
+                             record=not no_log, fixed=(vx, vy, wz), teleop=not no_teleop,
+                             status=None if quiet or as_json or not sys.stderr.isatty() else
+                             StatusLine(config.control.rate_hz), inject=scenario)
+    except OSError as e:
+        if e.errno == errno.EADDRINUSE:
+            t = config.teleop
+            raise SetupRefused(f"teleop UDP port {t.bind or '127.0.0.1'}:{t.port} is in use (another "
+                               "spiderbot-rt running?): stop it, set teleop.port, or pass --no-teleop") from None
+        raise
+    if as_json:
+        click.echo(json.dumps(summary, indent=2, default=str))
+    else:
+        click.echo("", err=True)
+        click.echo(daemon.format_summary(summary))
     if summary.get("crashed"):
         sys.exit(1)
     sys.exit(EXIT_CODES.get(summary.get("ended", "clean"), 1))

@@ -7,13 +7,14 @@ import sys
 
 import click
 
+from ..errors import InputError
 from .base import main
 
 
 
 @main.group(invoke_without_command=True)
-@click.option("--host", default="127.0.0.1")
-@click.option("--port", type=int, default=8830)
+@click.option("--host", default="127.0.0.1", help="the daemon's address")
+@click.option("--port", type=int, default=8830, help="the daemon's teleop UDP port")
 @click.option("--key", "key_file", default=None, type=click.Path(dir_okay=False), help="shared HMAC key file")
 @click.option("--rate", type=float, default=25.0, help="send rate, 20..50 Hz")
 @click.pass_context
@@ -21,7 +22,11 @@ def teleop(ctx, host, port, key_file, rate):
     """Keyboard teleop: WASD vx/vy, Q/E wz, space stand, x e-stop, r reset."""
     from ..teleop.client import Sender, keyboard
     from ..teleop.wire import load_key
-    ctx.obj = Sender(host, port, load_key(key_file) if key_file else None)
+    try:
+        key = load_key(key_file) if key_file else None
+    except ValueError as e:  # a key too short to be a key: bad input, one line
+        raise InputError(str(e)) from None
+    ctx.obj = Sender(host, port, key)
     if ctx.invoked_subcommand is None:
         if not 20 <= rate <= 50:
             raise click.BadParameter("rate must be 20..50 Hz", param_hint="--rate")
@@ -29,12 +34,12 @@ def teleop(ctx, host, port, key_file, rate):
 
 
 @teleop.command("send")
-@click.option("--vx", type=float, default=0.0)
-@click.option("--vy", type=float, default=0.0)
-@click.option("--wz", type=float, default=0.0)
-@click.option("--mode", type=click.Choice(["walk", "stand", "sit"]), default="walk")
-@click.option("--estop", is_flag=True)
-@click.option("--reset", is_flag=True)
+@click.option("--vx", type=float, default=0.0, help="forward, m/s")
+@click.option("--vy", type=float, default=0.0, help="sideways (left +), m/s")
+@click.option("--wz", type=float, default=0.0, help="yaw rate (counter-clockwise +), rad/s")
+@click.option("--mode", type=click.Choice(["walk", "stand", "sit"]), default="walk", help="what the robot should do")
+@click.option("--estop", is_flag=True, help="emergency stop: torque off, latched until --reset")
+@click.option("--reset", is_flag=True, help="clear a latched e-stop or fault (stands up again)")
 @click.option("--duration", type=float, default=0.0, help="keep sending at 25 Hz for this long")
 @click.pass_obj
 def teleop_send(sender, vx, vy, wz, mode, estop, reset, duration):
