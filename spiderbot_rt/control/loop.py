@@ -144,6 +144,8 @@ class ControlLoop:
         self._phases: dict = {}
         self._imu_ns = 0
         self._log_ns = 0
+        self._cmd: Command | None = None
+        self._last_rs = None   # this tick's robot reading (saves a bus read when torque goes on)
         self._last_refusal: str | None = None
         self._duration_over = False
         self._deadline = 0
@@ -287,6 +289,7 @@ class ControlLoop:
         for _ in range(2 * max(1, len(self.robot.names))):
             self.clock.sleep_ns(self.period_ns)  # as the loop would: new IMU samples, fresh health
             imu, rs = self._read_imu(), self.robot.read()
+            self._last_rs = rs
             self._stale_ticks = self._stale_ticks + 1 if self._imu_stale(imu) else 0
             self._update_battery(rs)
             if math.isfinite(self.battery_v) and rs.responded.all():
@@ -295,10 +298,10 @@ class ControlLoop:
 
     def _begin_standup(self) -> None:
         s = self.cfg.safety
+        state = self._last_rs if self._last_rs is not None else self.robot.read()
         try:
-            state = self.robot.read()
             self.robot.activate(torque_limit=s.standup_torque_limit, speed_limit_rad_s=s.standup_speed_rad_s,
-                                retries=s.torque_retries)
+                                retries=s.torque_retries, state=state)
         except RobotError as e:
             self._event(Event.FAULT, f"torque on failed: {e}")
             return
@@ -317,7 +320,8 @@ class ControlLoop:
         # the IMU (I2C) and the two servo buses (USB) are independent: read all three at once
         imu, rs = clock.parallel([self._read_imu, self.robot.read])
         t2 = clock.now_ns()
-        cmd = self.commands.latest(t2)
+        cmd = self._cmd = self.commands.latest(t2)
+        self._last_rs = rs
         self._update_battery(rs)
         self._stale_ticks = self._stale_ticks + 1 if self._imu_stale(imu) else 0
         self._handle_command(cmd, imu, rs)
@@ -525,8 +529,9 @@ class ControlLoop:
             pose = self._standup_from + a * (self.default_pose - self._standup_from)
             if a >= 1.0:
                 self._event(Event.STANDUP_DONE, "standup complete")
-                if self.state == State.STAND and self.commands.latest(self.clock.now_ns()).fresh and \
-                        self.commands.latest(self.clock.now_ns()).mode == "walk":
+                cmd = self._cmd  # this tick's command: latest() is called once per tick (it hands out edges)
+                if self.state == State.STAND and cmd is not None and cmd.fresh and cmd.mode == "walk" \
+                        and not cmd.estop:
                     self._event(Event.WALK, "standup complete, walk command fresh")
             return pose
         if st == State.RUNNING and action is not None:
@@ -569,18 +574,17 @@ class ControlLoop:
         if self._next_deadline is None:
             self._next_deadline = self.clock.now_ns()
         while not self._exit:
-            if end_ns is not None and self.clock.now_ns() >= end_ns:
-                if not stop_at_end:
-                    return
-                if not self._duration_over:
-                    self._duration_over = True
-                    self._stop_requests += 1  # the end of --duration counts as one stop request
+            if not stop_at_end and end_ns is not None and self.clock.now_ns() >= end_ns:
+                return
+            self._next_deadline = self._wait(self._next_deadline)
+            if stop_at_end and end_ns is not None and self.clock.now_ns() >= end_ns and not self._duration_over:
+                self._duration_over = True
+                self._stop_requests += 1  # the end of --duration counts as one stop request
             if self._stop_requests > self._stops_handled:
                 self._stops_handled = self._stop_requests
                 self._event(Event.STOP, "stop requested")
                 if self._exit:
                     break
-            self._next_deadline = self._wait(self._next_deadline)
             self.tick_once()
             if on_tick:
                 on_tick(self.last_record)

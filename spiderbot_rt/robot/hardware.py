@@ -106,15 +106,17 @@ class Robot:
         return problems
 
     def activate(self, torque_limit: float = 1.0, speed_limit_rad_s: float | None = None,
-                 retries: int = 3) -> None:
+                 retries: int = 3, state: RobotState | None = None) -> None:
         """Torque on, holding the present pose, verified. A servo's goal register still holds its last
         target from an earlier run, so goal := present is written first, read back, and only then torque
         goes on; every servo must then read back torque_enable = 1, or torque goes off again everywhere
-        and RobotError names the servos that did not come on.
+        and RobotError names the servos that did not come on. ``state``: a reading taken just now (the
+        loop's tick), to save a bus read.
 
         ``speed_limit_rad_s`` limits the servos' own goal speed (the SC15 has no RAM torque limit: its
         standup is made gentle by speed instead)."""
-        state = self.read()
+        if state is None or not state.responded.all():
+            state = self.read()
         for _ in range(2):
             if state.responded.all():
                 break
