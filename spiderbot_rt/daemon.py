@@ -27,7 +27,7 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     if teleop and config.teleop.enabled:
         from .teleop.server import TeleopServer
         server = TeleopServer(config.teleop, config.safety.command_timeout_s, fallback=commands,
-                              clock_ns=clock.now_ns)
+                              clock_ns=clock.now_ns, state_dir=config.resolve(config.teleop.state_dir) or None)
         server.start()
         commands = server
     recorder = None
@@ -39,8 +39,8 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     try:
         rt = runtime.build(config, sim=sim, clock=clock, policy_path=policy_path, commands=commands,
                            recorder=recorder, notifier=notifier)
-        if server:
-            server.status_source = rt.loop
+        if server and getattr(rt.loop, "observers", None) is not None:
+            rt.loop.observers.add(server)  # a TickObserver: status replies come from the records
         if recorder:
             recorder.start(rt)
         for w in setup_realtime(config.control.realtime_priority, config.control.cpu_affinity,
@@ -64,7 +64,7 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         if recorder:
             summary["log"] = recorder.close()
         if server:
-            server.stop()
+            summary["teleop"] = server.stop()
         if rt:
             rt.close()
     return summary
@@ -81,6 +81,10 @@ def format_summary(s: dict) -> str:
         lines.append(f"  tick {t[0]:6d}: {t[1]} -> {t[2]} ({t[3]})")
     if s.get("faults"):
         lines.append("faults: " + "; ".join(s["faults"]))
+    if s.get("teleop"):
+        t = s["teleop"]
+        lines.append(f"teleop: {t['received']} datagrams, {t['accepted']} accepted, rejected: "
+                     + (", ".join(f"{k} {v}" for k, v in t["rejects"].items()) or "none"))
     if s.get("log"):
         lines.append(f"log: {s['log']}")
     return "\n".join(lines)

@@ -1,72 +1,128 @@
-"""Teleop over real UDP sockets on loopback. The command timeout is judged on a simulated clock."""
+"""Teleop over real UDP sockets on loopback, through the real gate process. The command timeout and the
+loop are judged on a simulated clock; the gate's pipe is pumped by the test (no server thread)."""
 
 import json
+import logging
 import os
-import random
 import socket
+import time
 
-import numpy as np
 import pytest
 
 from spiderbot_rt.control.loop import Command, FixedCommand
+from spiderbot_rt.control.record import SessionInfo, TickRecord
 from spiderbot_rt.robot.config import TeleopConfig
+from spiderbot_rt.teleop.gate import Gate
 from spiderbot_rt.teleop.server import TeleopServer
-from spiderbot_rt.teleop.wire import TeleopCommand, encode, load_key
+from spiderbot_rt.teleop.wire import (REASONS, Reject, TeleopCommand, TeleopError, decode_reply, encode,
+                                      load_key, parse, seal)
+
+KEY = b"0123456789abcdef0123456789abcdef"
+STATUS_FIELDS = {"v", "type", "ack", "id", "robot", "session", "state", "torque_on", "battery_v", "rate_hz",
+                 "tick", "faults", "estop_latched", "last_estop", "last_reset", "accepted", "rejects"}
 
 
 @pytest.fixture
 def key_file(tmp_path):
     p = tmp_path / "teleop.key"
-    p.write_bytes(b"0123456789abcdef0123456789abcdef")
+    p.write_bytes(KEY)
     os.chmod(p, 0o600)
     return str(p)
 
 
-def make_server(clock, key_file=""):
-    srv = TeleopServer(TeleopConfig(port=0, key_file=key_file), 0.5, clock_ns=clock.now_ns)
-    return srv
+def now_us() -> int:
+    return time.time_ns() // 1000
+
+
+def signed(seq, sender="op", key=KEY, **fields) -> bytes:
+    return encode(TeleopCommand(seq, sender=sender, **fields), key)
 
 
 @pytest.fixture
-def link(clock):
-    """``link(key_file="")`` -> (server, client socket) on loopback; both closed after the test."""
+def link(clock, tmp_path):
+    """``link(key_file="", **cfg)`` -> a started server (gate process, no pump thread) on loopback."""
     opened = []
 
-    def make(key_file=""):
-        srv, c = make_server(clock, key_file), client()
-        opened.append((srv, c))
-        return srv, c
+    def make(key_file="", state_dir=None, **cfg):
+        srv = TeleopServer(TeleopConfig(port=0, key_file=key_file, **cfg), 0.5, clock_ns=clock.now_ns,
+                           state_dir=state_dir or str(tmp_path / "state"))
+        opened.append(srv)
+        return srv.start(pump_thread=False)
     yield make
-    for srv, c in opened:
-        c.close()
-        srv.sock.close()
+    for srv in opened:
+        if srv._pipe is not None:
+            srv.stop()
 
 
-def client():
+def client(host="127.0.0.1"):
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.settimeout(2.0)
+    s.bind((host, 0))
+    s.settimeout(3.0)
     return s
 
 
-def send_and_wait(srv, sock, data):
-    """Send one datagram and let the server handle it synchronously (no wall-clock waits)."""
+def send(srv, sock, data, expect=True):
+    """Send one datagram and pump until the gate has accepted it (``expect``) or reported it."""
+    before, seen = srv.accepted, sum(srv.gate_stats.get("rejects", {}).values())
     sock.sendto(data, srv.address)
-    payload, addr = srv.sock.recvfrom(65536)
-    return srv.handle(payload, addr)
+    if expect:
+        assert srv.pump_until(before + 1), "not accepted"
+        return True
+    end = time.monotonic() + 5
+    while sum(srv.gate_stats.get("rejects", {}).values()) == seen and time.monotonic() < end:
+        srv.pump(0.05)
+    assert srv.accepted == before
+    return False
 
 
-def test_command_accepted_clamped_and_answered(clock, link):
-    srv, c = link()
-    assert send_and_wait(srv, c, b'{"seq": 1, "vx": 0.9, "wz": -0.2}')
-    status = json.loads(c.recv(4096))
-    assert status["ack"] == 1
+def reply_to(sock, ack, key=None):
+    """The reply to datagram ``ack`` (earlier replies skipped)."""
+    while True:
+        r = reply(sock, key)
+        if r.get("ack") == ack:
+            return r
+
+
+def reply(sock, key=None):
+    data = sock.recv(4096)
+    r = decode_reply(data, key)
+    assert r is not None, data
+    return r
+
+
+def record(tick=7, state="RUNNING", battery=7.9, faults=()):
+    return TickRecord(tick=tick, scheduled_ns=0, t_ns=0, wall_ns=0, state=state, torque_on=True,
+                      faults=tuple(faults), transitions=(), imu=None, joints=None, battery_v=battery,
+                      command=Command(), observation=None, action=None, targets=None, sent_counts=None,
+                      phases_ns={}, inference_ns=0, overruns=0)
+
+
+def session(robot="spiderbot"):
+    return SessionInfo(robot=robot, joint_names=(), rate_hz=50.0, observation_terms={}, policy_metadata={},
+                       policy_file="", policy_sha256="", simulated=True, software_version="0")
+
+
+# -- accepting, answering ----------------------------------------------------------------------------
+def test_first_reply_carries_every_field_then_the_records_values(clock, link):
+    srv, c = link(), client()
+    send(srv, c, b'{"v": 2, "seq": 1, "vx": 0.9, "wz": -0.2}')
+    first = reply(c)
+    assert set(first) == STATUS_FIELDS and first["state"] == "INIT" and first["tick"] is None
+    assert first["ack"] == 1 and first["estop_latched"] is False
     cmd = srv.latest(clock.now_ns())
     assert cmd.fresh and cmd.vx == 0.5 and cmd.wz == pytest.approx(-0.2)
+    srv.on_start(session())
+    srv.on_tick(record(tick=42, battery=7.86, faults=("x",)))
+    send(srv, c, b'{"v": 2, "seq": 2}')
+    st = reply(c)
+    assert set(st) == STATUS_FIELDS
+    assert (st["robot"], st["state"], st["tick"], st["battery_v"], st["rate_hz"], st["faults"]) == \
+        ("spiderbot", "RUNNING", 42, 7.86, 50.0, ["x"])
 
 
 def test_timeout_zeroes_the_command(clock, link):
-    srv, c = link()
-    send_and_wait(srv, c, b'{"seq": 1, "vx": 0.3}')
+    srv, c = link(), client()
+    send(srv, c, b'{"v": 2, "seq": 1, "vx": 0.3}')
     clock.advance_ns(400_000_000)
     assert srv.latest(clock.now_ns()).vx == 0.3
     clock.advance_ns(200_000_000)
@@ -74,100 +130,282 @@ def test_timeout_zeroes_the_command(clock, link):
     assert not cmd.fresh and cmd.vx == 0 and cmd.mode == "stand"
 
 
-def test_old_and_duplicate_sequence_rejected(clock, link):
-    srv, c = link()
-    assert send_and_wait(srv, c, b'{"seq": 5, "vx": 0.1}')
-    assert not send_and_wait(srv, c, b'{"seq": 5, "vx": 0.4}')
-    assert not send_and_wait(srv, c, b'{"seq": 3, "vx": 0.4}')
-    assert send_and_wait(srv, c, b'{"seq": 6, "vx": 0.2}')
-    assert srv.rejects["duplicate_seq"] == 1 and srv.rejects["old_seq"] == 1
+def test_old_and_duplicate_sequence_rejected_per_sender(clock, link):
+    srv, c = link(), client()
+    send(srv, c, b'{"v": 2, "seq": 5, "vx": 0.1}')
+    send(srv, c, b'{"v": 2, "seq": 5, "vx": 0.4}', expect=False)
+    send(srv, c, b'{"v": 2, "seq": 3, "vx": 0.4}', expect=False)
+    send(srv, c, b'{"v": 2, "seq": 6, "vx": 0.2}')
+    r = srv.gate_stats["rejects"]
+    assert r["duplicate_seq"] == 1 and r["old_seq"] == 1
     assert srv.latest(clock.now_ns()).vx == 0.2
 
 
+def test_version_is_required(link):
+    srv, c = link(), client()
+    send(srv, c, b'{"seq": 1, "vx": 0.1}', expect=False)
+    assert srv.gate_stats["rejects"] == {"bad_version": 1}
+
+
 def test_hmac_required_when_key_set(clock, key_file, link):
-    srv, c = link(key_file)
-    key = load_key(key_file)
-    assert not send_and_wait(srv, c, b'{"seq": 1, "vx": 0.3}')
-    bad = encode(TeleopCommand(2, vx=0.3), b"wrong key wrong key wrong key!!!")
-    assert not send_and_wait(srv, c, bad)
-    assert send_and_wait(srv, c, encode(TeleopCommand(3, vx=0.3), key))
-    assert srv.rejects["unauthenticated"] == 1 and srv.rejects["bad_hmac"] == 1
+    srv, c = link(key_file), client()
+    send(srv, c, b'{"v": 2, "id": "op", "seq": %d, "vx": 0.3}' % now_us(), expect=False)
+    send(srv, c, signed(now_us(), key=b"wrong key wrong key wrong key!!!", vx=0.3), expect=False)
+    send(srv, c, signed(now_us(), vx=0.3))
+    assert srv.gate_stats["rejects"] == {"unsigned": 1, "bad_hmac": 1}
     assert srv.latest(clock.now_ns()).vx == 0.3
+    assert reply(c, KEY)["ack"] > 0
+    assert decode_reply(seal(b'{"v": 2, "type": "status"}', b"another key another key!"), KEY) is None
+
+
+# -- replay -----------------------------------------------------------------------------------------
+def test_a_signed_datagram_replayed_from_another_port_is_refused(clock, key_file, link):
+    srv, operator, attacker = link(key_file), client(), client()
+    walk = signed(now_us(), vx=0.3)
+    send(srv, operator, walk)
+    send(srv, attacker, walk, expect=False)
+    assert srv.gate_stats["rejects"] == {"duplicate_seq": 1}
+    nack = reply(attacker, KEY)  # an authenticated sender's reject is answered, with the reason
+    assert nack["type"] == "nack" and nack["reason"] == "duplicate_seq" and nack["id"] == "op"
+
+
+def test_a_captured_reset_replayed_from_another_port_cannot_clear_an_estop(clock, key_file, link):
+    srv, operator, attacker = link(key_file), client(), client()
+    reset = signed(now_us(), reset=True)
+    send(srv, operator, reset)
+    assert srv.latest(clock.now_ns()).reset
+    send(srv, operator, signed(now_us(), estop=True))
+    assert srv.latest(clock.now_ns()).estop
+    send(srv, attacker, reset, expect=False)
+    assert srv.gate_stats["rejects"] == {"old_seq": 1}
+    for _ in range(3):
+        assert srv.latest(clock.now_ns()).estop
+
+
+def test_old_datagrams_are_refused_after_a_restart(clock, key_file, link, tmp_path):
+    state = str(tmp_path / "restart-state")
+    srv, c = link(key_file, state_dir=state), client()
+    captured = [signed(now_us() + i, vx=0.1 * i) for i in range(3)]
+    for d in captured:
+        send(srv, c, d)
+    srv.stop()
+    assert os.path.exists(os.path.join(state, "teleop_seq.json"))
+    again = link(key_file, state_dir=state)
+    for d in captured:
+        send(again, c, d, expect=False)
+    assert again.gate_stats["rejects"] == {"old_seq": 3}
+    send(again, c, signed(now_us() + 2_000_000, vx=0.2))  # the operator's live clock goes on
+    # with the state lost, the robot's clock window still refuses anything older than it
+    lost = link(key_file, state_dir=str(tmp_path / "empty"), clock_window_s=1.0)
+    send(lost, c, signed(now_us() - 5_000_000), expect=False)
+    assert lost.gate_stats["rejects"] == {"clock_window": 1}
+
+
+# -- rate limits after authentication -------------------------------------------------------------------
+def test_junk_from_the_operators_host_cannot_starve_the_operator(clock, key_file, link):
+    srv, operator = link(key_file, max_rate_hz=50.0), client()
+    junk = [client() for _ in range(4)]  # same host, other ports; one of them could be the operator's
+    ok = 0
+    for i in range(40):
+        for j in junk:
+            for _ in range(25):
+                j.sendto(b'{"v": 2, "id": "op", "seq": 1, "vx": 0.5}', srv.address)
+        operator.sendto(signed(now_us(), vx=0.2), srv.address)
+        ok += srv.pump_until(ok + 1, 2.0)
+        time.sleep(0.02)  # the operator's 50 Hz
+    assert ok == 40 and srv.accepted == 40
+    for s in junk:
+        s.close()
+
+
+def test_sender_table_is_bounded_without_forgetting_the_active_operator():
+    t = [0]
+    g = Gate(KEY, max_senders=8, max_rate_hz=1e6, clock_ns=lambda: t[0])
+    base = now_us()
+    assert g.handle(signed(base, "op"), ("127.0.0.1", 1))
+    for i in range(100):
+        t[0] += 1_000_000
+        assert g.handle(signed(base + 10 + i, f"s{i}"), ("127.0.0.2", 1))
+        assert g.handle(signed(base + 200 + i, "op"), ("127.0.0.1", 1))  # the operator stays known
+        assert len(g.senders) <= 8
+    assert g.handle(signed(base + 5, "op"), ("127.0.0.1", 1)) is None  # its seq was never forgotten
+    # an evicted identity cannot come back with an old sequence number: evictions raise a floor
+    assert g.handle(signed(base + 11, "s1"), ("127.0.0.3", 1)) is None
+    assert g.rejects["old_seq"] == 2
+
+
+# -- nothing before authentication raises --------------------------------------------------------------
+HOSTILE = [b"", b"{", b"[]", b"null", b'{"v": 2, "seq": -1}', b'{"v": 2, "seq": 1e400}',
+           b'{"v": 2, "seq": 1, "vx": "x"}', b'{"v": 2, "seq": 2, "vx": NaN}', b'{"v": 2, "seq": true}',
+           b'{"v": 2, "seq": 3, "mode": "fly"}', b"\xff\xfe", b"[" * 5000,
+           b'{"v": 2, "seq": 4, "id": "\\ud800"}',                     # a lone surrogate in the id
+           b'{"v": 2, "seq": 5, "mode": "\\udfff"}',                   # ... and in a value
+           b'{"v": 2, "seq": 6, "id": "a\\nERROR forged\\u001b[2J"}',  # log / terminal injection
+           b'{"v": 2, "seq": 7, "vx": 1' + b"0" * 400 + b'}',          # float() overflows
+           b'{"v": 2, "seq": 1' + b"0" * 5000 + b'}',                  # int parsing limit
+           b'{"v": 2, "seq": 8, "extra": 1}', b'{"v": true, "seq": 9}', b'{"v": 2, "seq": 2e3}',
+           "{\"v\": 2, \"seq\": 10, \"id\": \"caf\u00e9\"}".encode()]
+
+
+def test_hostile_datagrams_are_counted_rejects_never_exceptions(link, key_file, caplog):
+    for p in HOSTILE:
+        with pytest.raises(Reject):
+            parse(p, None, 1 << 20, "127.0.0.1:1")
+        with pytest.raises(Reject):
+            parse(p + b"\n" + b"\xe9" * 64, KEY, 1 << 20, "127.0.0.1:1")  # a non-ASCII mac
+        with pytest.raises(Reject):
+            parse(seal(p, KEY), KEY, 1 << 20, "127.0.0.1:1")  # signed garbage: after authentication
+    caplog.set_level(logging.INFO, "spiderbot.teleop")
+    srv, c = link(max_packet_bytes=8192), client()
+    for p in HOSTILE:
+        c.sendto(p, srv.address)
+    send(srv, c, b'{"v": 2, "seq": 99}')  # still alive and in order
+    end = time.monotonic() + 5
+    while sum(srv.gate_stats.get("rejects", {}).values()) < len(HOSTILE) and time.monotonic() < end:
+        srv.pump(0.05)
+    r = srv.gate_stats["rejects"]
+    assert sum(r.values()) == len(HOSTILE) and "internal" not in r and set(r) <= set(REASONS)
+    assert srv._proc.poll() is None
+    assert not [rec for rec in caplog.records if rec.levelno >= logging.ERROR]
+
+
+# -- edge events -------------------------------------------------------------------------------------
+def test_reset_then_a_command_in_one_tick_still_resets_the_loop(config, clock, world, link):
+    from spiderbot_rt import runtime
+    from spiderbot_rt.control.safety import State
+    srv, c = link(max_rate_hz=1e5), client()  # the test sends faster than an operator
+    rt = runtime.build(config, clock=clock, world=world, commands=srv)
+    loop = rt.loop
+    try:
+        loop.start()
+        nxt = clock.now_ns()
+        seq = 0
+        for i in range(200):
+            if i % 10 == 0:  # fresh well within the 0.5 s timeout
+                seq += 1
+                send(srv, c, json.dumps({"v": 2, "seq": seq, "vx": 0.2}).encode())
+            nxt = loop._wait(nxt)
+            loop.step()
+        assert loop.state == State.RUNNING
+        send(srv, c, json.dumps({"v": 2, "seq": seq + 1, "estop": True}).encode())
+        nxt = loop._wait(nxt)
+        loop.step()
+        assert loop.state == State.ESTOP
+        assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+        # reset and, before the next tick, an ordinary command: the reset must not be lost
+        send(srv, c, json.dumps({"v": 2, "seq": seq + 2, "reset": True}).encode())
+        send(srv, c, json.dumps({"v": 2, "seq": seq + 3, "vx": 0.1}).encode())
+        nxt = loop._wait(nxt)
+        loop.step()
+        assert loop.state == State.STANDUP
+        assert any(s.get("torque_enable") == 1 for s in world.servos.values())
+        send(srv, c, json.dumps({"v": 2, "seq": seq + 4}).encode())
+        st = reply_to(c, seq + 4)
+        assert st["last_reset"] == seq + 2 and st["last_estop"] == seq + 1  # acknowledged
+    finally:
+        rt.close()
+
+
+def test_estop_wins_over_a_reset_queued_before_it_and_a_later_reset_comes_after_it(clock, link):
+    srv, c = link(), client()
+    send(srv, c, b'{"v": 2, "seq": 1, "reset": true}')
+    send(srv, c, b'{"v": 2, "seq": 2, "estop": true}')
+    send(srv, c, b'{"v": 2, "seq": 3, "vx": 0.3}')
+    first = srv.latest(clock.now_ns())
+    assert first.estop and not first.reset and first.sequence == 2
+    assert srv.latest(clock.now_ns()).estop  # latched: no reset is left to deliver
+    send(srv, c, b'{"v": 2, "seq": 4, "estop": true}')
+    send(srv, c, b'{"v": 2, "seq": 5, "reset": true}')
+    a, b = srv.latest(clock.now_ns()), srv.latest(clock.now_ns())
+    assert a.estop and not a.reset
+    assert b.reset and not b.estop and b.sequence == 5
+    after = srv.latest(clock.now_ns())
+    assert not after.estop and not after.reset
+
+
+def test_estop_and_reset_are_logged_with_a_sanitised_identity(clock, link, caplog):
+    caplog.set_level(logging.INFO, "spiderbot.teleop")
+    srv, c = link(), client()
+    send(srv, c, b'{"v": 2, "seq": 1, "id": "laptop-1", "estop": true}')
+    send(srv, c, b'{"v": 2, "seq": 1, "id": "bad\\nid", "reset": true}', expect=False)
+    msgs = [r.getMessage() for r in caplog.records]
+    assert any("e-stop from laptop-1" in m for m in msgs)
+    assert not any("\n" in m for m in msgs)
+
+
+# -- keys, binds ---------------------------------------------------------------------------------------
+def test_short_key_is_one_clear_error(tmp_path):
+    p = tmp_path / "k"
+    p.write_bytes(b"short")
+    os.chmod(p, 0o600)
+    with pytest.raises(TeleopError, match="5 bytes, at least 16.*/dev/urandom"):
+        load_key(str(p))
+
+
+def test_key_is_the_files_raw_bytes_whitespace_included(clock, tmp_path, link):
+    p = tmp_path / "k"
+    p.write_bytes(KEY + b"\n")
+    os.chmod(p, 0o600)
+    assert load_key(str(p)) == KEY + b"\n"
+    srv, c = link(str(p)), client()
+    send(srv, c, signed(now_us(), key=KEY), expect=False)  # a stripped key does not match
+    send(srv, c, signed(now_us(), key=KEY + b"\n"))
 
 
 def test_world_readable_key_refused(tmp_path):
     p = tmp_path / "k"
-    p.write_bytes(b"0123456789abcdef0123")
+    p.write_bytes(KEY)
     os.chmod(p, 0o644)
-    with pytest.raises(PermissionError, match="chmod 600"):
+    with pytest.raises(TeleopError, match="chmod 600"):
         load_key(str(p))
 
 
+def test_short_key_in_the_daemon_config_exits_2_with_one_line(tmp_path):
+    import subprocess
+    import sys
+    from conftest import CONFIG
+    k = tmp_path / "k"
+    k.write_bytes(b"0123456789")
+    os.chmod(k, 0o600)
+    cfg = tmp_path / "robot.yaml"
+    cfg.write_text(open(CONFIG).read().replace('key_file: ""', f'key_file: {k}'))
+    r = subprocess.run([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", str(cfg),
+                        "--duration", "1", "--no-log"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "at least 16" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_non_loopback_bind_needs_key_or_explicit_opt_in():
-    with pytest.raises(PermissionError, match="allow_unauthenticated"):
+    with pytest.raises(TeleopError, match="allow_unauthenticated"):
         TeleopServer(TeleopConfig(bind="0.0.0.0", port=0))
     srv = TeleopServer(TeleopConfig(bind="0.0.0.0", port=0, allow_unauthenticated=True))
     srv.sock.close()
 
 
-def test_estop_latches_until_reset(clock, link):
-    srv, c = link()
-    send_and_wait(srv, c, b'{"seq": 1, "estop": true}')
-    send_and_wait(srv, c, b'{"seq": 2, "vx": 0.2}')
-    assert srv.latest(clock.now_ns()).estop
-    send_and_wait(srv, c, b'{"seq": 3, "reset": true}')
-    cmd = srv.latest(clock.now_ns())
-    assert not cmd.estop and cmd.reset
+def test_default_bind_is_loopback_without_key_and_all_interfaces_with_one(key_file, tmp_path):
+    srv = TeleopServer(TeleopConfig(port=0))
+    assert srv.address[0] == "127.0.0.1"
+    srv.sock.close()
+    srv = TeleopServer(TeleopConfig(port=0, key_file=key_file), state_dir=str(tmp_path))
+    assert srv.address[0] == "0.0.0.0"
+    srv.sock.close()
 
 
-def test_random_datagrams_raise_nothing_and_loop_stays_on_time(config, clock, world):
-    """10,000 random datagrams through a live server thread while the loop runs on the simulated clock."""
+# -- the loop ---------------------------------------------------------------------------------------
+def test_command_reaches_the_observation(config, clock, world, link):
     from spiderbot_rt import runtime
     from spiderbot_rt.control.safety import State
-    srv = TeleopServer(config.teleop.__class__(port=0, max_rate_hz=1e9), 0.5,
-                       fallback=FixedCommand(Command(source="test")), clock_ns=clock.now_ns).start()
+    srv, c = link(max_rate_hz=1e5), client()  # the test sends faster than an operator
     rt = runtime.build(config, clock=clock, world=world, commands=srv)
-    rng = random.Random(7)
-    c = client()
-    try:
-        rt.loop.start()
-        samples = [b"", b"{", b"[]", b"null", b'{"seq": -1}', b'{"seq": 1e400}', b'{"seq": 1, "vx": "x"}',
-                   b'{"seq": 2, "vx": NaN}', b'{"seq": true}', b'{"seq": 3, "mode": "fly"}', b"\xff\xfe",
-                   b'{"payload": 1, "hmac": 2}', b"[" * 5000, b'{"seq": 4, "id": ' + b'"a' * 100 + b'"}']
-        next_ns = clock.now_ns()
-        for i in range(10_000):
-            if i % 3 == 0:
-                data = rng.choice(samples)
-            else:
-                data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))
-            c.sendto(data, srv.address)
-            if i % 50 == 0:
-                next_ns = rt.loop._wait(next_ns)
-                rt.loop.step()
-        assert srv.rejects["internal"] == 0
-        assert sum(srv.rejects.values()) + srv.accepted > 0
-        assert rt.loop.stats.overruns == 0
-        assert rt.loop.state in (State.STANDUP, State.RUNNING, State.STAND)
-    finally:
-        c.close()
-        srv.stop()
-        rt.close()
-
-
-def test_command_reaches_the_observation(config, clock, world):
-    from spiderbot_rt import runtime
-    from spiderbot_rt.control.safety import State
-    srv = make_server(clock)
-    rt = runtime.build(config, clock=clock, world=world, commands=srv)
-    c = client()
     try:
         loop = rt.loop
         loop.start()
         next_ns = clock.now_ns()
         seq = 0
-        while loop.state != State.RUNNING or seq < 200:
-            seq += 1
-            send_and_wait(srv, c, json.dumps({"seq": seq, "vx": 0.25, "wz": -0.1}).encode())
+        while loop.state != State.RUNNING or seq < 20:
+            if loop.tick % 10 == 0:
+                seq += 1
+                send(srv, c, json.dumps({"v": 2, "seq": seq, "vx": 0.25, "wz": -0.1}).encode())
             next_ns = loop._wait(next_ns)
             loop.step()
         a, b = loop.builder.c.offsets()["command"]
@@ -179,24 +417,29 @@ def test_command_reaches_the_observation(config, clock, world):
             loop.step()
         assert loop.state == State.STAND
     finally:
-        c.close()
-        srv.sock.close()
         rt.close()
 
 
-def test_teleop_send_cli_gets_the_status_reply(config, clock):
-    from click.testing import CliRunner
-    from spiderbot_rt.cli import main
-    srv = TeleopServer(TeleopConfig(port=0), 0.5, clock_ns=clock.now_ns).start()
+def test_rejects_reach_the_status_the_summary_and_the_log(clock, link, caplog):
+    from spiderbot_rt.daemon import format_summary
+    caplog.set_level(logging.INFO, "spiderbot.teleop")
+    srv, c = link(), client()
+    send(srv, c, b"junk", expect=False)
+    send(srv, c, b'{"v": 2, "seq": 1}')
+    assert reply(c)["rejects"] == {"malformed": 1}
+    summary = srv.stop()
+    assert summary == {"accepted": 1, "received": 2, "rejects": {"malformed": 1}}
+    assert "rejected: malformed 1" in format_summary({"final_state": "SHUTDOWN", "teleop": summary})
+    assert any("malformed 1" in r.getMessage() for r in caplog.records)
+
+
+def test_fallback_until_the_first_teleop_command(clock, link):
+    srv = TeleopServer(TeleopConfig(port=0), 0.5, fallback=FixedCommand(Command(vx=0.1, source="cli")),
+                       clock_ns=clock.now_ns)
     try:
-        r = CliRunner().invoke(main, ["teleop", "--port", str(srv.address[1]), "send", "--vx", "0.2",
-                                      "--wz", "-0.1"])
-        assert r.exit_code == 0, r.output
-        assert json.loads(r.output)["ack"] > 0
-        cmd = srv.latest(clock.now_ns())
-        assert cmd.vx == 0.2 and cmd.wz == -0.1 and cmd.fresh
+        assert srv.latest(clock.now_ns()).vx == 0.1
     finally:
-        srv.stop()
+        srv.sock.close()
 
 
 def test_gamepad_mapping_deadzone_and_deadman():
@@ -206,12 +449,3 @@ def test_gamepad_mapping_deadzone_and_deadman():
     assert normalise(0, 0, 255) == pytest.approx(-1.0, abs=0.01)
     assert command_from_axes(0.0, -1.0, 0.5, deadman=True) == (0.5, -0.0, -0.25)
     assert command_from_axes(0.0, -1.0, 0.5, deadman=False) == (0.0, 0.0, 0.0)
-
-
-def test_default_bind_is_loopback_without_key_and_all_interfaces_with_one(key_file):
-    srv = TeleopServer(TeleopConfig(port=0))
-    assert srv.address[0] == "127.0.0.1"
-    srv.sock.close()
-    srv = TeleopServer(TeleopConfig(port=0, key_file=key_file))
-    assert srv.address[0] == "0.0.0.0"
-    srv.sock.close()

@@ -132,6 +132,9 @@ class TeleopConfig:
     allow_unauthenticated: bool = False
     max_packet_bytes: int = 512
     max_rate_hz: float = 200.0
+    max_senders: int = 64           # identities tracked at once (least recently accepted evicted)
+    clock_window_s: float = 60.0    # with a key: |seq (sender clock, us) - robot clock| at most this
+    state_dir: str = ""             # replay state; "": $STATE_DIRECTORY, /var/lib/spiderbot or ~/.local/state
 
 
 @dataclass(frozen=True)
@@ -398,6 +401,9 @@ def _teleop(s: Section) -> TeleopConfig:
         allow_unauthenticated=s.get("allow_unauthenticated", bool, False),
         max_packet_bytes=s.get("max_packet_bytes", int, d.max_packet_bytes, _positive),
         max_rate_hz=s.get("max_rate_hz", float, d.max_rate_hz, _positive),
+        max_senders=s.get("max_senders", int, d.max_senders, _positive),
+        clock_window_s=s.get("clock_window_s", float, d.clock_window_s, _positive),
+        state_dir=s.get("state_dir", str, d.state_dir),
     )
     s.finish()
     return cfg

@@ -1,85 +1,183 @@
-"""The operator side: a keyboard teleop that sends at a fixed rate whatever the key events, and a
-one-shot sender for scripts. Both show the robot's status replies."""
+"""The operator side: a keyboard teleop that sends at a fixed rate whatever the key events (and at once
+for an e-stop or a reset), and a sender for scripts. Both read the robot's status replies."""
 
 from __future__ import annotations
 
-import json
 import os
+import re
 import select
 import socket
 import sys
 import time
 
-from .wire import LIMITS, TeleopCommand, encode
+from .wire import LIMITS, TeleopCommand, decode_reply, encode, printable
 
 STEP = 0.05
+LINK_TIMEOUT_S = 1.0
+LEGEND = ("keys: w/s forward/back  a/d left/right  q/e turn  space stand  c sit  "
+          "x E-STOP  r reset  Ctrl-C quit")
+
+
+def default_sender_id() -> str:
+    """The host name, cut to what the wire format allows for an ``id``."""
+    return (re.sub(r"[^A-Za-z0-9._-]", "-", socket.gethostname()) or "operator")[:32]
 
 
 class Sender:
     def __init__(self, host: str, port: int, key: bytes | None = None, sender: str = ""):
         self.addr = (host, port)
         self.key = key
-        self.sender = sender or f"{socket.gethostname()}-{os.getpid()}"
+        self.sender = sender or default_sender_id()
         self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
-        self.seq = time.time_ns() // 1000  # increases across client restarts
+        self.seq = 0
         self.last_status: dict | None = None
+        self.last_nack: dict | None = None
+        self.last_reply_s: float | None = None   # time.monotonic() of the newest valid reply
 
-    def send(self, **fields) -> None:
-        self.seq += 1
+    def send(self, **fields) -> int:
+        # the sequence number is this host's clock in microseconds (the robot checks it against its own)
+        self.seq = max(time.time_ns() // 1000, self.seq + 1)
         self.sock.sendto(encode(TeleopCommand(self.seq, sender=self.sender, **fields), self.key), self.addr)
+        return self.seq
 
     def poll_status(self, timeout: float = 0.0) -> dict | None:
+        """Read every pending reply (waiting up to ``timeout`` for the first); returns the newest status."""
         r, _, _ = select.select([self.sock], [], [], timeout)
         while r:
             try:
                 data, _ = self.sock.recvfrom(4096)
-                self.last_status = json.loads(data)
-            except (OSError, ValueError):
+            except OSError:
                 break
+            reply = decode_reply(data, self.key)
+            if reply is not None:
+                self.last_reply_s = time.monotonic()
+                if reply.get("type") == "nack":
+                    self.last_nack = reply
+                else:
+                    self.last_status = reply
             r, _, _ = select.select([self.sock], [], [], 0)
         return self.last_status
 
+    def link_ok(self, now_s: float | None = None) -> bool:
+        now_s = time.monotonic() if now_s is None else now_s
+        return self.last_reply_s is not None and now_s - self.last_reply_s <= LINK_TIMEOUT_S
 
-def keyboard(sender: Sender, rate_hz: float = 25.0) -> None:
-    """WASD vx/vy, Q/E wz, space stand, x e-stop, r reset, Ctrl-C quit."""
+
+class KeyboardState:
+    """What the keys have set. E-stop zeroes the command and ignores motion keys until a reset; a reset
+    starts from standing still, never from the speed before the e-stop."""
+
+    MOTION = {"w": ("vx", STEP), "s": ("vx", -STEP), "a": ("vy", STEP), "d": ("vy", -STEP),
+              "q": ("wz", STEP), "e": ("wz", -STEP)}
+
+    def __init__(self):
+        self.v = {"vx": 0.0, "vy": 0.0, "wz": 0.0}
+        self.mode = "stand"
+        self.estop = False
+        self.reset = False
+
+    def zero(self) -> None:
+        self.v = {a: 0.0 for a in self.v}
+
+    def keys(self, chunk: str) -> bool:
+        """Apply a burst of keys; e-stop first (anything before the last x is superseded by it).
+        Returns True when the burst holds an e-stop or a reset, which are sent at once."""
+        chunk = chunk.lower()
+        urgent = False
+        if "x" in chunk:
+            self.estop, self.reset, self.mode = True, False, "stand"
+            self.zero()
+            chunk = chunk[chunk.rindex("x") + 1:]
+            urgent = True
+        for k in chunk:
+            if k == "r":
+                self.estop, self.reset, self.mode = False, True, "stand"
+                self.zero()
+                urgent = True
+            elif self.estop:
+                continue  # latched: only a reset is taken
+            elif k in self.MOTION:
+                axis, dv = self.MOTION[k]
+                self.v[axis] = max(-LIMITS[axis], min(LIMITS[axis], round(self.v[axis] + dv, 3)))
+                self.mode = "walk"
+            elif k == " ":
+                self.zero()
+                self.mode = "stand"
+            elif k == "c":
+                self.zero()
+                self.mode = "sit"
+        return urgent
+
+    def fields(self) -> dict:
+        return dict(self.v, mode=self.mode, estop=self.estop, reset=self.reset)
+
+
+class RobotMismatch(Exception):
+    pass
+
+
+def keyboard(sender: Sender, rate_hz: float = 25.0, *, expect_robot: str | None = None,
+             fd: int | None = None, out=None) -> None:
+    """Drive from the terminal on ``fd`` (stdin): keys are read raw and unbuffered, each burst handled
+    as it arrives. Until a status reply names the expected robot only stand (zero) is sent; a reply
+    from another robot ends the session (RobotMismatch); a daemon restart zeroes the command."""
     import termios
     import tty
-    fd = sys.stdin.fileno()
+    fd = sys.stdin.fileno() if fd is None else fd
+    out = out or sys.stdout
     old = termios.tcgetattr(fd)
-    v = {"vx": 0.0, "vy": 0.0, "wz": 0.0}
-    mode, estop, reset = "walk", False, False
+    ks = KeyboardState()
     period = 1.0 / rate_hz
+    robot = expect_robot
+    session = None
+    out.write(LEGEND + "\r\n")
+    out.flush()
     try:
         tty.setcbreak(fd)
         nxt = time.monotonic()
         while True:
-            while select.select([sys.stdin], [], [], 0)[0]:
-                k = sys.stdin.read(1).lower()
-                keys = {"w": ("vx", STEP), "s": ("vx", -STEP), "a": ("vy", STEP), "d": ("vy", -STEP),
-                        "q": ("wz", STEP), "e": ("wz", -STEP)}
-                if k in keys:
-                    axis, dv = keys[k]
-                    v[axis] = max(-LIMITS[axis], min(LIMITS[axis], round(v[axis] + dv, 3)))
-                    mode = "walk"
-                elif k == " ":
-                    v = {a: 0.0 for a in v}
-                    mode = "stand"
-                elif k == "x":
-                    estop = True
-                elif k == "r":
-                    estop, reset = False, True
-            sender.send(**v, mode=mode, estop=estop, reset=reset)
-            reset = False
+            urgent = False
+            wait = max(0.0, nxt - time.monotonic())
+            while select.select([fd], [], [], wait)[0]:
+                chunk = os.read(fd, 256).decode("latin-1")
+                if not chunk or "\x03" in chunk:
+                    raise KeyboardInterrupt
+                if ks.keys(chunk):
+                    urgent = True
+                    break  # send the e-stop / reset now, not at the next period
+                wait = 0.0 if urgent else max(0.0, nxt - time.monotonic())
             st = sender.poll_status() or {}
-            sys.stdout.write(f"\r vx {v['vx']:+.2f} vy {v['vy']:+.2f} wz {v['wz']:+.2f} {mode:5s}"
-                             f"{' ESTOP' if estop else ''} | robot {st.get('state', '?')} "
-                             f"bat {st.get('battery_v', '?')} V ack {st.get('ack', '-')}      ")
-            sys.stdout.flush()
-            nxt += period
-            time.sleep(max(0.0, nxt - time.monotonic()))
+            if st.get("robot") is not None:
+                if robot is None:
+                    robot = st["robot"]
+                elif st["robot"] != robot:
+                    raise RobotMismatch(f"the daemon at {sender.addr[0]}:{sender.addr[1]} is robot "
+                                        f"{printable(st['robot'])!r}, not {printable(robot)!r}: not driving it")
+                if session is not None and st.get("session") != session:
+                    ks.zero()
+                    ks.mode = "stand"
+                    out.write("\r\ndaemon restarted: command zeroed\r\n")
+                session = st.get("session")
+            identified = robot is not None and st.get("robot") == robot
+            fields = ks.fields()
+            if not identified and not ks.estop:
+                fields.update(vx=0.0, vy=0.0, wz=0.0, mode="stand")  # not driving an unknown daemon
+            sender.send(**fields)
+            ks.reset = False
+            if not urgent:
+                nxt += period
+                if nxt < time.monotonic() - period:
+                    nxt = time.monotonic()
+            link = "link ok" if sender.link_ok() else "LINK LOST"
+            v = ks.v
+            out.write(f"\r vx {v['vx']:+.2f} vy {v['vy']:+.2f} wz {v['wz']:+.2f} {ks.mode:5s}"
+                      f"{' E-STOP' if ks.estop else ''} | {printable(robot or '?', 32)} "
+                      f"{printable(st.get('state', '?'), 16)} bat {st.get('battery_v', '?')} V | {link}   ")
+            out.flush()
     except KeyboardInterrupt:
         sender.send(mode="stand")
     finally:
         termios.tcsetattr(fd, termios.TCSADRAIN, old)
-        print()
+        out.write("\r\n")
+        out.flush()

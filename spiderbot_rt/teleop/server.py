@@ -1,145 +1,287 @@
-"""The teleop server: its own thread, never blocks the loop. The newest valid packet wins; old and
-duplicate sequence numbers are rejected per sender; a command older than the timeout (PX4's 0.5 s
-default) reads as stale with zero velocity, and the loop stands; e-stop latches until a reset."""
+"""The teleop server, the daemon's side: the command source of the control loop and a TickObserver.
+
+Datagrams are read, authenticated and filtered by the gate, a child process (``gate.py``); this side
+sees only accepted commands, over a Unix socket, in a small thread that also sends the status replies.
+``latest(now_ns)`` never waits. A command older than the timeout (PX4's 0.5 s default) reads as stale
+with zero velocity, and the loop stands.
+
+E-stop and reset are edge events the loop cannot miss: each is queued until a ``latest()`` call has
+returned it (an e-stop drops any reset queued before it; a reset that comes after an e-stop is
+delivered on the call after the e-stop's), and the e-stop stays latched in every command until a reset
+has been delivered. Status replies are built from the newest TickRecord (``on_tick`` only keeps the
+reference) and the SessionInfo, and carry every documented field from the first reply on.
+"""
 
 from __future__ import annotations
 
 import collections
 import json
 import logging
+import math
+import os
+import secrets
+import select
 import socket
+import subprocess
+import sys
 import threading
 import time
-from dataclasses import dataclass
 
 from ..control.loop import Command
-from .wire import Reject, TeleopCommand, decode, load_key
+from .wire import REASONS, VERSION, TeleopError, encode_reply, load_key, printable
 
 log = logging.getLogger("spiderbot.teleop")
+LOOPBACK = ("127.0.0.1", "::1", "localhost")
+REJECT_LOG_INTERVAL_S = 10.0
 
 
-@dataclass
-class _Accepted:
-    cmd: TeleopCommand
-    t_ns: int
+def default_state_dir() -> str:
+    """systemd's StateDirectory, else /var/lib/spiderbot where writable, else the user's state dir."""
+    if os.environ.get("STATE_DIRECTORY"):
+        return os.environ["STATE_DIRECTORY"].split(":")[0]
+    if os.access("/var/lib/spiderbot", os.W_OK):
+        return "/var/lib/spiderbot"
+    return os.path.join(os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state"), "spiderbot")
 
 
 class TeleopServer:
-    def __init__(self, config, timeout_s: float = 0.5, *, fallback=None, clock_ns=time.monotonic_ns):
+    def __init__(self, config, timeout_s: float = 0.5, *, fallback=None, clock_ns=time.monotonic_ns,
+                 state_dir: str | None = None, nice: int = 5):
         self.cfg = config
         self.timeout_ns = int(timeout_s * 1e9)
         self.fallback = fallback
         self.clock_ns = clock_ns
+        self.nice = nice
         self.key = load_key(config.key_file) if config.key_file else None
         # loopback unless a key is configured; anything else without a key needs an explicit opt-in
         bind = config.bind or ("0.0.0.0" if self.key is not None else "127.0.0.1")
-        if self.key is None and bind not in ("127.0.0.1", "::1", "localhost"):
+        if self.key is None and bind not in LOOPBACK:
             if not config.allow_unauthenticated:
-                raise PermissionError(f"teleop bind {bind} without a key: set teleop.key_file, or "
-                                      "allow_unauthenticated: true to accept anyone on the network")
+                raise TeleopError(f"teleop bind {bind} without a key: set teleop.key_file, or "
+                                  "allow_unauthenticated: true to accept anyone on the network")
             log.warning("teleop listening on %s WITHOUT authentication", bind)
+        self.state_path = ""
+        if self.key is not None:
+            d = state_dir if state_dir is not None else (config.state_dir or default_state_dir())
+            try:
+                os.makedirs(d, mode=0o700, exist_ok=True)
+            except OSError as e:
+                raise TeleopError(f"teleop.state_dir {d}: {e.strerror or e}") from None
+            if not os.access(d, os.W_OK):
+                raise TeleopError(f"teleop.state_dir {d} is not writable (the replay state lives there)")
+            self.state_path = os.path.join(d, "teleop_seq.json")
         self.sock = socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((bind, config.port))
-        self.sock.settimeout(0.1)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            self.sock.bind((bind, config.port))
+        except OSError as e:
+            self.sock.close()
+            raise TeleopError(f"teleop cannot listen on {bind}:{config.port}: {e.strerror or e}") from None
         self.address = self.sock.getsockname()
-        self.rejects: collections.Counter = collections.Counter()
+        self.session_id = secrets.token_hex(4)  # tells a client that the daemon restarted
+        self.robot: str | None = None
+        self.rate_hz: float | None = None
         self.accepted = 0
-        self._last_seq: dict[str, int] = {}
-        self._bucket: dict[str, tuple[float, int]] = {}
-        self._latest: _Accepted | None = None
-        self._estop = False
+        self.gate_stats: dict = {"received": 0, "accepted": 0, "rejects": {}}
+        self._record = None
+        self._latest: tuple[dict, int] | None = None
+        self._edges: collections.deque = collections.deque()
+        self._latched = False
+        self._latched_by = ""
+        self._delivered = {"estop": None, "reset": None}
         self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="teleop", daemon=True)
-        self.status_source = None  # the ControlLoop, for status replies
+        self._thread: threading.Thread | None = None
+        self._proc: subprocess.Popen | None = None
+        self._pipe: socket.socket | None = None
+        self._gate_lost = False
+        self._rejects_logged = (0, 0.0)
 
-    def start(self) -> "TeleopServer":
-        self._thread.start()
+    # -- the gate process ---------------------------------------------------------------------------
+    def start(self, pump_thread: bool = True) -> "TeleopServer":
+        """Start the gate process (and, unless told not to, the thread that pumps its messages)."""
+        mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        mine.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        import spiderbot_rt
+        env = dict(os.environ)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(spiderbot_rt.__file__)))
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        fds = (self.sock.fileno(), theirs.fileno())
+        self._proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.teleop.gate", *map(str, fds)],
+                                      stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, pass_fds=fds, env=env)
+        theirs.close()
+        self._pipe = mine
+        settings = {"key": self.key.hex() if self.key is not None else None,
+                    "max_packet_bytes": self.cfg.max_packet_bytes, "max_rate_hz": self.cfg.max_rate_hz,
+                    "max_senders": self.cfg.max_senders, "clock_window_s": self.cfg.clock_window_s,
+                    "state_path": self.state_path, "nice": self.nice,
+                    "session": {"session": self.session_id}}
+        self._proc.stdin.write(json.dumps(settings).encode() + b"\n")
+        self._proc.stdin.flush()
+        ready = select.select([mine], [], [], 15.0)[0]
+        msg = json.loads(mine.recv(65536)) if ready else {}
+        if msg.get("t") != "ready":
+            self._end_gate()
+            raise TeleopError("the teleop gate process did not start")
+        if pump_thread:
+            self._thread = threading.Thread(target=self._run, name="teleop", daemon=True)
+            self._thread.start()
         return self
 
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1)
-        self.sock.close()
-
-    def _serve(self) -> None:
+    def _run(self) -> None:
         while not self._stop.is_set():
+            self.pump(0.1)
+            if self._proc is not None and self._proc.poll() is not None and not self._gate_lost:
+                self._gate_lost = True  # commands go stale and the loop stands: fail safe
+                log.error("the teleop gate process ended (exit %s): teleop is off", self._proc.returncode)
+
+    def pump(self, timeout: float = 0.0, limit: int = 1000) -> int:
+        """Handle the gate's pending messages (waiting up to ``timeout`` for the first); returns how many
+        commands were accepted."""
+        n = 0
+        if self._pipe is None or not select.select([self._pipe], [], [], timeout)[0]:
+            return 0
+        for _ in range(limit):
             try:
-                data, addr = self.sock.recvfrom(65536)
-            except socket.timeout:
-                continue
+                raw = self._pipe.recv(65536, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                break
             except OSError:
-                if self._stop.is_set():
-                    return
-                continue
-            try:
-                self.handle(data, addr)
-            except Exception:  # a bug in handling must not take teleop down
-                self.rejects["internal"] += 1
-                log.exception("teleop: unexpected error handling a datagram")
+                break
+            msg = json.loads(raw)
+            kind = msg.get("t")
+            if kind == "cmd":
+                self._accept(msg)
+                n += 1
+            elif kind == "stats":
+                self.gate_stats = msg
+                self._log_rejects()
+            elif kind == "error":
+                log.error("teleop: %s", msg.get("message"))
+        return n
 
-    def handle(self, data: bytes, addr) -> bool:
+    def pump_until(self, accepted: int, timeout: float = 5.0) -> bool:
+        """Tests and tools: pump until ``accepted`` commands in all, or ``timeout`` s."""
+        end = time.monotonic() + timeout
+        while self.accepted < accepted and time.monotonic() < end:
+            self.pump(min(0.05, max(0.0, end - time.monotonic())))
+        return self.accepted >= accepted
+
+    def _log_rejects(self) -> None:
+        total = sum(self.gate_stats.get("rejects", {}).values())
+        logged, t = self._rejects_logged
+        now = time.monotonic()
+        if total > logged and now - t >= REJECT_LOG_INTERVAL_S:
+            self._rejects_logged = (total, now)
+            log.warning("teleop: %d datagrams rejected so far (%s)", total, _reasons(self.gate_stats))
+
+    def _accept(self, msg: dict) -> None:
         now = self.clock_ns()
-        sender = f"{addr[0]}:{addr[1]}"
-        if not self._rate_ok(addr[0], now):
-            self.rejects["rate"] += 1
-            return False
-        try:
-            cmd = decode(data, self.key, self.cfg.max_packet_bytes, sender)
-        except Reject as r:
-            self.rejects[r.reason] += 1
-            return False
+        who = printable(msg["id"])
         with self._lock:
-            last = self._last_seq.get(cmd.sender)
-            if last is not None and cmd.seq <= last:
-                self.rejects["old_seq" if cmd.seq < last else "duplicate_seq"] += 1
-                return False
-            self._last_seq[cmd.sender] = cmd.seq
-            if cmd.estop:
-                self._estop = True
-            elif cmd.reset:
-                self._estop = False
-            self._latest = _Accepted(cmd, now)
             self.accepted += 1
-        self._reply(cmd, addr)
-        return True
-
-    def _rate_ok(self, host: str, now: int) -> bool:
-        """Token bucket per source host: max_rate_hz sustained, a burst of 10."""
-        rate = self.cfg.max_rate_hz
-        tokens, t = self._bucket.get(host, (10.0, now))
-        tokens = min(10.0, tokens + (now - t) / 1e9 * rate)
-        if tokens < 1.0:
-            self._bucket[host] = (tokens, now)
-            return False
-        self._bucket[host] = (tokens - 1.0, now)
-        if len(self._bucket) > 1024:
-            self._bucket.clear()
-        return True
-
-    def _reply(self, cmd: TeleopCommand, addr) -> None:
-        loop = self.status_source
-        status = {"ack": cmd.seq, "estop_latched": self._estop}
-        if loop is not None:
-            status.update(state=loop.state.value, battery_v=round(loop.battery_v, 2)
-                          if loop.battery_v == loop.battery_v else None,
-                          rate_hz=round(1e9 / loop.period_ns, 1), faults=list(loop.faults)[-5:], tick=loop.tick)
+            self._latest = (msg, now)
+            if msg["estop"]:
+                self._latched, self._latched_by = True, who
+                # a reset queued before this e-stop is superseded by it
+                self._edges = collections.deque(e for e in self._edges if e[0] != "reset")
+                self._edges.append(("estop", msg))
+            elif msg["reset"]:
+                self._edges.append(("reset", msg))
+        if msg["estop"]:
+            log.warning("teleop e-stop from %s (%s:%s, seq %d)", who, *msg["addr"], msg["seq"])
+        elif msg["reset"]:
+            log.warning("teleop reset from %s (%s:%s, seq %d)", who, *msg["addr"], msg["seq"])
         try:
-            self.sock.sendto(json.dumps(status).encode(), addr)
+            self.sock.sendto(encode_reply(self.status(msg["seq"], msg["id"]), self.key), tuple(msg["addr"]))
         except OSError:
             pass
 
+    def status(self, ack: int | None = None, sender: str | None = None) -> dict:
+        """The status reply: every documented field, null/"INIT" before the loop's first record."""
+        rec = self._record
+        with self._lock:
+            latched = self._latched or any(e[0] == "estop" for e in self._edges)
+            delivered = dict(self._delivered)
+        bat = rec.battery_v if rec is not None else float("nan")
+        return {
+            "v": VERSION, "type": "status", "ack": ack, "id": sender, "robot": self.robot,
+            "session": self.session_id, "state": rec.state if rec is not None else "INIT",
+            "torque_on": rec.torque_on if rec is not None else None,
+            "battery_v": round(bat, 2) if math.isfinite(bat) else None,
+            "rate_hz": self.rate_hz, "tick": rec.tick if rec is not None else None,
+            "faults": list(rec.faults)[-5:] if rec is not None else [],
+            "estop_latched": latched or (rec is not None and rec.state == "ESTOP"),
+            "last_estop": delivered["estop"], "last_reset": delivered["reset"],
+            "accepted": self.accepted, "rejects": dict(self.gate_stats.get("rejects", {})),
+        }
+
+    # -- the loop's side ----------------------------------------------------------------------------
     def latest(self, now_ns: int) -> Command:
         """The command the loop uses this tick (read, never waited for)."""
         with self._lock:
-            acc, estop = self._latest, self._estop
+            if self._edges:
+                kind, m = self._edges.popleft()
+                source = f"udp:{printable(m['id'])}"
+                self._delivered[kind] = m["seq"]
+                if kind == "estop":
+                    return Command(0.0, 0.0, 0.0, "stand", True, False, source, m["seq"], True)
+                self._latched = False
+                return Command(0.0, 0.0, 0.0, "stand", False, True, source, m["seq"], True)
+            acc, latched = self._latest, self._latched
         if acc is None:
             if self.fallback is not None:
                 c = self.fallback.latest(now_ns)
-                return Command(c.vx, c.vy, c.wz, c.mode, estop or c.estop, c.reset, c.source, 0, c.fresh)
-            return Command(fresh=False, estop=estop, source="none")
-        c = acc.cmd
-        fresh = now_ns - acc.t_ns <= self.timeout_ns  # clock_ns and the loop's clock are the same clock
-        if not fresh:  # stale: zero velocity, the loop stands
-            return Command(0.0, 0.0, 0.0, "stand", estop, False, f"udp:{c.sender}", c.seq, False)
-        return Command(c.vx, c.vy, c.wz, c.mode, estop, c.reset and not estop, f"udp:{c.sender}", c.seq, True)
+                return Command(c.vx, c.vy, c.wz, c.mode, latched or c.estop, c.reset, c.source, 0, c.fresh)
+            return Command(fresh=False, estop=latched, source="none")
+        m, t = acc
+        source = f"udp:{printable(m['id'])}"
+        if now_ns - t > self.timeout_ns:  # stale: zero velocity, the loop stands
+            return Command(0.0, 0.0, 0.0, "stand", latched, False, source, m["seq"], False)
+        return Command(m["vx"], m["vy"], m["wz"], m["mode"], latched, False, source, m["seq"], True)
+
+    def on_start(self, session) -> None:
+        self.robot, self.rate_hz = session.robot, session.rate_hz
+
+    def on_tick(self, record) -> None:
+        self._record = record  # a reference only: replies read it in the teleop thread
+
+    def on_stop(self, summary: dict) -> None:
+        pass
+
+    # -- the end --------------------------------------------------------------------------------------
+    def _end_gate(self) -> None:
+        if self._proc is None:
+            return
+        try:
+            self._proc.stdin.close()  # the gate's signal to save its state and end
+        except OSError:
+            pass
+        try:
+            self._proc.wait(timeout=3)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+
+    def stop(self) -> dict:
+        """End the gate and the thread; returns the counters for the run summary (also logged)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2)
+        self._end_gate()
+        if self._pipe is not None:
+            self.pump(0.0)  # the gate's final counters
+            self._pipe.close()
+            self._pipe = None
+        self.sock.close()
+        out = {"accepted": self.accepted, "received": self.gate_stats.get("received", 0),
+               "rejects": dict(self.gate_stats.get("rejects", {}))}
+        if out["received"]:
+            log.info("teleop: %d datagrams, %d accepted, rejected: %s", out["received"], out["accepted"],
+                     _reasons(self.gate_stats) or "none")
+        return out
+
+
+def _reasons(stats: dict) -> str:
+    r = stats.get("rejects", {})
+    return ", ".join(f"{k} {r[k]}" for k in REASONS if r.get(k))
