@@ -1,0 +1,185 @@
+"""The operator's side: the keyboard teleop under a real pseudo-terminal, talking to a real UDP socket
+that answers in the wire format; ``teleop send`` against the real server."""
+
+import json
+import os
+import pty
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from conftest import CONFIG
+from spiderbot_rt.teleop.client import KeyboardState
+from spiderbot_rt.teleop.wire import encode_reply, parse
+
+RATE_HZ = 20.0
+PERIOD_S = 1.0 / RATE_HZ
+
+
+class FakeRobot:
+    """A UDP socket on loopback that records every datagram and answers with a status reply."""
+
+    def __init__(self, robot="spiderbot"):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.robot = robot
+        self.answer = True
+        self.got: list[tuple[float, object]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(4096)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            cmd = parse(data, None, 512, "x")
+            self.got.append((time.monotonic(), cmd))
+            if self.answer:
+                self.sock.sendto(encode_reply({"v": 2, "type": "status", "ack": cmd.seq, "robot": self.robot,
+                                               "session": "s1", "state": "RUNNING", "battery_v": 7.9}, None), addr)
+
+    def wait_for(self, pred, after: float, timeout: float = 5.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for t, c in list(self.got):
+                if t >= after and pred(c):
+                    return t, c
+            time.sleep(0.002)
+        return None
+
+    def close(self):
+        self._stop.set()
+        self._t.join()
+        self.sock.close()
+
+
+class Terminal:
+    """The client process with a pseudo-terminal as its stdin/stdout; the output is drained in a thread
+    (a full pty buffer would block the client)."""
+
+    def __init__(self, args):
+        self.master, slave = pty.openpty()
+        self.proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", *args], stdin=slave,
+                                     stdout=slave, stderr=slave, close_fds=True)
+        os.close(slave)
+        self.out = b""
+        self._t = threading.Thread(target=self._drain, daemon=True)
+        self._t.start()
+
+    def _drain(self):
+        while True:
+            try:
+                data = os.read(self.master, 4096)
+            except OSError:
+                return
+            if not data:
+                return
+            self.out += data
+
+    def type(self, keys: bytes) -> float:
+        t = time.monotonic()
+        os.write(self.master, keys)
+        return t
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=10)
+        os.close(self.master)
+        self._t.join(timeout=2)
+
+
+@pytest.fixture
+def robot():
+    r = FakeRobot()
+    yield r
+    r.close()
+
+
+def config_with_port(tmp_path, port):
+    p = tmp_path / "robot.yaml"
+    p.write_text(open(CONFIG).read().replace("port: 8830", f"port: {port}"))
+    return str(p)
+
+
+def test_w_then_x_typed_together_sends_an_estop_within_one_period(robot, tmp_path):
+    # the port comes from the config (teleop.port), not from --port
+    term = Terminal(["teleop", "--config", config_with_port(tmp_path, robot.port), "--rate", str(RATE_HZ)])
+    try:
+        assert robot.wait_for(lambda c: True, 0.0, 30), "no datagram from the client"
+        time.sleep(0.3)  # identified by now (status replies name the expected robot)
+        t0 = term.type(b"wx")
+        hit = robot.wait_for(lambda c: c.estop, t0)
+        assert hit is not None, term.out[-500:]
+        t1, cmd = hit
+        assert t1 - t0 < PERIOD_S, f"e-stop {1e3 * (t1 - t0):.1f} ms after the keys"
+        assert cmd.vx == 0 and cmd.vy == 0 and cmd.wz == 0
+        assert not [c for t, c in robot.got if t >= t0 and c.vx > 0]  # the w never drove it
+        t2 = term.type(b"r")
+        hit = robot.wait_for(lambda c: c.reset, t2)
+        assert hit is not None and hit[1].vx == 0 and not hit[1].estop
+        time.sleep(3 * PERIOD_S)
+        assert all(c.vx == 0 and c.mode != "walk" for t, c in robot.got if t >= t2)  # no old speed
+        t3 = term.type(b"c")
+        assert robot.wait_for(lambda c: c.mode == "sit", t3) is not None
+        t4 = term.type(b"w")
+        assert robot.wait_for(lambda c: c.vx == 0.05 and c.mode == "walk", t4) is not None
+        assert b"x E-STOP" in term.out and b"c sit" in term.out  # the legend
+        robot.answer = False  # the daemon dies: the operator is told
+        end = time.monotonic() + 5
+        while b"LINK LOST" not in term.out[-400:] and time.monotonic() < end:
+            time.sleep(0.05)
+        assert b"LINK LOST" in term.out[-400:]
+    finally:
+        term.close()
+
+
+def test_refuses_a_daemon_of_another_robot(tmp_path):
+    other = FakeRobot(robot="bench-rig")
+    term = Terminal(["teleop", "--config", config_with_port(tmp_path, other.port)])
+    try:
+        assert term.proc.wait(timeout=30) == 2
+        time.sleep(0.1)
+        assert b"is robot 'bench-rig', not 'spiderbot': not driving it" in term.out
+        assert all(c.vx == 0 and c.mode == "stand" for _, c in other.got)
+    finally:
+        term.close()
+        other.close()
+
+
+def test_keyboard_state_estop_first_and_reset_from_standstill():
+    ks = KeyboardState()
+    ks.keys("ww")
+    assert ks.v["vx"] == 0.1 and ks.mode == "walk"
+    assert ks.keys("wxw")  # e-stop wins over keys around it in the burst; motion ignored while latched
+    assert ks.estop and ks.v["vx"] == 0.0
+    assert ks.keys("r") and ks.reset and not ks.estop and ks.v["vx"] == 0.0 and ks.mode == "stand"
+
+
+def test_teleop_send_cli_gets_the_status_reply(clock):
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from spiderbot_rt.robot.config import TeleopConfig
+    from spiderbot_rt.teleop.server import TeleopServer
+    srv = TeleopServer(TeleopConfig(port=0), 0.5, clock_ns=clock.now_ns).start()
+    try:
+        r = CliRunner().invoke(main, ["teleop", "--port", str(srv.address[1]), "send", "--vx", "0.2",
+                                      "--wz", "-0.1"])
+        assert r.exit_code == 0, r.output
+        st = json.loads(r.output)
+        assert st["ack"] > 0 and st["state"] == "INIT"
+        cmd = srv.latest(clock.now_ns())
+        assert cmd.vx == 0.2 and cmd.wz == -0.1 and cmd.fresh
+    finally:
+        srv.stop()
