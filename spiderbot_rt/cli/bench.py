@@ -57,3 +57,18 @@ def bench_log(config_path, seconds, as_json):
     from ..bench import logging as b
     r = b.run(_load(config_path), seconds)
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+
+
+@bench.command("teleop")
+@config_option
+@click.option("--seconds", type=float, default=6.0, help="per phase (no flood, 1 address, 2048 addresses)")
+@click.option("--flood-processes", type=click.IntRange(1, 8), default=2)
+@click.option("--flood-nice", type=click.IntRange(0, 19), default=0, help="the flood processes' nice value")
+@click.option("--fifo", type=click.IntRange(0, 99), default=0,
+              help="run the loop SCHED_FIFO at this priority, as the systemd unit does (needs permission)")
+@click.option("--json", "as_json", is_flag=True)
+def bench_teleop(config_path, seconds, flood_processes, flood_nice, fifo, as_json):
+    """Loop lateness and overruns at 50 Hz, and the operator's acks, under a loopback datagram flood."""
+    from ..bench import teleop as b
+    r = b.run(_load(config_path), seconds, flood_processes, fifo, flood_nice)
+    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))

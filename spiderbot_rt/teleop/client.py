@@ -34,6 +34,7 @@ class Sender:
         self.last_status: dict | None = None
         self.last_nack: dict | None = None
         self.last_reply_s: float | None = None   # time.monotonic() of the newest valid reply
+        self.on_reply = None                      # called with every valid reply, in order
 
     def send(self, **fields) -> int:
         # the sequence number is this host's clock in microseconds (the robot checks it against its own)
@@ -52,6 +53,8 @@ class Sender:
             reply = decode_reply(data, self.key)
             if reply is not None:
                 self.last_reply_s = time.monotonic()
+                if self.on_reply is not None:
+                    self.on_reply(reply)
                 if reply.get("type") == "nack":
                     self.last_nack = reply
                 else:

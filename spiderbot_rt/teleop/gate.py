@@ -17,6 +17,7 @@ re-open old datagrams either.
 from __future__ import annotations
 
 import collections
+import hmac
 import json
 import os
 import select
@@ -24,7 +25,7 @@ import socket
 import sys
 import time
 
-from .wire import REASONS, Reject, TeleopCommand, encode_reply, parse
+from .wire import MAC_HEX, REASONS, Reject, TeleopCommand, encode_reply, parse, sign
 
 SAVE_INTERVAL_S = 0.5
 STATS_INTERVAL_S = 0.25
@@ -105,6 +106,18 @@ class Gate:
     # -- the checks -------------------------------------------------------------------------------
     def handle(self, data: bytes, addr) -> TeleopCommand | None:
         self.received += 1
+        key = self.key
+        if key is not None:  # the storm's path: size and MAC first, without raising anything
+            n = len(data)
+            if n > self.max_bytes:
+                self.rejects["too_large"] += 1
+                return None
+            if n < MAC_HEX + 2 or data[-MAC_HEX - 1] != 0x0A:
+                self.rejects["unsigned"] += 1
+                return None
+            if not hmac.compare_digest(sign(key, data[:-MAC_HEX - 1]), data[-MAC_HEX:]):
+                self.rejects["bad_hmac"] += 1
+                return None
         try:
             cmd = parse(data, self.key, self.max_bytes, f"{addr[0]}:{addr[1]}")
             self._admit(cmd)
@@ -169,45 +182,103 @@ class Gate:
                 "rejects": {k: self.rejects[k] for k in REASONS if self.rejects[k]}}
 
 
+class Lanes:
+    """A socket of its own for each authenticated sender: bound to the teleop port too (SO_REUSEPORT)
+    and connected to the sender's address, so the kernel queues that sender's datagrams apart from the
+    shared socket's (Linux prefers a connected socket's exact match). A storm from other addresses can
+    fill the shared queue and be dropped there, never this one. One lane per identity in the gate's
+    table (bounded by ``max_senders``), made only after an authenticated datagram was accepted."""
+
+    def __init__(self, udp: socket.socket, poller):
+        self.local = udp.getsockname()
+        self.family = udp.family
+        self.poller = poller
+        self.by_id: dict[str, tuple[socket.socket, tuple]] = {}
+        self.by_fd: dict[int, socket.socket] = {}
+
+    def open(self, ident: str, addr, known) -> None:
+        lane = self.by_id.get(ident)
+        if lane is not None and lane[1] == tuple(addr[:2]):
+            return
+        if lane is not None:
+            self._close(ident)
+        for other in [i for i in self.by_id if i not in known]:  # evicted from the gate's table
+            self._close(other)
+        s = socket.socket(self.family, socket.SOCK_DGRAM)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
+            s.bind(self.local)
+            s.connect(tuple(addr[:2]))
+            s.setblocking(False)
+        except OSError:
+            s.close()
+            return  # no lane: this sender stays on the shared socket
+        self.by_id[ident] = (s, tuple(addr[:2]))
+        self.by_fd[s.fileno()] = s
+        self.poller.register(s.fileno(), select.POLLIN)
+
+    def _close(self, ident: str) -> None:
+        s, _ = self.by_id.pop(ident)
+        self.by_fd.pop(s.fileno(), None)
+        self.poller.unregister(s.fileno())
+        s.close()
+
+
 def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session: dict) -> None:
-    """The gate's main loop: bounded batches of datagrams, then housekeeping; ends when ``control``
-    (the daemon's end of a pipe) closes, i.e. when the daemon stops or dies."""
+    """The gate's main loop: the senders' own lanes first, then a bounded batch from the shared socket,
+    then housekeeping; ends when ``control`` (the daemon's end of a pipe) closes, i.e. when the daemon
+    stops or dies."""
     udp.setblocking(False)
     last_stats = last_save = 0.0
     sent_stats = None
     poller = select.poll()
     poller.register(udp.fileno(), select.POLLIN)
     poller.register(control.fileno(), select.POLLIN | select.POLLHUP)
+    lanes = Lanes(udp, poller) if gate.key is not None else None
+
+    def one(sock, data, addr, shared: bool) -> None:
+        cmd = gate.handle(data, addr)
+        if cmd is not None:
+            msg = {"t": "cmd", "seq": cmd.seq, "id": cmd.sender, "vx": cmd.vx, "vy": cmd.vy,
+                   "wz": cmd.wz, "mode": cmd.mode, "estop": cmd.estop, "reset": cmd.reset,
+                   "addr": list(addr[:2])}
+            try:
+                pipe.send(json.dumps(msg).encode())
+            except OSError:
+                pass
+            if shared and lanes is not None:
+                lanes.open(cmd.sender, addr, gate.senders)
+        if gate.nacks:
+            for reply, to in gate.nacks:
+                reply.update(session)
+                try:
+                    udp.sendto(encode_reply(reply, gate.key), to)
+                except OSError:
+                    pass
+            gate.nacks.clear()
+
     pipe.send(json.dumps({"t": "ready", "pid": os.getpid()}).encode())
     while True:
         events = dict(poller.poll(100))
         if control.fileno() in events:
             if not os.read(control.fileno(), 4096):
                 break
+        if lanes is not None:
+            for fd in events:
+                lane = lanes.by_fd.get(fd)
+                for _ in range(16 if lane is not None else 0):
+                    try:
+                        data, addr = lane.recvfrom(2048)
+                    except OSError:
+                        break
+                    one(lane, data, addr, False)
         for _ in range(BATCH):
             try:
                 data, addr = udp.recvfrom(2048)
-            except (BlockingIOError, InterruptedError):
+            except OSError:  # BlockingIOError included: the queue is empty
                 break
-            except OSError:
-                break
-            cmd = gate.handle(data, addr)
-            if cmd is not None:
-                msg = {"t": "cmd", "seq": cmd.seq, "id": cmd.sender, "vx": cmd.vx, "vy": cmd.vy,
-                       "wz": cmd.wz, "mode": cmd.mode, "estop": cmd.estop, "reset": cmd.reset,
-                       "addr": list(addr[:2])}
-                try:
-                    pipe.send(json.dumps(msg).encode())
-                except OSError:
-                    pass
-            if gate.nacks:
-                for reply, to in gate.nacks:
-                    reply.update(session)
-                    try:
-                        udp.sendto(encode_reply(reply, gate.key), to)
-                    except OSError:
-                        pass
-                gate.nacks.clear()
+            one(udp, data, addr, True)
         now = time.monotonic()
         if now - last_stats >= STATS_INTERVAL_S:
             last_stats = now
@@ -247,8 +318,17 @@ def main() -> None:
     line = sys.stdin.buffer.readline()
     cfg = json.loads(line)
     try:
+        # never real-time, whatever the daemon runs as: a storm must not take a core from the loop
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+    try:
         os.nice(cfg.get("nice", 0))
-    except OSError:
+        # the daemon may be pinned to a core (the systemd unit's CPUAffinity): the gate belongs elsewhere
+        others = set(range(os.cpu_count() or 1)) - set(cfg.get("daemon_cpus", ()))
+        if others:
+            os.sched_setaffinity(0, others)
+    except (OSError, AttributeError, ValueError):
         pass
     key = bytes.fromhex(cfg["key"]) if cfg.get("key") is not None else None
     udp = socket.socket(fileno=udp_fd)

@@ -46,7 +46,7 @@ def default_state_dir() -> str:
 
 class TeleopServer:
     def __init__(self, config, timeout_s: float = 0.5, *, fallback=None, clock_ns=time.monotonic_ns,
-                 state_dir: str | None = None, nice: int = 5):
+                 state_dir: str | None = None, nice: int = 0):
         self.cfg = config
         self.timeout_ns = int(timeout_s * 1e9)
         self.fallback = fallback
@@ -70,10 +70,22 @@ class TeleopServer:
             if not os.access(d, os.W_OK):
                 raise TeleopError(f"teleop.state_dir {d} is not writable (the replay state lives there)")
             self.state_path = os.path.join(d, "teleop_seq.json")
-        self.sock = socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_DGRAM)
+        family = socket.AF_INET6 if ":" in bind else socket.AF_INET
+        self.sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-            self.sock.bind((bind, config.port))
+            port = config.port
+            if self.key is not None:
+                # the gate gives each authenticated sender its own socket on this port (SO_REUSEPORT);
+                # a plain bind first, so that a port already taken is still an error
+                probe = socket.socket(family, socket.SOCK_DGRAM)
+                try:
+                    probe.bind((bind, port))
+                    port = probe.getsockname()[1]
+                finally:
+                    probe.close()
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            self.sock.bind((bind, port))
         except OSError as e:
             self.sock.close()
             raise TeleopError(f"teleop cannot listen on {bind}:{config.port}: {e.strerror or e}") from None
@@ -114,7 +126,7 @@ class TeleopServer:
         settings = {"key": self.key.hex() if self.key is not None else None,
                     "max_packet_bytes": self.cfg.max_packet_bytes, "max_rate_hz": self.cfg.max_rate_hz,
                     "max_senders": self.cfg.max_senders, "clock_window_s": self.cfg.clock_window_s,
-                    "state_path": self.state_path, "nice": self.nice,
+                    "state_path": self.state_path, "nice": self.nice, "daemon_cpus": _daemon_cpus(),
                     "session": {"session": self.session_id}}
         self._proc.stdin.write(json.dumps(settings).encode() + b"\n")
         self._proc.stdin.flush()
@@ -280,6 +292,15 @@ class TeleopServer:
             log.info("teleop: %d datagrams, %d accepted, rejected: %s", out["received"], out["accepted"],
                      _reasons(self.gate_stats) or "none")
         return out
+
+
+def _daemon_cpus() -> list[int]:
+    """The CPUs the daemon is pinned to, when it is pinned to fewer than all of them."""
+    try:
+        mine = os.sched_getaffinity(0)
+    except (OSError, AttributeError):
+        return []
+    return sorted(mine) if len(mine) < (os.cpu_count() or 1) else []
 
 
 def _reasons(stats: dict) -> str:

@@ -69,7 +69,7 @@ class TeleopCommand:
 
 
 def sign(key: bytes, payload: bytes) -> bytes:
-    return hmac.new(key, payload, hashlib.sha256).hexdigest().encode("ascii")
+    return hmac.digest(key, payload, hashlib.sha256).hex().encode("ascii")
 
 
 def seal(payload: bytes, key: bytes | None) -> bytes:
