@@ -449,3 +449,33 @@ def test_gamepad_mapping_deadzone_and_deadman():
     assert normalise(0, 0, 255) == pytest.approx(-1.0, abs=0.01)
     assert command_from_axes(0.0, -1.0, 0.5, deadman=True) == (0.5, -0.0, -0.25)
     assert command_from_axes(0.0, -1.0, 0.5, deadman=False) == (0.0, 0.0, 0.0)
+
+
+def test_a_storm_that_overflows_the_shared_queue_leaves_the_operators_lane(clock, key_file, link):
+    """The gate is paused (SIGSTOP) while 2,048 loopback addresses fill the shared socket's queue far
+    beyond its size; the operator's commands, sent into the same storm, all arrive once it resumes."""
+    import signal
+    srv, operator = link(key_file, max_rate_hz=1e4), client()
+    send(srv, operator, signed(now_us(), vx=0.1))  # accepted once: the gate opens the operator's lane
+    time.sleep(0.2)
+    storm = []
+    for i in range(2048):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind((f"127.1.{i // 250}.{i % 250 + 1}", 0))
+        storm.append(s)
+    os.kill(srv._proc.pid, signal.SIGSTOP)
+    try:
+        junk = b'{"v":2,"id":"op","seq":1}\n' + b"0" * 64 + b"x" * 300
+        for rnd in range(12):  # ~9 MB of junk against a 1 MB (kernel-capped) receive buffer
+            for s in storm:
+                try:
+                    s.sendto(junk, srv.address)
+                except OSError:
+                    pass
+            operator.sendto(signed(now_us(), vx=0.2), srv.address)
+    finally:
+        os.kill(srv._proc.pid, signal.SIGCONT)
+    assert srv.pump_until(1 + 12, 20.0), srv.accepted
+    assert srv.latest(clock.now_ns()).vx == 0.2
+    for s in storm:
+        s.close()
