@@ -183,3 +183,47 @@ def test_teleop_send_cli_gets_the_status_reply(clock):
         assert cmd.vx == 0.2 and cmd.wz == -0.1 and cmd.fresh
     finally:
         srv.stop()
+
+
+def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_path):
+    """``run --sim`` as a user starts it, a key in its config: junk and a forged datagram are rejected
+    and counted in the run summary; the operator's signed e-stop latches the robot."""
+    from spiderbot_rt.teleop.client import Sender
+    key = b"k" * 32
+    k = tmp_path / "teleop.key"
+    k.write_bytes(key)
+    os.chmod(k, 0o600)
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    cfg = tmp_path / "robot.yaml"
+    cfg.write_text(open(CONFIG).read().replace("port: 8830", f"port: {port}\n  bind: 127.0.0.1").replace(
+        'bind: ""', "").replace('key_file: ""', f"key_file: {k}\n  state_dir: {tmp_path / 'state'}"))
+    p = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", str(cfg),
+                          "--duration", "4", "--no-log", "--quiet"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    op = Sender("127.0.0.1", port, key, "op")
+    junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        end = time.monotonic() + 60
+        while op.last_status is None and time.monotonic() < end and p.poll() is None:
+            op.send(mode="stand")
+            op.poll_status(0.1)
+        assert op.last_status is not None, p.stderr.read() if p.poll() is not None else "no reply"
+        junk.sendto(b"not even json", ("127.0.0.1", port))
+        junk.sendto(b'{"v":2,"id":"op","seq":1,"reset":true}\n' + b"0" * 64, ("127.0.0.1", port))
+        for _ in range(20):
+            op.send(estop=True)
+            op.poll_status(0.05)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        junk.close()
+    assert p.returncode == 0, err[-2000:]
+    assert "-> ESTOP (e-stop from udp:op)" in out
+    line = next(ln for ln in out.splitlines() if ln.startswith("teleop:"))
+    assert "unsigned 1" in line and "bad_hmac 1" in line, line
+    assert "teleop e-stop from op" in err
+    assert "Traceback" not in err
