@@ -314,11 +314,15 @@ def test_estop_wins_over_a_reset_queued_before_it_and_a_later_reset_comes_after_
     first = srv.latest(clock.now_ns())
     assert first.estop and not first.reset and first.sequence == 2
     assert srv.latest(clock.now_ns()).estop  # latched: no reset is left to deliver
-    send(srv, c, b'{"v": 2, "seq": 4, "estop": true}')
+    send(srv, c, b'{"v": 2, "seq": 4, "estop": true}')  # repeated while latched: no second edge
     send(srv, c, b'{"v": 2, "seq": 5, "reset": true}')
+    r = srv.latest(clock.now_ns())
+    assert r.reset and not r.estop and r.sequence == 5
+    send(srv, c, b'{"v": 2, "seq": 6, "estop": true}')
+    send(srv, c, b'{"v": 2, "seq": 7, "reset": true}')
     a, b = srv.latest(clock.now_ns()), srv.latest(clock.now_ns())
-    assert a.estop and not a.reset
-    assert b.reset and not b.estop and b.sequence == 5
+    assert a.estop and not a.reset and a.sequence == 6
+    assert b.reset and not b.estop and b.sequence == 7
     after = srv.latest(clock.now_ns())
     assert not after.estop and not after.reset
 

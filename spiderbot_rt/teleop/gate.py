@@ -27,7 +27,7 @@ import time
 
 from .wire import MAC_HEX, REASONS, Reject, TeleopCommand, encode_reply, parse, sign
 
-SAVE_INTERVAL_S = 0.5
+SAVE_INTERVAL_S = 1.0
 STATS_INTERVAL_S = 0.25
 BATCH = 256          # datagrams handled between housekeeping checks
 BURST = 10           # token bucket depth per sender
@@ -236,6 +236,7 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
     poller.register(udp.fileno(), select.POLLIN)
     poller.register(control.fileno(), select.POLLIN | select.POLLHUP)
     lanes = Lanes(udp, poller) if gate.key is not None else None
+    bufsize = max(2048, gate.max_bytes + 1)  # a larger datagram is cut to this, and still too large
 
     def one(sock, data, addr, shared: bool) -> None:
         cmd = gate.handle(data, addr)
@@ -269,13 +270,13 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
                 lane = lanes.by_fd.get(fd)
                 for _ in range(16 if lane is not None else 0):
                     try:
-                        data, addr = lane.recvfrom(2048)
+                        data, addr = lane.recvfrom(bufsize)
                     except OSError:
                         break
                     one(lane, data, addr, False)
         for _ in range(BATCH):
             try:
-                data, addr = udp.recvfrom(2048)
+                data, addr = udp.recvfrom(bufsize)
             except OSError:  # BlockingIOError included: the queue is empty
                 break
             one(udp, data, addr, True)

@@ -190,19 +190,23 @@ class TeleopServer:
     def _accept(self, msg: dict) -> None:
         now = self.clock_ns()
         who = printable(msg["id"])
+        edge = None
         with self._lock:
             self.accepted += 1
             self._latest = (msg, now)
             if msg["estop"]:
-                self._latched, self._latched_by = True, who
-                # a reset queued before this e-stop is superseded by it
-                self._edges = collections.deque(e for e in self._edges if e[0] != "reset")
-                self._edges.append(("estop", msg))
+                if not self._latched:  # a client repeats its e-stop until a reset: one edge per latch
+                    edge = "estop"
+                    self._latched, self._latched_by = True, who
+                    # a reset queued before this e-stop is superseded by it
+                    self._edges = collections.deque(e for e in self._edges if e[0] != "reset")
+                    self._edges.append(("estop", msg))
             elif msg["reset"]:
+                edge = "reset"
                 self._edges.append(("reset", msg))
-        if msg["estop"]:
+        if edge == "estop":
             log.warning("teleop e-stop from %s (%s:%s, seq %d)", who, *msg["addr"], msg["seq"])
-        elif msg["reset"]:
+        elif edge == "reset":
             log.warning("teleop reset from %s (%s:%s, seq %d)", who, *msg["addr"], msg["seq"])
         try:
             self.sock.sendto(encode_reply(self.status(msg["seq"], msg["id"]), self.key), tuple(msg["addr"]))
