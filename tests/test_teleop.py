@@ -483,3 +483,15 @@ def test_a_storm_that_overflows_the_shared_queue_leaves_the_operators_lane(clock
     assert srv.latest(clock.now_ns()).vx == 0.2
     for s in storm:
         s.close()
+
+
+def test_teleop_config_keys_are_validated():
+    from conftest import CONFIG
+    from spiderbot_rt.robot.config import load_config
+    from spiderbot_rt.yamlsrc import ConfigError
+    text = open(CONFIG).read()
+    cfg = load_config(CONFIG, text.replace('key_file: ""', 'key_file: ""\n  state_dir: st\n  clock_window_s: 5\n'
+                                                           '  max_senders: 3'))
+    assert (cfg.teleop.state_dir, cfg.teleop.clock_window_s, cfg.teleop.max_senders) == ("st", 5.0, 3)
+    with pytest.raises(ConfigError, match="clock_window_s"):
+        load_config(CONFIG, text.replace('key_file: ""', 'key_file: ""\n  clock_window_s: -1'))
