@@ -234,6 +234,20 @@ def test_sender_table_is_bounded_without_forgetting_the_active_operator():
     assert g.rejects["old_seq"] == 2
 
 
+def test_the_eviction_floor_survives_a_restart(tmp_path):
+    state = str(tmp_path / "seq.json")
+    g = Gate(KEY, max_senders=2, max_rate_hz=1e6, state_path=state)
+    base = now_us()
+    old = [signed(base + i, f"s{i}") for i in range(5)]
+    for d in old:
+        assert g.handle(d, ("127.0.0.2", 1))
+    g.save()
+    again = Gate(KEY, max_senders=2, max_rate_hz=1e6, state_path=state)
+    assert all(again.handle(d, ("127.0.0.3", 1)) is None for d in old)
+    assert again.rejects["old_seq"] == 5
+    assert again.handle(signed(now_us() + 2_000_000, "s0"), ("127.0.0.3", 1))
+
+
 # -- nothing before authentication raises --------------------------------------------------------------
 HOSTILE = [b"", b"{", b"[]", b"null", b'{"v": 2, "seq": -1}', b'{"v": 2, "seq": 1e400}',
            b'{"v": 2, "seq": 1, "vx": "x"}', b'{"v": 2, "seq": 2, "vx": NaN}', b'{"v": 2, "seq": true}',

@@ -80,24 +80,34 @@ class Gate:
         try:
             with open(self.state_path, encoding="utf-8") as f:
                 saved = json.load(f)
-            senders = saved.get("senders", {})
+            senders = dict(saved.get("senders", {}))
+            floor = saved.get("floor", -1)
         except FileNotFoundError:
             return
-        except (OSError, ValueError, AttributeError):
-            senders = {}  # unreadable: the clock window alone still refuses datagrams older than it
+        except (OSError, ValueError, AttributeError, TypeError):
+            senders, floor = {}, -1  # unreadable: the clock window alone still refuses older datagrams
         pad = int(SAVE_INTERVAL_S * 1e6) + 1  # seqs accepted after the last save are below this
-        for ident, seq in senders.items():
-            if isinstance(ident, str) and isinstance(seq, int):
-                self._loaded[ident] = seq + pad
+        known = sorted(((seq, ident) for ident, seq in senders.items()
+                        if isinstance(ident, str) and isinstance(seq, int)), reverse=True)
+        for seq, ident in known[:self.max_senders]:
+            self._loaded[ident] = seq + pad
+        dropped = [seq for seq, _ in known[self.max_senders:]]
+        top = max([floor if isinstance(floor, int) else -1, *dropped])
+        if top >= 0:
+            self.floor = top + pad
 
     def save(self) -> None:
         if not self.state_path or not self._dirty:
             return
         table = dict(self._loaded)
         table.update({k: s.seq for k, s in self.senders.items()})
+        if len(table) > self.max_senders:  # keep the newest; the rest raise the floor
+            ranked = sorted(table.items(), key=lambda kv: kv[1], reverse=True)
+            table = dict(ranked[:self.max_senders])
+            self.floor = max(self.floor, ranked[self.max_senders][1])
         tmp = self.state_path + ".tmp"
         with open(tmp, "w", encoding="utf-8") as f:
-            json.dump({"v": 1, "saved_us": self.wall_us(), "senders": table}, f)
+            json.dump({"v": 1, "saved_us": self.wall_us(), "floor": self.floor, "senders": table}, f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.state_path)
@@ -159,7 +169,8 @@ class Gate:
             self._loaded.pop(cmd.sender, None)
             while len(self.senders) >= self.max_senders:
                 _, old = self.senders.popitem(last=False)
-                self.floor = max(self.floor, old.seq)
+                if self.key is not None:  # unsigned seqs are anyone's: no floor from them
+                    self.floor = max(self.floor, old.seq)
             self.senders[cmd.sender] = s
         else:
             self.senders.move_to_end(cmd.sender)
