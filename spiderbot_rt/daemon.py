@@ -39,8 +39,8 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     try:
         rt = runtime.build(config, sim=sim, clock=clock, policy_path=policy_path, commands=commands,
                            recorder=recorder, notifier=notifier)
-        if server and getattr(rt.loop, "observers", None) is not None:
-            rt.loop.observers.add(server)  # a TickObserver: status replies come from the records
+        if server:
+            server.status_source = rt.loop
         if recorder:
             recorder.start(rt)
         for w in setup_realtime(config.control.realtime_priority, config.control.cpu_affinity,

@@ -427,7 +427,9 @@ def test_command_reaches_the_observation(config, clock, world, link):
             next_ns = loop._wait(next_ns)
             loop.step()
         a, b = loop.builder.c.offsets()["command"]
-        assert loop.last_obs[a:b] == pytest.approx([0.25, 0.0, -0.1])
+        rec = getattr(loop, "last_record", None)  # the loop's record where it emits one
+        obs = rec.observation if rec is not None else loop.last_obs
+        assert obs[a:b] == pytest.approx([0.25, 0.0, -0.1])
         clock.advance_ns(600_000_000)  # operator gone: timeout
         next_ns = clock.now_ns()
         for _ in range(30):  # the stale command ramps to zero over 0.5 s, then the robot stands

@@ -202,7 +202,8 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
         'bind: ""', "").replace('key_file: ""', f"key_file: {k}\n  state_dir: {tmp_path / 'state'}"))
     p = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", str(cfg),
                           "--duration", "4", "--no-log", "--quiet"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+                         stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, SPIDERBOT_STATE_DIR=str(tmp_path / "state")))
     op = Sender("127.0.0.1", port, key, "op")
     junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -221,7 +222,7 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
         if p.poll() is None:
             p.kill()
         junk.close()
-    assert p.returncode == 0, err[-2000:]
+    assert p.returncode in (0, 4), err[-2000:]  # 4: ended latched in ESTOP, where the loop says so
     assert "-> ESTOP (e-stop from udp:op)" in out
     line = next(ln for ln in out.splitlines() if ln.startswith("teleop:"))
     assert "unsigned 1" in line and "bad_hmac 1" in line, line

@@ -32,8 +32,8 @@ class _Group(click.Group):
         from ..errors import SpiderbotError
         try:
             return super().invoke(ctx)
-        except (ConfigError, FeetechError, RobotError, SetupError, ImuError, PolicyError, ContractError,
-                CalibrationError, SpiderbotError) as e:
+        except (SpiderbotError, ConfigError, FeetechError, RobotError, SetupError, ImuError, PolicyError,
+                ContractError, CalibrationError) as e:
             click.echo(f"error: {e}", err=True)
             sys.exit(2)
         except OSError as e:

@@ -36,7 +36,10 @@ REJECT_LOG_INTERVAL_S = 10.0
 
 
 def default_state_dir() -> str:
-    """systemd's StateDirectory, else /var/lib/spiderbot where writable, else the user's state dir."""
+    """$SPIDERBOT_STATE_DIR, else systemd's StateDirectory, else /var/lib/spiderbot where writable, else
+    the user's state directory (where the safety latch lives too)."""
+    if os.environ.get("SPIDERBOT_STATE_DIR"):
+        return os.environ["SPIDERBOT_STATE_DIR"]
     if os.environ.get("STATE_DIRECTORY"):
         return os.environ["STATE_DIRECTORY"].split(":")[0]
     if os.access("/var/lib/spiderbot", os.W_OK):
