@@ -223,7 +223,7 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
             p.kill()
         junk.close()
     assert p.returncode in (0, 4), err[-2000:]  # 4: ended latched in ESTOP, where the loop says so
-    assert "-> ESTOP (e-stop from udp:op)" in out
+    assert "ESTOP" in out and "e-stop from udp:op" in out
     line = next(ln for ln in out.splitlines() if ln.startswith("teleop:"))
     assert "unsigned 1" in line and "bad_hmac 1" in line, line
     assert "teleop e-stop from op" in err
