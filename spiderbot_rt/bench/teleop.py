@@ -110,11 +110,13 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
         operator = _helper("operator", {"port": port, "key": key.hex(), "seconds": warmup})
         tick_for(warmup)  # standing up, the operator's commands arriving
         _result(operator, 5)  # each phase gets its own operator
-        for name, sources in (("no flood", 0), ("flood from 1 address", 1),
+        for name, sources in (("no flood", 0), ("CPU hogs, no datagrams", -1), ("flood from 1 address", 1),
                               ("flood from 2048 addresses", 2048)):
             procs = []
             _HELPER_NICE[0] = flood_nice
-            for i in range(flood_processes if sources else 0):
+            for _ in range(flood_processes if sources < 0 else 0):  # the control: CPU load alone
+                procs.append(_helper("spin", {"seconds": seconds + 3}))
+            for i in range(flood_processes if sources > 0 else 0):
                 n = max(1, sources // flood_processes)
                 addrs = ["127.0.0.2"] if sources == 1 else _addresses(n, i * n)
                 procs.append(_helper("flood", {"port": port, "addresses": addrs, "seconds": seconds + 3,
@@ -180,7 +182,10 @@ def report(r: dict) -> str:
                 f"({ph['overruns_pct']:.2f} %), operator acked {ph['operator_acked']}/{ph['operator_sent']} "
                 f"({ph['operator_acked_pct']:.1f} %; first ack after {ph['operator_first_acked']} commands, "
                 f"{ph['operator_acked_after_first_pct']:.1f} % from there)")
-        if ph["sources"]:
+        if ph["sources"] < 0:
+            line += (f"; vs no flood: overruns {ph['overruns_points_over_base']:+.2f} points, "
+                     f"p90 {ph['p90_ms_over_base']:+.3f} ms (busy loops at the flood's nice, no network)")
+        if ph["sources"] > 0:
             line += (f"; flood sent {ph['flood_sent_per_s'] / 1e3:.0f}k/s, gate read "
                      f"{ph['gate_read_per_s'] / 1e3:.0f}k/s; vs no flood: overruns "
                      f"{ph['overruns_points_over_base']:+.2f} points, p90 {ph['p90_ms_over_base']:+.3f} ms -> "
@@ -250,8 +255,16 @@ def _flood(s: dict) -> dict:
     return {"sent": sent, "seconds": time.monotonic() - t0}
 
 
+def _spin(s: dict) -> dict:
+    end = time.monotonic() + s["seconds"]
+    n = 0
+    while time.monotonic() < end:
+        n += 1
+    return {"sent": 0, "seconds": s["seconds"], "spins": n}
+
+
 if __name__ == "__main__":
     settings = json.loads(sys.stdin.readline())
     role = sys.argv[1]
-    result = _operator(settings) if role == "operator" else _flood(settings)
+    result = {"operator": _operator, "flood": _flood, "spin": _spin}[role](settings)
     print(json.dumps(result), flush=True)
