@@ -511,3 +511,36 @@ def test_teleop_config_keys_are_validated():
     assert (cfg.teleop.state_dir, cfg.teleop.clock_window_s, cfg.teleop.max_senders) == ("st", 5.0, 3)
     with pytest.raises(ConfigError, match="clock_window_s"):
         load_config(CONFIG, text.replace('key_file: ""', 'key_file: ""\n  clock_window_s: -1'))
+
+
+def test_a_dead_gate_is_logged_and_the_command_goes_stale(clock, caplog):
+    import signal
+    caplog.set_level(logging.INFO, "spiderbot.teleop")
+    srv = TeleopServer(TeleopConfig(port=0), 0.5, clock_ns=clock.now_ns).start()
+    try:
+        c = client()
+        c.sendto(b'{"v": 2, "seq": 1, "vx": 0.3}', srv.address)
+        end = time.monotonic() + 5
+        while srv.accepted < 1 and time.monotonic() < end:
+            time.sleep(0.01)
+        assert srv.latest(clock.now_ns()).vx == 0.3
+        os.kill(srv._proc.pid, signal.SIGKILL)
+        end = time.monotonic() + 5
+        while not srv._gate_lost and time.monotonic() < end:
+            time.sleep(0.01)
+        assert any("gate process ended" in r.getMessage() for r in caplog.records)
+        clock.advance_ns(600_000_000)
+        cmd = srv.latest(clock.now_ns())
+        assert not cmd.fresh and cmd.vx == 0.0
+    finally:
+        srv.stop()
+
+
+def test_teleop_cli_with_a_short_key_is_one_line_exit_2(tmp_path):
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    k = tmp_path / "k"
+    k.write_bytes(b"tiny")
+    os.chmod(k, 0o600)
+    r = CliRunner().invoke(main, ["teleop", "--key", str(k), "send"])
+    assert r.exit_code == 2 and "4 bytes, at least 16" in r.output and "Traceback" not in r.output
