@@ -102,7 +102,6 @@ class TeleopServer:
         self._latest: tuple[dict, int] | None = None
         self._edges: collections.deque = collections.deque()
         self._latched = False
-        self._latched_by = ""
         self._delivered = {"estop": None, "reset": None}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -200,7 +199,7 @@ class TeleopServer:
             if msg["estop"]:
                 if not self._latched:  # a client repeats its e-stop until a reset: one edge per latch
                     edge = "estop"
-                    self._latched, self._latched_by = True, who
+                    self._latched = True
                     # a reset queued before this e-stop is superseded by it
                     self._edges = collections.deque(e for e in self._edges if e[0] != "reset")
                     self._edges.append(("estop", msg))
