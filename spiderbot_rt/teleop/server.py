@@ -49,7 +49,7 @@ def default_state_dir() -> str:
 
 class TeleopServer:
     def __init__(self, config, timeout_s: float = 0.5, *, fallback=None, clock_ns=time.monotonic_ns,
-                 state_dir: str | None = None, nice: int = 10):
+                 state_dir: str | None = None, nice: int = 0):
         self.cfg = config
         self.timeout_ns = int(timeout_s * 1e9)
         self.fallback = fallback
