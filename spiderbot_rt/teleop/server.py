@@ -15,6 +15,7 @@ reference) and the SessionInfo, and carry every documented field from the first 
 from __future__ import annotations
 
 import collections
+import errno
 import json
 import logging
 import math
@@ -91,7 +92,10 @@ class TeleopServer:
             self.sock.bind((bind, port))
         except OSError as e:
             self.sock.close()
-            raise TeleopError(f"teleop cannot listen on {bind}:{config.port}: {e.strerror or e}") from None
+            hint = (" (another spiderbot-rt running?): stop it, set teleop.port, or pass --no-teleop"
+                    if e.errno == errno.EADDRINUSE else "")
+            raise TeleopError(f"teleop cannot listen on {bind or '127.0.0.1'}:{config.port}: "
+                              f"{e.strerror or e}{hint}") from None
         self.address = self.sock.getsockname()
         self.session_id = secrets.token_hex(4)  # tells a client that the daemon restarted
         self.robot: str | None = None
