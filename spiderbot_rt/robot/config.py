@@ -135,6 +135,22 @@ class TeleopConfig:
 
 
 @dataclass(frozen=True)
+class FleetConfig:
+    """The Zenoh fleet link (``spiderbot_rt.fleet``): off unless configured."""
+
+    enabled: bool = False
+    name: str = ""                   # key chunk under spiderbot/<name>/...; defaults to the config's robot
+    mode: str = "peer"               # zenoh mode: peer (LAN mesh) | client (through a router)
+    listen: tuple[str, ...] = ()     # zenoh endpoints, e.g. tcp/0.0.0.0:7447
+    connect: tuple[str, ...] = ()    # e.g. tcp/192.168.1.10:7447 (the router)
+    multicast_scouting: bool = False  # zenoh's UDP multicast discovery: off unless asked for
+    zenoh_config: str = ""           # a zenoh JSON5 config file (TLS, access control), applied first
+    status_hz: float = 5.0
+    tick_hz: float = 10.0            # decimated tick records
+    allow_unauthenticated: bool = False  # accept fleet commands without teleop.key_file
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     dir: str = "logs"
     enabled: bool = True
@@ -173,6 +189,7 @@ class Config:
     logging: LoggingConfig
     sim: SimConfig
     calibration_file: str = ""
+    fleet: FleetConfig = FleetConfig()
 
     def joints_on(self, bus: str) -> list[JointConfig]:
         return [j for j in self.joints.values() if j.bus == bus]
@@ -198,7 +215,7 @@ class Config:
 
 def load_config(path: str, text: str | None = None) -> Config:
     root = Section(load_yaml(path, text), "", path)
-    root.get("robot", str, "spiderbot")
+    robot = root.get("robot", str, "spiderbot")
     buses = _buses(root.section("buses", required=True))
     joints = _joints(root.section("joints", required=True), buses)
     cfg = Config(
@@ -213,6 +230,7 @@ def load_config(path: str, text: str | None = None) -> Config:
         logging=_logging(root.section("logging")),
         sim=_sim(root.section("sim")),
         calibration_file=root.get("calibration_file", str, ""),
+        fleet=_fleet(root.section("fleet"), robot),
     )
     root.finish()
     return cfg
@@ -398,6 +416,35 @@ def _teleop(s: Section) -> TeleopConfig:
         allow_unauthenticated=s.get("allow_unauthenticated", bool, False),
         max_packet_bytes=s.get("max_packet_bytes", int, d.max_packet_bytes, _positive),
         max_rate_hz=s.get("max_rate_hz", float, d.max_rate_hz, _positive),
+    )
+    s.finish()
+    return cfg
+
+
+def _fleet(s: Section, robot: str) -> FleetConfig:
+    import re
+    d = FleetConfig()
+
+    def key_chunk(v):  # one zenoh key chunk, and not the fleet-wide one
+        return None if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", v) and v != "fleet" else \
+            f"must be 1-64 of A-Z a-z 0-9 _ - (a zenoh key chunk) and not 'fleet'; got {v!r}"
+
+    def endpoints(k):
+        v = s.get(k, list, [])
+        if not all(isinstance(e, str) and "/" in e for e in v):
+            raise s.error(k, "expected a list of zenoh endpoints like tcp/127.0.0.1:7447")
+        return tuple(v)
+    cfg = FleetConfig(
+        enabled=s.get("enabled", bool, d.enabled),
+        name=s.get("name", str, robot, key_chunk),
+        mode=s.get("mode", str, d.mode, _one_of("peer", "client")),
+        listen=endpoints("listen"),
+        connect=endpoints("connect"),
+        multicast_scouting=s.get("multicast_scouting", bool, d.multicast_scouting),
+        zenoh_config=s.get("zenoh_config", str, d.zenoh_config),
+        status_hz=s.get("status_hz", float, d.status_hz, lambda v: None if 0 < v <= 50 else "must be in (0, 50]"),
+        tick_hz=s.get("tick_hz", float, d.tick_hz, lambda v: None if 0 <= v <= 50 else "must be 0..50 (0: off)"),
+        allow_unauthenticated=s.get("allow_unauthenticated", bool, d.allow_unauthenticated),
     )
     s.finish()
     return cfg

@@ -1,0 +1,250 @@
+"""``fleet ...``: see and command many robots over Zenoh (the ``fleet`` extra)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+import time
+
+import click
+
+from .base import _load, _wait_for_signal, main
+
+
+@contextlib.contextmanager
+def _fleet_errors():
+    from ..fleet import FleetError
+    try:
+        yield
+    except FleetError as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+
+
+class _Ctx:
+    """The zenoh endpoints and the key, opened lazily (``fleet router`` needs neither)."""
+
+    def __init__(self, config_path, mode, connect, listen, scout, key_file):
+        self.config_path, self.mode, self.connect, self.listen = config_path, mode, connect, listen
+        self.scout, self.key_file = scout, key_file
+        self._session = None
+
+    def session(self):
+        from ..fleet.session import open_session
+        if self._session is None:
+            mode, connect, listen, zcfg = self.mode, list(self.connect), list(self.listen), ""
+            if self.config_path:  # the robots' own fleet section: same network, same zenoh config
+                fc = _load(self.config_path).fleet
+                mode = mode or ("client" if fc.mode == "client" else "peer")
+                connect = connect or list(fc.connect)
+                zcfg = fc.zenoh_config
+            if not connect and not listen and not self.scout:
+                connect = ["tcp/127.0.0.1:7447"]  # a router on this machine
+            self._session = open_session(mode=mode or "peer", connect=connect, listen=listen,
+                                         multicast_scouting=self.scout, zenoh_config=zcfg)
+        return self._session
+
+    def key(self) -> bytes | None:
+        from ..teleop.wire import load_key
+        path = self.key_file
+        if path is None and self.config_path:
+            cfg = _load(self.config_path)
+            path = cfg.teleop.key_file or None
+        return load_key(path) if path else None
+
+    def close(self):
+        if self._session is not None:
+            self._session.close()
+
+
+@main.group()
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="take the zenoh endpoints and the teleop key from this robot config's fleet/teleop")
+@click.option("--mode", type=click.Choice(["peer", "client"]), default=None, help="zenoh mode (default peer)")
+@click.option("--connect", multiple=True, metavar="ENDPOINT", help="zenoh endpoint, e.g. tcp/10.0.0.5:7447")
+@click.option("--listen", multiple=True, metavar="ENDPOINT", help="zenoh endpoint to listen on")
+@click.option("--scout", is_flag=True, help="use zenoh multicast scouting on the LAN (off by default)")
+@click.option("--key", "key_file", default=None, type=click.Path(dir_okay=False),
+              help="the teleop HMAC key file the robots use")
+@click.pass_context
+def fleet(ctx, config_path, mode, connect, listen, scout, key_file):
+    """Many robots over Zenoh: status, commands, e-stop, recording.
+
+    Without --connect/--listen/--scout/--config this joins a zenoh router on tcp/127.0.0.1:7447."""
+    ctx.obj = _Ctx(config_path, mode, connect, listen, scout, key_file)
+    ctx.call_on_close(ctx.obj.close)
+
+
+def _view(ctx, settle: float):
+    from ..fleet.client import FleetView
+    view = FleetView(ctx.session())
+    time.sleep(settle)  # tokens arrive at once (history); a status needs one publishing period
+    return view
+
+
+def _table(rows) -> str:
+    lines = [f"{'robot':16s} {'alive':5s} {'state':14s} {'battery':>8s} {'rate':>6s} {'last seen':>9s}  faults"]
+    for r in rows:
+        bat = f"{r['battery_v']:.2f} V" if r["battery_v"] is not None else "-"
+        rate = f"{r['rate_hz']:.0f}" if r["rate_hz"] is not None else "-"
+        seen = f"{r['last_seen_s']:.1f} s" if r["last_seen_s"] is not None else "-"
+        lines.append(f"{r['robot']:16s} {'yes' if r['alive'] else 'GONE':5s} {r['state'] or '-':14s} {bat:>8s} "
+                     f"{rate:>6s} {seen:>9s}  {'; '.join(r['faults']) if r['faults'] else ''}")
+    return "\n".join(lines)
+
+
+@fleet.command("status")
+@click.option("--json", "as_json", is_flag=True, help="one JSON list (with --watch: one per line)")
+@click.option("--watch", is_flag=True, help="a live table until Ctrl-C")
+@click.option("--wait", type=float, default=0.6, help="seconds to listen before the first answer")
+@click.option("--expect", type=int, default=0, help="wait (up to --wait) until this many robots have a status")
+@click.pass_obj
+def fleet_status(obj, as_json, watch, wait, expect):
+    """Every robot seen: name, state, battery, rate, faults, last seen."""
+    with _fleet_errors():
+        if expect:
+            view = _view(obj, 0)
+            view.wait(lambda v: sum(1 for n in v.alive if n in v.status) >= expect, wait)
+        else:
+            view = _view(obj, wait)
+        while True:
+            rows = view.rows()
+            if as_json:
+                click.echo(json.dumps(rows))
+            else:
+                click.echo(("\x1b[H\x1b[J" if watch and sys.stdout.isatty() else "") + _table(rows))
+            if not watch:
+                break
+            time.sleep(1.0)
+
+
+def _targets(robots: str | None, all_: bool) -> list[str] | None:
+    if all_ == bool(robots):
+        raise click.UsageError("give --robots a,b or --all (one of them)")
+    return None if all_ else [r.strip() for r in robots.split(",") if r.strip()]
+
+
+_robot_opts = [click.option("--robots", default=None, help="comma-separated robot names"),
+               click.option("--all", "all_", is_flag=True, help="every robot (spiderbot/fleet/cmd)")]
+
+
+def _with_robot_opts(f):
+    for o in reversed(_robot_opts):
+        f = o(f)
+    return f
+
+
+def _send(obj, targets, duration: float, rate: float, **fields) -> int:
+    from ..fleet.client import Commander
+    key = obj.key()
+    if key is None:
+        click.echo("warning: no --key: the command is unsigned (robots with a teleop key reject it)", err=True)
+    cmd = Commander(obj.session(), key)
+    time.sleep(0.3)  # let the session find the robots' subscribers before the first put
+    n = 0
+    end = time.monotonic() + duration
+    while True:
+        cmd.send(targets, **fields)
+        n += 1
+        if time.monotonic() >= end:
+            return n
+        time.sleep(1.0 / rate)
+
+
+@fleet.command("send")
+@_with_robot_opts
+@click.option("--vx", type=float, default=0.0)
+@click.option("--vy", type=float, default=0.0)
+@click.option("--wz", type=float, default=0.0)
+@click.option("--mode", type=click.Choice(["walk", "stand", "sit"]), default="walk")
+@click.option("--duration", type=float, default=0.0,
+              help="keep sending at --rate for this long (a robot stands 0.5 s after the last one)")
+@click.option("--rate", type=float, default=25.0)
+@click.pass_obj
+def fleet_send(obj, robots, all_, vx, vy, wz, mode, duration, rate):
+    """A velocity command to some robots or all of them (signed with --key / the config's teleop key)."""
+    targets = _targets(robots, all_)
+    if not 1 <= rate <= 100:
+        raise click.BadParameter("must be 1..100 Hz", param_hint="--rate")
+    with _fleet_errors():
+        n = _send(obj, targets, duration, rate, vx=vx, vy=vy, wz=wz, mode=mode)
+    click.echo(f"sent {n} command(s) to {'the whole fleet' if targets is None else ', '.join(targets)}")
+
+
+@fleet.command("estop")
+@_with_robot_opts
+@click.option("--wait", type=float, default=1.0, help="seconds to wait for every robot to report ESTOP")
+@click.pass_obj
+def fleet_estop(obj, robots, all_, wait):
+    """E-stop: torque off and latched until a reset. Prints which robots confirmed, and how fast."""
+    targets = _targets(robots, all_)
+    with _fleet_errors():
+        from ..fleet.client import Commander
+        view = _view(obj, 0.3)
+        expected = set(targets) if targets is not None else set(view.alive)
+        cmd = Commander(obj.session(), obj.key())
+        t0 = time.time_ns()
+        cmd.send(targets, estop=True, mode="stand")
+        for _ in range(2):  # repeated: the latch makes repeats harmless; one lost sample must not matter
+            time.sleep(0.02)
+            cmd.send(targets, estop=True, mode="stand")
+        view.wait(lambda v: expected <= _latched_since(v, t0).keys(), wait)
+        latched = _latched_since(view, t0)
+    for name in sorted(expected):
+        ms = latched.get(name)
+        click.echo(f"{name:16s} " + (f"ESTOP after {ms:.1f} ms" if ms is not None else "NOT CONFIRMED"))
+    sys.exit(0 if expected <= latched.keys() else 1)
+
+
+def _latched_since(view, t0_ns: int) -> dict[str, float]:
+    """robot -> ms from t0 to its ESTOP transition (the robot's own tick wall clock)."""
+    out = {}
+    for _, ev in list(view.events):
+        if ev.get("new") == "ESTOP" and ev.get("wall_ns", 0) >= t0_ns and ev["robot"] not in out:
+            out[ev["robot"]] = (ev["wall_ns"] - t0_ns) / 1e6
+    return out
+
+
+@fleet.command("reset")
+@_with_robot_opts
+@click.pass_obj
+def fleet_reset(obj, robots, all_):
+    """Clear an e-stop or fault latch: the robots stand up again."""
+    targets = _targets(robots, all_)
+    with _fleet_errors():
+        _send(obj, targets, 0.0, 25.0, reset=True, mode="stand")
+    click.echo(f"reset sent to {'the whole fleet' if targets is None else ', '.join(targets)}")
+
+
+@fleet.command("record")
+@click.argument("out_dir", type=click.Path(file_okay=False))
+@click.option("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+@click.pass_obj
+def fleet_record(obj, out_dir, duration):
+    """Every robot's status, ticks and events into one MCAP file in OUT_DIR."""
+    from ..fleet.record import record
+    with _fleet_errors():
+        path, counts = record(obj.session(), out_dir, duration)
+    click.echo(f"{path}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+
+
+@fleet.command("router")
+@click.option("--listen", "router_listen", multiple=True, metavar="ENDPOINT",
+              help="default tcp/127.0.0.1:7447; e.g. tcp/0.0.0.0:7447 for a LAN")
+@click.option("--duration", type=float, default=None)
+@click.pass_obj
+def fleet_router(obj, router_listen, duration):
+    """A zenoh router in this process (what zenohd does), for robots and operators in client mode."""
+    from ..fleet.session import open_session
+    listen = list(router_listen or obj.listen or ["tcp/127.0.0.1:7447"])
+    with _fleet_errors():
+        s = open_session(mode="router", listen=listen, connect=obj.connect, multicast_scouting=obj.scout)
+    click.echo(f"zenoh router {s.zid()} listening on {', '.join(listen)}", err=True)
+    try:
+        if duration is None:
+            _wait_for_signal()
+        else:
+            time.sleep(duration)
+    finally:
+        s.close()
