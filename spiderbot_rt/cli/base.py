@@ -9,6 +9,7 @@ import threading
 
 import click
 
+from ..errors import SpiderbotError
 from ..yamlsrc import ConfigError
 
 
@@ -32,7 +33,7 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except (ConfigError, FeetechError, RobotError, SetupError, ImuError, PolicyError, ContractError,
-                CalibrationError) as e:
+                CalibrationError, SpiderbotError) as e:
             click.echo(f"error: {e}", err=True)
             sys.exit(2)
         except OSError as e:

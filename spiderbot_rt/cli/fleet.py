@@ -36,12 +36,11 @@ class _Ctx:
             mode, connect, listen, zcfg = self.mode, list(self.connect), list(self.listen), ""
             if self.config_path:  # the robots' own fleet section: same network, same zenoh config
                 fc = _load(self.config_path).fleet
-                mode = mode or ("client" if fc.mode == "client" else "peer")
                 connect = connect or list(fc.connect)
                 zcfg = fc.zenoh_config
             if not connect and not listen and not self.scout:
                 connect = ["tcp/127.0.0.1:7447"]  # a router on this machine
-            self._session = open_session(mode=mode or "peer", connect=connect, listen=listen,
+            self._session = open_session(mode=mode or ("peer" if self.scout else "client"), connect=connect, listen=listen,
                                          multicast_scouting=self.scout, zenoh_config=zcfg)
         return self._session
 
@@ -61,7 +60,8 @@ class _Ctx:
 @main.group()
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="take the zenoh endpoints and the teleop key from this robot config's fleet/teleop")
-@click.option("--mode", type=click.Choice(["peer", "client"]), default=None, help="zenoh mode (default peer)")
+@click.option("--mode", type=click.Choice(["peer", "client"]), default=None,
+              help="zenoh mode (default client; peer with --scout)")
 @click.option("--connect", multiple=True, metavar="ENDPOINT", help="zenoh endpoint, e.g. tcp/10.0.0.5:7447")
 @click.option("--listen", multiple=True, metavar="ENDPOINT", help="zenoh endpoint to listen on")
 @click.option("--scout", is_flag=True, help="use zenoh multicast scouting on the LAN (off by default)")
@@ -248,3 +248,22 @@ def fleet_router(obj, router_listen, duration):
             time.sleep(duration)
     finally:
         s.close()
+
+
+from .bench import bench  # noqa: E402  the fleet benchmark lives with the other benchmarks
+
+
+@bench.command("fleet")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="the robot description each simulated robot copies")
+@click.option("--robots", type=int, default=8)
+@click.option("--trials", type=int, default=5, help="fleet e-stops (each followed by a reset and a standup)")
+@click.option("--seconds", type=float, default=10.0, help="record stream length for the CPU figure")
+@click.option("--json", "as_json", is_flag=True)
+def bench_fleet(config_path, robots, trials, seconds, as_json):
+    """Fleet link CPU per robot per tick, and fleet e-stop latency p50/p99 across N simulated robots."""
+    from ..bench import fleet as b
+    from ..robot.config import default_config_path
+    with _fleet_errors():
+        r = b.run(config_path or default_config_path(), robots, trials, seconds)
+    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))

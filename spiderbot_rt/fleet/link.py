@@ -43,7 +43,7 @@ class FleetLink:
 
     def __init__(self, session, name: str, gate=None, *, status_hz: float = 5.0, tick_hz: float = 10.0,
                  clock_ns=time.monotonic_ns):
-        self.session = session
+        self.session = None   # set once declared (``session`` may be a callable that opens one)
         self.name = name
         self.gate = gate
         self.status_period_ns = int(1e9 / status_hz)
@@ -61,19 +61,51 @@ class FleetLink:
         self.rejected = 0
         self.published = collections.Counter()
         self._final: dict | None = None
-        try:
-            self._pub = {leaf: session.declare_publisher(key(name, leaf))
-                         for leaf in ("status", "tick", "event", "ack")}
-            self._token = session.liveliness().declare_token(key(name, "alive"))
-            self._subs = []
-            if gate is not None:
-                for k in (key(name, "cmd"), FLEET_CMD):
-                    self._subs.append(session.declare_subscriber(k, self._on_sample))
-        except Exception as e:  # zenoh.ZError: a bad key, a closed session
-            raise FleetError(f"fleet link {name!r}: {e}") from None
+        self._pub: dict = {}
+        self._subs: list = []
+        self._token = None
+        self.connected = threading.Event()
+        self._opener = session if callable(session) else None
+        if self._opener is None:
+            self._declare(session)
         self._threads = [threading.Thread(target=self._publish_loop, name="fleet", daemon=True)]
         if gate is not None:
             self._threads.append(threading.Thread(target=self._command_loop, name="fleet-cmd", daemon=True))
+
+    def _declare(self, session) -> None:
+        try:
+            pub = {leaf: session.declare_publisher(key(self.name, leaf)) for leaf in ("status", "tick", "ack")}
+            import zenoh
+            pub["event"] = session.declare_publisher(key(self.name, "event"),
+                                                     priority=zenoh.Priority.INTERACTIVE_HIGH)
+            self._token = session.liveliness().declare_token(key(self.name, "alive"))
+            if self.gate is not None:
+                for k in (key(self.name, "cmd"), FLEET_CMD):
+                    self._subs.append(session.declare_subscriber(k, self._on_sample))
+        except Exception as e:  # zenoh.ZError: a bad key, a closed session
+            raise FleetError(f"fleet link {self.name!r}: {e}") from None
+        self.session, self._pub = session, pub
+        self.connected.set()
+
+    def _open(self) -> bool:
+        """Open the session in the fleet thread, retrying: the daemon never waits for the network."""
+        warned = False
+        while not self._stop.is_set():
+            try:
+                session = self._opener()
+                try:
+                    self._declare(session)
+                except BaseException:
+                    session.close()
+                    raise
+                log.info("fleet: %s connected", self.name)
+                return True
+            except FleetError as e:
+                if not warned:
+                    log.warning("fleet: %s (retrying every 2 s)", e)
+                    warned = True
+                self._stop.wait(2.0)
+        return False
 
     def start(self) -> "FleetLink":
         for t in self._threads:
@@ -121,6 +153,8 @@ class FleetLink:
 
     # -- publishing: the fleet thread ------------------------------------------------------------------
     def _put(self, leaf: str, obj: dict) -> None:
+        if leaf not in self._pub:
+            return  # not connected yet
         try:
             self._pub[leaf].put(json.dumps(obj, separators=(",", ":")))
             self.published[leaf] += 1
@@ -128,6 +162,8 @@ class FleetLink:
             log.debug("fleet: publish %s failed: %s", leaf, e)
 
     def _publish_loop(self) -> None:
+        if self._opener is not None and not self._open():
+            return
         next_status = self.clock_ns()
         next_tick = next_status if self.tick_period_ns else float("inf")
         while not self._stop.is_set():
@@ -191,10 +227,13 @@ class FleetLink:
                 s.undeclare()
             except Exception:
                 pass
-        try:
-            self._token.undeclare()
-        except Exception:
-            pass
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
+        if self._opener is not None and self.session is not None:
+            self.session.close()
         for fn in getattr(self, "closers", ()):
             try:
                 fn()
@@ -231,17 +270,14 @@ def attach(config, server, fallback, clock_ns):
     if created:
         server = validation_only_server(config.teleop, config.safety.command_timeout_s, fallback=fallback,
                                         clock_ns=clock_ns).start()
-    session = None
     try:
-        session = from_config(fc)
-        link = FleetLink(session, fc.name, TeleopGate(server) if commands_on else None,
-                         status_hz=fc.status_hz, tick_hz=fc.tick_hz).start()
+        from_config(fc, check_only=True)  # a bad endpoint or zenoh config file stops the daemon here
     except BaseException:
-        if session is not None:
-            session.close()
         if created:
             server.stop()
         raise
-    link.closers = ([server.stop] if created else []) + [session.close]
+    link = FleetLink(lambda: from_config(fc), fc.name, TeleopGate(server) if commands_on else None,
+                     status_hz=fc.status_hz, tick_hz=fc.tick_hz).start()
+    link.closers = [server.stop] if created else []
     log.info("fleet: %s on zenoh (%s), commands %s", fc.name, fc.mode, "on" if commands_on else "off")
     return link, server or fallback

@@ -7,14 +7,23 @@ import json
 from . import FleetError
 
 
-def open_session(*, mode: str = "peer", listen=(), connect=(), multicast_scouting: bool = False,
-                 zenoh_config: str = ""):
-    """A zenoh session. Multicast scouting is off unless asked for: peers find each other through the
-    listed endpoints (and zenoh's gossip over them), so a test or a lab network sees only what it names."""
+def _zenoh():
     try:
         import zenoh
     except ImportError:
         raise FleetError("the fleet link needs eclipse-zenoh: pip install 'spiderbot_rt[fleet]'") from None
+    return zenoh
+
+
+def make_config(*, mode: str = "peer", listen=(), connect=(), multicast_scouting: bool = False,
+                zenoh_config: str = "", keep_trying: bool = False):
+    """The zenoh.Config, checked here so that a bad endpoint or config file fails before anything opens.
+
+    Multicast scouting is off unless asked for: peers find each other through the listed endpoints (and
+    zenoh's gossip over them), so a test or a lab network sees only what it names. ``keep_trying``: keep
+    reconnecting after a lost link, and in peer mode start even when no endpoint answers yet. (A zenoh
+    client cannot open without its router: the robot's link retries the open in its own thread.)"""
+    zenoh = _zenoh()
     try:
         cfg = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
         cfg.insert_json5("mode", json.dumps(mode))
@@ -22,12 +31,31 @@ def open_session(*, mode: str = "peer", listen=(), connect=(), multicast_scoutin
             cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
         if connect:
             cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+            if keep_trying:
+                cfg.insert_json5("connect/retry", json.dumps(
+                    {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}))
+                if mode == "peer":
+                    cfg.insert_json5("connect/exit_on_failure", "false")
+                    cfg.insert_json5("connect/timeout_ms", "-1")
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        return cfg
+    except (zenoh.ZError, ValueError, OSError) as e:
+        raise FleetError(f"zenoh config: {str(e).split('  at ')[0]}") from None
+
+
+def open_session(**options):
+    """A zenoh session (``options``: those of ``make_config``)."""
+    zenoh = _zenoh()
+    cfg = make_config(**options)
+    try:
         return zenoh.open(cfg)
     except zenoh.ZError as e:
-        raise FleetError(f"zenoh: {e}") from None
+        raise FleetError(f"zenoh: {str(e).split('  at ')[0]}") from None
 
 
-def from_config(fleet_cfg):
-    return open_session(mode=fleet_cfg.mode, listen=fleet_cfg.listen, connect=fleet_cfg.connect,
-                        multicast_scouting=fleet_cfg.multicast_scouting, zenoh_config=fleet_cfg.zenoh_config)
+def from_config(fleet_cfg, check_only: bool = False):
+    """The robot's session from its ``fleet`` section (``check_only``: just validate it)."""
+    options = dict(mode=fleet_cfg.mode, listen=fleet_cfg.listen, connect=fleet_cfg.connect,
+                   multicast_scouting=fleet_cfg.multicast_scouting, zenoh_config=fleet_cfg.zenoh_config,
+                   keep_trying=True)
+    return make_config(**options) if check_only else open_session(**options)

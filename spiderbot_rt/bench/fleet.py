@@ -1,0 +1,269 @@
+"""``bench fleet``: what the fleet link costs a robot, and how fast a fleet e-stop lands.
+
+Two measurements, the way a user runs the program:
+
+* e-stop latency: N simulated robots (``spiderbot-rt run --sim`` processes, UDP teleop off, fleet on)
+  behind one zenoh router on loopback; one signed e-stop on ``spiderbot/fleet/cmd``; per robot, the time
+  from the put to the start of the tick in which its loop latched ESTOP (the robot's own tick wall clock,
+  same machine so the same clock), then a reset and the next trial.
+* CPU per tick: one ``FleetLink`` in this process fed a realistic TickRecord stream at the loop's rate,
+  publishing through the same router to a subscriber, against the same stream with no link; the
+  difference in process CPU (zenoh's own threads included) divided by the ticks.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import yaml
+
+from .common import machine, pct
+
+PY = [sys.executable, "-m", "spiderbot_rt.cli"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def write_key(directory: str) -> str:
+    path = os.path.join(directory, "teleop.key")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(os.urandom(24).hex())
+    return path
+
+
+def robot_config(base_path: str, directory: str, name: str, endpoint: str, key_file: str,
+                 overrides: dict | None = None) -> str:
+    """A copy of ``base_path`` as robot ``name`` on the fleet at ``endpoint`` (client of a router);
+    ``overrides``: {section: {key: value}} on top."""
+    with open(base_path) as f:
+        doc = yaml.safe_load(f)
+    for section, values in (overrides or {}).items():
+        doc.setdefault(section, {}).update(values)
+    doc["robot"] = name
+    doc["calibration_file"] = ""
+    doc.setdefault("teleop", {})["key_file"] = key_file
+    doc["fleet"] = {"enabled": True, "mode": "client", "connect": [endpoint], **doc.get("fleet", {})}
+    path = os.path.join(directory, f"{name}.yaml")
+    with open(path, "w") as f:
+        yaml.safe_dump(doc, f)
+    return path
+
+
+class SimFleet:
+    """A zenoh router and N ``run --sim`` robots (fleet on, UDP teleop off), as subprocesses."""
+
+    def __init__(self, n: int, base_config: str, directory: str | None = None, duration: float = 120,
+                 names=None, overrides: dict | None = None):
+        self._tmp = None if directory else tempfile.TemporaryDirectory(prefix="spiderbot-fleet-")
+        self.dir = directory or self._tmp.name
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.key_file = write_key(self.dir)
+        self.names = list(names or (f"r{i}" for i in range(n)))
+        self.configs = {nm: robot_config(base_config, self.dir, nm, self.endpoint, self.key_file, overrides)
+                        for nm in self.names}
+        self.duration = duration
+        self.router = None
+        self.robots: dict[str, subprocess.Popen] = {}
+
+    def start(self) -> "SimFleet":
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.router = subprocess.Popen(PY + ["fleet", "router", "--listen", self.endpoint],
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        for nm in self.names:
+            log = open(os.path.join(self.dir, f"{nm}.log"), "w")
+            self.robots[nm] = subprocess.Popen(
+                PY + ["run", "--sim", "--config", self.configs[nm], "--no-log", "--no-teleop", "--quiet",
+                      "--duration", str(self.duration)], stdout=log, stderr=subprocess.STDOUT, env=env)
+            log.close()
+        return self
+
+    def wait_router(self, timeout: float = 20.0) -> None:
+        host, port = self.endpoint.split("/")[1].rsplit(":", 1)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                socket.create_connection((host, int(port)), 0.2).close()
+                return
+            except OSError:
+                if self.router.poll() is not None:
+                    break
+                time.sleep(0.1)
+        raise RuntimeError(f"the zenoh router on {self.endpoint} did not come up")
+
+    def log(self, name: str) -> str:
+        with open(os.path.join(self.dir, f"{name}.log")) as f:
+            return f.read()
+
+    def kill(self, name: str) -> None:
+        self.robots[name].send_signal(signal.SIGKILL)
+        self.robots[name].wait(5)
+
+    def session(self):
+        from ..fleet.session import open_session
+        self.wait_router()
+        return open_session(mode="client", connect=[self.endpoint])
+
+    def key(self) -> bytes:
+        from ..teleop.wire import load_key
+        return load_key(self.key_file)
+
+    def stop(self) -> None:
+        for p in self.robots.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 10  # shutdown_s is 2 s; an overloaded machine gets some slack
+        for p in self.robots.values():
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        if self.router and self.router.poll() is None:
+            self.router.send_signal(signal.SIGTERM)
+            try:
+                self.router.wait(5)
+            except subprocess.TimeoutExpired:
+                self.router.kill()
+                self.router.wait()
+        if self._tmp:
+            self._tmp.cleanup()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def estop_and_wait(view, commander, names, timeout: float = 2.0) -> dict[str, float]:
+    """One signed fleet-wide e-stop; per robot the ms until its loop latched ESTOP (its tick wall clock)."""
+    t0 = time.time_ns()
+    commander.send(None, estop=True, mode="stand")
+
+    def latched(v):
+        return {ev["robot"]: (ev["wall_ns"] - t0) / 1e6 for _, ev in list(v.events)
+                if ev.get("new") == "ESTOP" and ev.get("wall_ns", 0) >= t0}
+    view.wait(lambda v: set(names) <= latched(v).keys(), timeout)
+    return latched(view)
+
+
+def wait_states(view, names, states, timeout: float) -> bool:
+    return view.wait(lambda v: all(v.status.get(n, ({},))[0].get("state") in states
+                                   and n in v.alive for n in names), timeout)
+
+
+def run_estop(n: int, trials: int, base_config: str) -> dict:
+    from ..fleet.client import Commander, FleetView
+    lat: list[float] = []
+    missed = 0
+    with SimFleet(n, base_config) as fleet:
+        s = fleet.session()
+        try:
+            view = FleetView(s)
+            cmd = Commander(s, fleet.key(), sender="bench")
+            if not wait_states(view, fleet.names, ("RUNNING", "STAND"), 90):
+                raise RuntimeError("the simulated robots did not all come up: " +
+                                   ", ".join(f"{k}={v[0].get('state')}" for k, v in view.status.items()))
+            for _ in range(trials):
+                got = estop_and_wait(view, cmd, fleet.names)
+                lat += list(got.values())
+                missed += len(set(fleet.names) - got.keys())
+                cmd.send(None, reset=True, mode="stand")
+                wait_states(view, fleet.names, ("RUNNING", "STAND"), 30)
+            view.close()
+        finally:
+            s.close()
+    return {"robots": n, "trials": trials, "samples": len(lat), "missed": missed,
+            "estop_ms_p50": pct(lat, 50), "estop_ms_p99": pct(lat, 99), "estop_ms_max": max(lat, default=None)}
+
+
+def run_cpu(seconds: float, rate_hz: float = 50.0) -> dict:
+    """The link's CPU per tick: the same record stream with and without a FleetLink (and an operator
+    subscribed to everything it publishes, through a router process)."""
+    from ..control.loop import Command
+    from ..control.record import SessionInfo, TickRecord
+    from ..fleet.link import FleetLink
+    from ..fleet.session import open_session
+    from ..robot.hardware import RobotState
+
+    n = 12
+    period = 1.0 / rate_hz
+
+    def records(count):
+        for i in range(count):
+            z = np.zeros(n)
+            yield TickRecord(i, 0, time.monotonic_ns(), time.time_ns(), "RUNNING", True, (), (), None,
+                             RobotState(0, z + 0.01 * i, z, z, z.astype(bool), z.astype(int)), 8.1,
+                             Command(0.1, 0, 0, source="bench"), np.zeros(40, np.float32),
+                             np.zeros(n, np.float32), z, z, {}, 100_000, 0)
+
+    def stream(observer):
+        count = int(seconds * rate_hz)
+        c0 = time.process_time_ns()
+        tick_ns = 0
+        nxt = time.monotonic()
+        for rec in records(count):
+            if observer is not None:
+                t = time.perf_counter_ns()
+                observer.on_tick(rec)
+                tick_ns += time.perf_counter_ns() - t
+            nxt += period
+            time.sleep(max(0.0, nxt - time.monotonic()))
+        return time.process_time_ns() - c0, tick_ns, count
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(PY + ["fleet", "router", "--listen", endpoint], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    # an operator in its own process, subscribed to every robot's status/events (what `fleet status` does)
+    operator = subprocess.Popen(PY + ["fleet", "--mode", "client", "--connect", endpoint, "status", "--watch",
+                                      "--json"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2.0)
+        base_cpu, _, count = stream(None)
+        robot = open_session(mode="client", connect=[endpoint])
+        link = FleetLink(robot, "bench", status_hz=5.0, tick_hz=10.0).start()
+        link.on_start(SessionInfo("bench", (), rate_hz, {}, {}, "", "", True, "bench"))
+        time.sleep(0.5)
+        link_cpu, on_tick_ns, _ = stream(link)
+        published = dict(link.published)
+        link.close()
+        robot.close()
+    finally:
+        for p in (operator, router):
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    return {"ticks": count, "rate_hz": rate_hz, "published": published,
+            "cpu_us_per_tick": (link_cpu - base_cpu) / count / 1e3, "on_tick_us_mean": on_tick_ns / count / 1e3}
+
+
+def run(base_config: str, robots: int = 8, trials: int = 5, seconds: float = 10.0) -> dict:
+    return {"machine": machine(), "load_1min": os.getloadavg()[0], "cpu": run_cpu(seconds),
+            "estop": run_estop(robots, trials, base_config)}
+
+
+def report(r: dict) -> str:
+    c, e = r["cpu"], r["estop"]
+    return "\n".join([
+        f"machine: {r['machine']}; 1-min load at start {r['load_1min']:.2f}",
+        f"fleet link CPU: {c['cpu_us_per_tick']:.1f} us per robot per tick at {c['rate_hz']:.0f} Hz, "
+        f"zenoh's threads included (published {c['published']})",
+        f"  on the loop's thread (on_tick): {c['on_tick_us_mean']:.2f} us mean",
+        f"fleet e-stop across {e['robots']} robots x {e['trials']} trials: p50 {e['estop_ms_p50']:.1f} ms, "
+        f"p99 {e['estop_ms_p99']:.1f} ms, max {e['estop_ms_max']:.1f} ms, missed {e['missed']}",
+        "  (put -> start of the tick that latched ESTOP, robot's wall clock; includes up to one 20 ms tick)",
+    ])

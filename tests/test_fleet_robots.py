@@ -1,0 +1,130 @@
+"""The must-show fleet scenario: 8 simulated robots (`run --sim` processes, each its own name and config,
+UDP teleop off, fleet on over loopback behind one zenoh router), commanded over the fleet.
+
+Motion is judged from the servos' measured present positions (read over the simulated bus and published
+in the decimated tick records), not from the command the daemon believes it follows.
+"""
+
+import json
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+pytest.importorskip("zenoh")
+
+from conftest import CONFIG  # noqa: E402
+from spiderbot_rt.bench.fleet import SimFleet, estop_and_wait, wait_states  # noqa: E402
+from spiderbot_rt.cli import main  # noqa: E402
+from spiderbot_rt.fleet import name_of  # noqa: E402
+from spiderbot_rt.fleet.client import Commander, FleetView  # noqa: E402
+
+N = 8
+# 8 daemons on a 2-core CI machine: 25 Hz instead of 50 and a tolerant overrun limit, so that load does
+# not fault the robots (the e-stop bound below then includes up to one 40 ms tick). `bench fleet` runs
+# them at the shipped 50 Hz.
+LIGHT = {"control": {"rate_hz": 25.0}, "safety": {"overrun_limit": 1000}}
+
+
+class Positions:
+    """Every robot's measured joint positions from its tick records, with receive times."""
+
+    def __init__(self, session):
+        self.samples: dict[str, list[tuple[float, np.ndarray]]] = {}
+        self.sub = session.declare_subscriber("spiderbot/*/tick", self._on)
+
+    def _on(self, sample):
+        rec = json.loads(sample.payload.to_bytes())
+        if rec.get("position"):
+            self.samples.setdefault(name_of(sample.key_expr), []).append(
+                (time.monotonic(), np.array(rec["position"])))
+
+    def motion(self, name: str, since: float) -> float:
+        """Largest peak-to-peak joint excursion (rad) since ``since``."""
+        p = [q for t, q in self.samples.get(name, []) if t >= since]
+        return float(np.max(np.ptp(np.array(p), axis=0))) if len(p) > 2 else float("nan")
+
+
+def walk(cmd, robots, seconds, **fields):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        cmd.send(robots, mode="walk", **fields)
+        time.sleep(0.04)
+
+
+def test_eight_robots_status_commands_estop_and_liveliness(tmp_path):
+    with SimFleet(N, CONFIG, str(tmp_path), duration=90, overrides=LIGHT) as fleet:
+        s = fleet.session()
+        try:
+            view, pos = FleetView(s), Positions(s)
+            cmd = Commander(s, fleet.key(), sender="test-operator")
+            names = fleet.names
+            assert wait_states(view, names, ("RUNNING", "STAND"), 60), \
+                {n: view.status.get(n, ({},))[0].get("state") for n in names}
+
+            # all 8 in `fleet status`, as a user runs it
+            r = CliRunner().invoke(main, ["fleet", "--mode", "client", "--connect", fleet.endpoint, "status",
+                                          "--json", "--expect", str(N), "--wait", "10"])
+            assert r.exit_code == 0, r.output
+            rows = json.loads(r.output)
+            assert sorted(row["robot"] for row in rows if row["alive"]) == sorted(names)
+            assert all(row["rate_hz"] and row["battery_v"] for row in rows)
+
+            # everyone stands (the fixed fallback walks on the spot), then only r0 and r1 walk
+            cmd.send(None, mode="stand")
+            assert wait_states(view, names, ("STAND",), 10), {n: view.status[n][0] for n in names}
+            t_walk = time.monotonic()
+            walk(cmd, ["r0", "r1"], 3.0, vx=0.3)
+            moving = {n: pos.motion(n, t_walk + 1.0) for n in names}
+            for n in names:
+                st = view.status[n][0]
+                if n in ("r0", "r1"):
+                    assert st["state"] == "RUNNING" and st["command"]["source"].endswith("test-operator"), st
+                    assert moving[n] > 0.05, moving
+                else:
+                    assert st["state"] == "STAND", (n, st)
+                    assert moving[n] < 0.01, moving
+
+            # unsigned and replayed commands: no effect on a standing robot's servos
+            time.sleep(1.0)  # r0/r1 go stale -> STAND (the deadman)
+            assert wait_states(view, names, ("STAND",), 5)
+            replay = cmd.payload(mode="walk", vx=0.3)
+            s.put("spiderbot/r2/cmd", replay)          # accepted once: r2 starts walking ...
+            unsigned = Commander(s, None, sender="intruder")
+            t_bad = time.monotonic()
+            for _ in range(40):
+                s.put("spiderbot/r2/cmd", replay)      # ... a replay of the same bytes does not keep it going
+                unsigned.send(["r3"], mode="walk", vx=0.3)
+                time.sleep(0.04)
+            time.sleep(1.0)
+            assert view.status["r3"][0]["state"] == "STAND"
+            assert pos.motion("r3", t_bad) < 0.01
+            assert view.status["r2"][0]["state"] == "STAND"   # stood again: the replays were not fresh commands
+            acks = [a for _, a in view.acks if a["on"] in ("spiderbot/r2/cmd", "spiderbot/r3/cmd")]
+            assert len(acks) == 81                                   # every datagram was answered ...
+            assert sum(a["accepted"] for a in acks if a["robot"] == "r2") == 1   # ... one accepted
+            assert not any(a["accepted"] for a in acks if a["robot"] == "r3")
+            assert "bad_hmac" not in fleet.log("r3") and "Traceback" not in fleet.log("r3")
+
+            # a fleet e-stop: every robot latches within 100 ms (put -> the tick that latched, robot clock)
+            latched = estop_and_wait(view, cmd, names)
+            print(f"fleet e-stop latency ms: {sorted(round(v, 1) for v in latched.values())}")
+            assert set(latched) == set(names)
+            assert max(latched.values()) < 100, latched
+            walk(cmd, ["r0"], 0.5, vx=0.3)              # latched: a walk command does not release it
+            assert wait_states(view, names, ("ESTOP",), 2)
+            assert all(view.status[n][0]["torque_on"] is False for n in names)
+
+            # a killed robot disappears within the liveliness timeout (zenoh lease, 10 s by default)
+            t_kill = time.monotonic()
+            fleet.kill("r7")
+            assert view.wait(lambda v: "r7" not in v.alive, 10)
+            print(f"killed robot gone after {time.monotonic() - t_kill:.2f} s")
+            r = CliRunner().invoke(main, ["fleet", "--mode", "client", "--connect", fleet.endpoint, "status",
+                                          "--json", "--wait", "0.5"])
+            alive = {row["robot"] for row in json.loads(r.output) if row["alive"]}
+            assert alive == set(names) - {"r7"}
+            view.close()
+        finally:
+            s.close()
