@@ -1,0 +1,237 @@
+"""The fleet link in one process over loopback zenoh: config, the command gate (the same cases as the
+teleop tests, through zenoh into the teleop server's own validation), status/tick/event records from
+hand-built TickRecords, the fleet CLI's errors, and `fleet record`."""
+
+import dataclasses
+import json
+import os
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+pytest.importorskip("zenoh")
+
+from conftest import CONFIG  # noqa: E402
+from spiderbot_rt.bench.fleet import free_port, write_key  # noqa: E402
+from spiderbot_rt.cli import main  # noqa: E402
+from spiderbot_rt.control.loop import Command, FixedCommand  # noqa: E402
+from spiderbot_rt.control.record import SessionInfo, TickRecord, TransitionRecord  # noqa: E402
+from spiderbot_rt.fleet.client import Commander, FleetView  # noqa: E402
+from spiderbot_rt.fleet.gate import TeleopGate, validation_only_server  # noqa: E402
+from spiderbot_rt.fleet.link import FleetLink, attach  # noqa: E402
+from spiderbot_rt.fleet.session import open_session  # noqa: E402
+from spiderbot_rt.robot.config import load_config  # noqa: E402
+from spiderbot_rt.robot.hardware import RobotState  # noqa: E402
+from spiderbot_rt.teleop.wire import load_key  # noqa: E402
+from spiderbot_rt.yamlsrc import ConfigError  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def router():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    r = open_session(mode="router", listen=[endpoint])
+    yield endpoint
+    r.close()
+
+
+@pytest.fixture
+def sessions(router):
+    opened = []
+
+    def make():
+        s = open_session(mode="client", connect=[router])
+        opened.append(s)
+        return s
+    yield make
+    for s in opened:
+        s.close()
+
+
+class ManualClock:
+    def __init__(self):
+        self.t = 1_000_000_000
+
+    def __call__(self):
+        return self.t
+
+
+def _config_text(extra: str, robot: str = "spiderbot") -> str:
+    with open(CONFIG) as f:
+        text = f.read()
+    return text.replace("robot: spiderbot", f"robot: {robot}") + "\n" + extra
+
+
+def test_fleet_config_defaults_to_off_and_to_the_robot_name():
+    cfg = load_config(CONFIG, _config_text("", robot="rover_3"))
+    assert cfg.fleet.enabled is False and cfg.fleet.name == "rover_3" and cfg.fleet.mode == "peer"
+    cfg = load_config(CONFIG, _config_text("fleet: {enabled: true, name: r9, mode: client, "
+                                           "connect: [tcp/10.0.0.1:7447]}"))
+    assert cfg.fleet.name == "r9" and cfg.fleet.connect == ("tcp/10.0.0.1:7447",)
+
+
+@pytest.mark.parametrize("extra, key", [
+    ("fleet: {name: 'a/b'}", "fleet.name"),
+    ("fleet: {name: fleet}", "fleet.name"),
+    ("fleet: {mode: router}", "fleet.mode"),
+    ("fleet: {connect: tcp}", "fleet.connect"),
+    ("fleet: {status_hz: 0}", "fleet.status_hz"),
+    ("fleet: {enabeld: true}", "fleet.enabeld"),
+])
+def test_bad_fleet_config_is_one_located_line(extra, key):
+    with pytest.raises(ConfigError) as e:
+        load_config(CONFIG, _config_text(extra))
+    assert e.value.key == key and e.value.line
+
+
+@pytest.fixture
+def gated(tmp_path, sessions, config):
+    """A robot-side link with a validation-only teleop server, and an operator."""
+    key_file = write_key(str(tmp_path))
+    clock = ManualClock()
+    teleop = dataclasses.replace(config.teleop, key_file=key_file)
+    server = validation_only_server(teleop, 0.5, fallback=FixedCommand(Command(source="cli")),
+                                    clock_ns=clock).start()
+    link = FleetLink(sessions(), "a", TeleopGate(server)).start()
+    op = sessions()
+    view = FleetView(op)
+    assert view.wait(lambda v: "a" in v.alive, 5)
+    yield server, clock, Commander(op, load_key(key_file), sender="op"), op, view, tmp_path
+    view.close()
+    link.close()
+    server.stop()
+
+
+def _acked(view, n, timeout=3.0):
+    assert view.wait(lambda v: len(v.acks) >= n, timeout), list(view.acks)
+    return view.acks[n - 1][1]["accepted"]
+
+
+def test_fleet_commands_get_exactly_the_teleop_checks(gated):
+    server, clock, cmd, op, view, tmp_path = gated
+    cmd.send(["a"], vx=0.2)
+    assert _acked(view, 1)
+    c = server.latest(clock.t)
+    assert c.fresh and c.vx == pytest.approx(0.2) and c.source.endswith("op")
+
+    replay = cmd.payload(vx=0.4)
+    op.put("spiderbot/a/cmd", replay)
+    assert _acked(view, 2)
+    op.put("spiderbot/a/cmd", replay)                    # the same bytes again
+    assert not _acked(view, 3) and server.rejects["duplicate_seq"] == 1
+    cmd.seq -= 5
+    cmd.send(["a"], vx=0.1)                               # an older sequence number
+    assert not _acked(view, 4) and server.rejects["old_seq"] == 1
+    cmd.seq += 10
+
+    Commander(op, None, sender="op").send(["a"], vx=0.3)                 # unsigned
+    assert not _acked(view, 5) and server.rejects["unauthenticated"] == 1
+    Commander(op, b"some-other-key-0123456789", sender="op").send(["a"], vx=0.3)   # wrong key
+    assert not _acked(view, 6) and server.rejects["bad_hmac"] == 1
+    op.put("spiderbot/a/cmd", b"\xff not json")
+    assert not _acked(view, 7)
+    assert server.latest(clock.t).vx == pytest.approx(0.4)  # none of those changed the command
+
+    # the deadman: no fresh command for longer than the timeout reads as stale, zero velocity
+    clock.t += 600_000_000
+    c = server.latest(clock.t)
+    assert not c.fresh and c.vx == 0.0 and c.mode == "stand"
+
+
+def test_fleet_estop_latches_until_a_reset_on_either_key(gated):
+    server, clock, cmd, op, view, _ = gated
+    cmd.send(None, estop=True)                            # spiderbot/fleet/cmd
+    assert _acked(view, 1) and server.latest(clock.t).estop
+    cmd.send(["a"], vx=0.2)
+    assert _acked(view, 2) and server.latest(clock.t).estop  # a walk command does not release it
+    cmd.send(["a"], reset=True, mode="stand")
+    assert _acked(view, 3) and not server.latest(clock.t).estop
+
+
+def _record(tick, state="RUNNING", transitions=(), faults=()):
+    z = np.zeros(12)
+    return TickRecord(tick, tick * 20_000_000, tick * 20_000_000, time.time_ns(), state, True, faults,
+                      transitions, None, RobotState(0, z + 0.1, z, z, z.astype(bool), z.astype(int)), 7.9,
+                      Command(0.1, 0, 0, source="udp:op", sequence=3), None, None, None, None, {}, 0, 0)
+
+
+def test_status_ticks_and_events_come_from_the_records(sessions):
+    clock = ManualClock()
+    link = FleetLink(sessions(), "b", status_hz=20, tick_hz=20, clock_ns=clock).start()
+    view = FleetView(sessions())
+    ticks = []
+    view.session.declare_subscriber("spiderbot/b/tick", lambda s: ticks.append(json.loads(s.payload.to_bytes())))
+    try:
+        link.on_start(SessionInfo("b", (), 50.0, {}, {}, "p.onnx", "abc", True, "9.9"))
+        link.on_tick(_record(0))
+        clock.t += 10**9
+        link.on_tick(_record(50, "ESTOP", (TransitionRecord(50, 0, "RUNNING", "ESTOP", "e-stop from udp:op"),),
+                             ("e-stop from udp:op",)))
+        assert view.wait(lambda v: any(e["new"] == "ESTOP" for _, e in v.events), 3)
+        assert view.wait(lambda v: v.status.get("b", ({},))[0].get("state") == "ESTOP", 3)
+        st = view.status["b"][0]
+        assert st["faults"] == ["e-stop from udp:op"] and st["battery_v"] == 7.9
+        assert st["software_version"] == "9.9" and st["policy_sha256"] == "abc"
+        assert st["command"]["source"] == "udp:op" and st["position"] == [0.1] * 12
+        assert view.wait(lambda v: ticks, 3) and ticks[-1]["position"] == [0.1] * 12
+        row = view.rows()[0]
+        assert row["robot"] == "b" and row["alive"] and row["state"] == "ESTOP"
+    finally:
+        link.close()
+    assert view.wait(lambda v: "b" not in v.alive, 3)  # the token goes with the link
+    assert view.rows()[0]["alive"] is False
+    view.close()
+
+
+def test_on_tick_only_stores_a_reference(sessions):
+    link = FleetLink(sessions(), "c")  # not started: nothing publishes
+    rec = _record(1)
+    t0 = time.perf_counter()
+    for _ in range(1000):
+        link.on_tick(rec)
+    assert link._latest is rec and not link.published
+    assert time.perf_counter() - t0 < 0.5  # no I/O on the loop's thread (generous for a loaded machine)
+    link.close()
+
+
+def test_without_a_teleop_key_the_link_accepts_no_commands(router, sessions, config, caplog):
+    cfg = dataclasses.replace(config, fleet=dataclasses.replace(config.fleet, enabled=True, name="d",
+                                                                mode="client", connect=(router,)))
+    link, commands = attach(cfg, None, FixedCommand(), time.monotonic_ns)
+    try:
+        assert link.gate is None and isinstance(commands, FixedCommand)
+        assert "NOT accepted" in caplog.text
+        view = FleetView(sessions())
+        assert view.wait(lambda v: "d" in v.alive, 5)  # the link opened in its own thread
+        Commander(view.session, None).send(["d"], vx=0.3)
+        time.sleep(0.3)
+        assert not view.acks
+        view.close()
+    finally:
+        link.close()
+
+
+def test_cli_errors_are_one_line(router):
+    r = CliRunner().invoke(main, ["fleet", "send", "--robots", "a", "--all"])
+    assert r.exit_code == 2 and "--robots a,b or --all" in r.output
+    r = CliRunner().invoke(main, ["fleet", "--connect", f"tcp/127.0.0.1:{free_port()}", "status"])
+    assert r.exit_code == 2 and r.output.startswith("error: zenoh") and "Traceback" not in r.output
+    r = CliRunner().invoke(main, ["fleet", "--connect", "nonsense", "status"])
+    assert r.exit_code == 2 and r.output.startswith("error: zenoh")
+
+
+def test_fleet_record_writes_every_robot_into_one_mcap(router, sessions, tmp_path):
+    from mcap.reader import make_reader
+    links = [FleetLink(sessions(), n, status_hz=20).start() for n in ("e", "f")]
+    for ln in links:
+        ln.on_tick(_record(1))
+    r = CliRunner().invoke(main, ["fleet", "--connect", router, "record", str(tmp_path), "--duration", "1.0"])
+    for ln in links:
+        ln.close()
+    assert r.exit_code == 0, r.output
+    path = r.output.split(":")[0]
+    with open(path, "rb") as f:
+        topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
+    assert {"/e/status", "/f/status", "/e/alive", "/f/alive"} <= topics
+    assert os.path.dirname(path) == str(tmp_path)
