@@ -103,6 +103,8 @@ class SimFleet:
         raise RuntimeError(f"the zenoh router on {self.endpoint} did not come up")
 
     def log(self, name: str) -> str:
+        if not os.path.isdir(self.dir):
+            return ""
         with open(os.path.join(self.dir, f"{name}.log")) as f:
             return f.read()
 
@@ -137,14 +139,14 @@ class SimFleet:
             except subprocess.TimeoutExpired:
                 self.router.kill()
                 self.router.wait()
-        if self._tmp:
-            self._tmp.cleanup()
 
     def __enter__(self):
         return self.start()
 
     def __exit__(self, *exc):
         self.stop()
+        if self._tmp:
+            self._tmp.cleanup()
 
 
 def estop_and_wait(view, commander, names, timeout: float = 2.0) -> dict[str, float]:
@@ -159,16 +161,29 @@ def estop_and_wait(view, commander, names, timeout: float = 2.0) -> dict[str, fl
     return latched(view)
 
 
+def wait_transitions(view, names, states, since_ns: int, timeout: float) -> bool:
+    """Until every robot has reported a transition into one of ``states`` after ``since_ns``."""
+    def done(v):
+        got = {ev["robot"] for _, ev in list(v.events) if ev.get("new") in states and ev.get("wall_ns", 0) >= since_ns}
+        return set(names) <= got
+    return view.wait(done, timeout)
+
+
 def wait_states(view, names, states, timeout: float) -> bool:
     return view.wait(lambda v: all(v.status.get(n, ({},))[0].get("state") in states
                                    and n in v.alive for n in names), timeout)
 
 
-def run_estop(n: int, trials: int, base_config: str) -> dict:
+def run_estop(n: int, trials: int, base_config: str, rate_hz: float = 50.0) -> dict:
+    """``rate_hz``: the robots' loop rate. The overrun limit is raised so that an overloaded machine does
+    not fault the robots mid-benchmark; the overruns are counted from the daemons' summaries instead."""
+    import re
     from ..fleet.client import Commander, FleetView
     lat: list[float] = []
     missed = 0
-    with SimFleet(n, base_config) as fleet:
+    overrides = {"control": {"rate_hz": rate_hz}, "safety": {"overrun_limit": 100000}}
+    fleet = SimFleet(n, base_config, overrides=overrides)
+    with fleet:
         s = fleet.session()
         try:
             view = FleetView(s)
@@ -180,12 +195,21 @@ def run_estop(n: int, trials: int, base_config: str) -> dict:
                 got = estop_and_wait(view, cmd, fleet.names)
                 lat += list(got.values())
                 missed += len(set(fleet.names) - got.keys())
+                t_reset = time.time_ns()
                 cmd.send(None, reset=True, mode="stand")
-                wait_states(view, fleet.names, ("RUNNING", "STAND"), 30)
+                if not wait_transitions(view, fleet.names, ("RUNNING", "STAND"), t_reset, 30):
+                    raise RuntimeError("the robots did not stand up again after a reset")
             view.close()
         finally:
             s.close()
-    return {"robots": n, "trials": trials, "samples": len(lat), "missed": missed,
+        fleet.stop()
+        ticks = overruns = 0
+        for nm in fleet.names:
+            m = re.search(r"after (\d+) ticks .*overruns (\d+)", fleet.log(nm))
+            if m:
+                ticks, overruns = ticks + int(m.group(1)), overruns + int(m.group(2))
+    return {"robots": n, "rate_hz": rate_hz, "trials": trials, "samples": len(lat), "missed": missed,
+            "robot_ticks": ticks, "robot_overruns": overruns,
             "estop_ms_p50": pct(lat, 50), "estop_ms_p99": pct(lat, 99), "estop_ms_max": max(lat, default=None)}
 
 
@@ -251,9 +275,10 @@ def run_cpu(seconds: float, rate_hz: float = 50.0) -> dict:
             "cpu_us_per_tick": (link_cpu - base_cpu) / count / 1e3, "on_tick_us_mean": on_tick_ns / count / 1e3}
 
 
-def run(base_config: str, robots: int = 8, trials: int = 5, seconds: float = 10.0) -> dict:
+def run(base_config: str, robots: int = 8, trials: int = 5, seconds: float = 10.0,
+        rate_hz: float = 50.0) -> dict:
     return {"machine": machine(), "load_1min": os.getloadavg()[0], "cpu": run_cpu(seconds),
-            "estop": run_estop(robots, trials, base_config)}
+            "estop": run_estop(robots, trials, base_config, rate_hz)}
 
 
 def report(r: dict) -> str:
@@ -263,7 +288,9 @@ def report(r: dict) -> str:
         f"fleet link CPU: {c['cpu_us_per_tick']:.1f} us per robot per tick at {c['rate_hz']:.0f} Hz, "
         f"zenoh's threads included (published {c['published']})",
         f"  on the loop's thread (on_tick): {c['on_tick_us_mean']:.2f} us mean",
-        f"fleet e-stop across {e['robots']} robots x {e['trials']} trials: p50 {e['estop_ms_p50']:.1f} ms, "
-        f"p99 {e['estop_ms_p99']:.1f} ms, max {e['estop_ms_max']:.1f} ms, missed {e['missed']}",
-        "  (put -> start of the tick that latched ESTOP, robot's wall clock; includes up to one 20 ms tick)",
+        f"fleet e-stop across {e['robots']} robots at {e['rate_hz']:.0f} Hz x {e['trials']} trials: "
+        f"p50 {e['estop_ms_p50']:.1f} ms, p99 {e['estop_ms_p99']:.1f} ms, max {e['estop_ms_max']:.1f} ms, "
+        f"missed {e['missed']}",
+        "  (put -> the latching tick's wall_ns, robot's clock = this machine's; includes up to one tick)",
+        f"  robots' loops: {e['robot_overruns']} overruns in {e['robot_ticks']} ticks (the machine's load)",
     ])
