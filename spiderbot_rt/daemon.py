@@ -13,7 +13,11 @@ log = logging.getLogger("spiderbot")
 
 
 def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
-        fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None, fleet=True) -> dict:
+        fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None, inject=None,
+        latch_file=None, fleet=True) -> dict:
+    """Run the daemon. ``status`` is a TickObserver for the terminal's status line; ``inject`` a fault
+    scenario for the simulator (``sim.scenario``). The summary's ``ended`` says how the run ended
+    (clean, fault, estop) and ``control.loop.EXIT_CODES`` maps it to the process exit code."""
     # on a terminal the live status line is redrawn in place: each log line first clears it
     prefix = "\r\x1b[K" if sys.stderr.isatty() else ""
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
@@ -47,25 +51,18 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     crashed = False
     try:
         rt = runtime.build(config, sim=sim, clock=clock, policy_path=policy_path, commands=commands,
-                           recorder=recorder, notifier=notifier)
-        if server:
-            server.status_source = rt.loop
+                           recorder=recorder, notifier=notifier, observers=[server, status, link],
+                           latch_file=latch_file)
+        if inject:
+            from .sim.scenario import apply as apply_scenario
+            apply_scenario(rt, inject)
         if recorder:
             recorder.start(rt)
         for w in setup_realtime(config.control.realtime_priority, config.control.cpu_affinity,
                                 config.control.lock_memory and not sim):
             log.warning("%s", w)
         install_signal_handlers(rt.loop)
-        last = [0]
-        feed = _interim_records(link, sim) if link else None
-
-        def on_tick(loop):
-            if feed:
-                feed(loop)
-            if status and loop.tick - last[0] >= 25:
-                last[0] = loop.tick
-                status(loop)
-        rt.loop.run(duration, on_tick)
+        rt.loop.run(duration)
     except Exception:
         crashed = True
         log.exception("the control loop crashed; torque is off")
@@ -76,38 +73,12 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         if recorder:
             summary["log"] = recorder.close()
         if link:
-            link.on_stop(summary)
             link.close()
         if server:
             server.stop()
         if rt:
             rt.close()
     return summary
-
-
-def _interim_records(observer, sim):
-    """INTERIM, until the loop emits TickRecords itself (the lead's wiring): build a record per tick from
-    the loop here, in the composition root, so the fleet edge only ever sees records."""
-    import time
-
-    from . import __version__ as version
-    from .control.record import SessionInfo, TickRecord, TransitionRecord
-    seen = [0, False]
-
-    def feed(loop):
-        if not seen[1]:
-            seen[1] = True
-            observer.on_start(SessionInfo(loop.cfg.fleet.name, tuple(loop.robot.names),
-                                          1e9 / loop.period_ns, {}, {}, "", "", sim, version))
-        new = loop.transitions[seen[0]:]
-        seen[0] = len(loop.transitions)
-        observer.on_tick(TickRecord(
-            loop.tick, 0, loop.clock.now_ns(), time.time_ns(), loop.state.value, loop.robot.active,
-            tuple(loop.faults), tuple(TransitionRecord(t.tick, t.t_ns, t.old.value, t.new.value, t.reason)
-                                      for t in new),
-            loop.last_imu, loop.last_state, loop.battery_v, loop.last_command, None, None, None, None, {},
-            loop.inference_ns, loop.stats.overruns))
-    return feed
 
 
 def format_summary(s: dict) -> str:

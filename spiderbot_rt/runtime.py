@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from .control.loop import ControlLoop
 from .control.policy import Policy
+from .control.supervisor import LatchStore, default_state_dir, latch_path
 from .imu.mpu6050 import MPU6050
 from .robot.hardware import Robot
 from .timebase import Clock, RealClock
@@ -54,7 +55,10 @@ def load_policy(config, override: str | None = None) -> Policy:
 
 
 def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path: str | None = None,
-          commands=None, recorder=None, notifier=None, world=None) -> Runtime:
+          commands=None, recorder=None, notifier=None, world=None, observers=(),
+          latch_file: str | None = None) -> Runtime:
+    """``latch_file``: where a FAULT/ESTOP latch persists (default: the state directory, separately for
+    the simulator and the robot; tests pass their own)."""
     clock = clock or RealClock()
     closers = []
     if sim and world is None:
@@ -79,6 +83,9 @@ def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path:
         for fn in reversed(closers):
             fn()
         raise
+    simulated = world is not None
+    if latch_file is None:
+        latch_file = latch_path(default_state_dir(config.safety.state_dir), simulated)
     loop = ControlLoop(config, robot, imu, policy, clock, commands=commands, recorder=recorder,
-                       notifier=notifier)
+                       observers=observers, notifier=notifier, latch=LatchStore(latch_file), simulated=simulated)
     return Runtime(config, clock, robot, imu, policy, loop, world, closers)

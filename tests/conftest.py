@@ -16,6 +16,14 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG = os.path.join(REPO, "config", "spiderbot.yaml")
 
 
+@pytest.fixture(autouse=True)
+def state_dir(tmp_path, monkeypatch):
+    """Each test gets its own state directory (latched faults persist there), subprocesses included."""
+    d = tmp_path / "state"
+    monkeypatch.setenv("SPIDERBOT_STATE_DIR", str(d))
+    return d
+
+
 @pytest.fixture
 def config():
     return load_config(CONFIG)

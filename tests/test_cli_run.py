@@ -19,7 +19,7 @@ def test_run_sim_duration_10_does_a_whole_cycle(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     out = r.stdout
-    for step in ("INIT -> IMU_CALIBRATION", "IMU_CALIBRATION -> STANDUP", "STANDUP -> RUNNING",
+    for step in ("INIT -> IMU_CALIBRATION", "IMU_CALIBRATION -> STANDUP", "STANDUP -> STAND", "STAND -> RUNNING",
                  "RUNNING -> SHUTDOWN"):
         assert step in out
     assert "final state SHUTDOWN" in out and "log:" in out
@@ -32,12 +32,12 @@ def test_sigterm_stands_then_shuts_down_in_bounded_time(tmp_path):
     try:
         deadline = time.monotonic() + 60
         seen = ""
-        while "STANDUP -> RUNNING" not in seen and time.monotonic() < deadline:
+        while "STAND -> RUNNING" not in seen and time.monotonic() < deadline:
             line = p.stderr.readline()
             if not line:
                 break
             seen += line
-        assert "STANDUP -> RUNNING" in seen
+        assert "STAND -> RUNNING" in seen
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=30)

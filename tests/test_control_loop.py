@@ -19,13 +19,8 @@ def rt(config, clock, world):
 
 
 def run_until(rt, seconds):
-    loop = rt.loop
-    end = rt.clock.now_ns() + int(seconds * 1e9)
-    next_ns = rt.clock.now_ns()
-    while rt.clock.now_ns() < end:
-        next_ns = loop._wait(next_ns)
-        loop.step()
-    return loop
+    rt.loop.run_for(seconds)
+    return rt.loop
 
 
 def started(rt):
@@ -66,9 +61,10 @@ def test_standup_ramps_then_runs_and_shuts_down(rt, world):
     pos = rt.robot.read().position
     assert np.allclose(pos, loop.default_pose, atol=0.02)
     loop.request_stop()
-    loop._begin_shutdown()
-    run_until(rt, rt.config.safety.shutdown_s)
+    run_until(rt, rt.config.safety.shutdown_s + 0.1)
     assert loop.state == State.SHUTDOWN
+    assert loop.summary()["ended"] == "clean"
+    assert all(s.get("torque_enable") == 0 for s in world.servos.values())
 
 
 def test_sixty_second_run_on_simulated_clock(rt, clock):
@@ -172,7 +168,7 @@ def test_stale_command_stands_and_estop_latches(rt):
     run_until(rt, 0.25)  # the velocity ramps down over stop_ramp_s (0.5 s) while the policy brakes
     assert loop.state == State.RUNNING
     a, b = loop.builder.c.offsets()["command"]
-    assert 0.05 < loop.last_obs[a] < 0.2
+    assert 0.05 < loop.last_record.observation[a] < 0.2
     run_until(rt, 0.35)
     assert loop.state == State.STAND
     src.command = Command(estop=True, source="test")
@@ -210,7 +206,7 @@ def test_scripted_fall_on_the_world_clock(rt, world):
     assert loop.state == State.RUNNING
     run_until(rt, 2.0)
     assert loop.state == State.FAULT and "tilt" in loop.faults[0]
-    fault_t = next(t.t_ns for t in loop.transitions if t.new == State.FAULT) / 1e9
+    fault_t = next(t.t_ns for t in loop.transitions if t.new == "FAULT") / 1e9
     assert 0 < fault_t - t_push < 0.5  # within the tilt ticks plus the filter's settling
     assert all(s.get("torque_enable") == 0 for s in world.servos.values())
 
@@ -236,18 +232,26 @@ def test_estop_during_shutdown_drops_torque_and_still_finishes(rt, world):
     src = FixedCommand(Command(source="test"))
     loop.commands = src
     loop.request_stop()
-    loop._begin_shutdown()
-    src.command = Command(estop=True, source="test")  # the operator hits e-stop while it sits down
     run_until(rt, 0.1)
     assert loop.state == State.SHUTDOWN
+    src.command = Command(estop=True, source="test")  # the operator hits e-stop while it sits down
+    t0 = rt.clock.now_ns()
+    run_until(rt, 1.0)
+    assert loop.state == State.SHUTDOWN
     assert all(s.get("torque_enable") == 0 for s in world.servos.values())
-    assert rt.clock.now_ns() - loop._shutdown_t0 >= rt.config.safety.shutdown_s * 1e9  # nothing left to ramp
+    assert rt.clock.now_ns() - t0 <= 2 * loop.period_ns  # finished at once: nothing left to ramp
+    assert loop.summary()["ended"] == "estop"
 
 
-def test_estop_held_while_stopping_does_not_loop(rt):
-    """The run loop ends even when e-stop is latched and a stop is requested (SIGTERM)."""
+def test_estop_held_while_stopping_does_not_loop(rt, world):
+    """The run loop ends even when e-stop is latched and a stop is requested (SIGTERM): at once,
+    latched, torque never on (the e-stop was held before start-up)."""
     rt.loop.commands = FixedCommand(Command(estop=True, source="test"))
+    t0 = rt.clock.now_ns()
     rt.loop.run(duration_s=5.0)
-    assert rt.loop.state == State.SHUTDOWN
+    assert rt.loop.state == State.ESTOP
+    assert rt.loop.summary()["ended"] == "estop"
     states = [t.new for t in rt.loop.transitions]
-    assert states.count(State.SHUTDOWN) == 1
+    assert "SHUTDOWN" not in states and "STANDUP" not in states
+    assert (rt.clock.now_ns() - t0) / 1e9 < 5.0 + 0.5 + rt.config.imu.bias_seconds
+    assert all(s.get("torque_enable") == 0 for s in world.servos.values())

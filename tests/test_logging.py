@@ -36,7 +36,7 @@ def test_message_counts_match_tick_count(config, clock, world, tmp_path):
     for topic in PER_TICK:
         assert info["messages"][topic] == loop.tick, topic
     assert info["messages"]["/state"] == len(loop.transitions)
-    assert [s[2] for s in info["states"]] == ["IMU_CALIBRATION", "STANDUP", "RUNNING", "SHUTDOWN"]
+    assert [s[2] for s in info["states"]] == ["IMU_CALIBRATION", "STANDUP", "STAND", "RUNNING", "SHUTDOWN"]
     assert info["messages"]["/servo_health"] >= loop.tick // 10 - 1
     meta = replay.metadata(path)
     assert "joint_names" in meta["policy"] and "yaml" in meta["config"]

@@ -171,7 +171,7 @@ def test_command_reaches_the_observation(config, clock, world):
             next_ns = loop._wait(next_ns)
             loop.step()
         a, b = loop.builder.c.offsets()["command"]
-        assert loop.last_obs[a:b] == pytest.approx([0.25, 0.0, -0.1])
+        assert loop.last_record.observation[a:b] == pytest.approx([0.25, 0.0, -0.1])
         clock.advance_ns(600_000_000)  # operator gone: timeout
         next_ns = clock.now_ns()
         for _ in range(30):  # the stale command ramps to zero over 0.5 s, then the robot stands

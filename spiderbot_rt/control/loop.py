@@ -1,29 +1,34 @@
 """The fixed-rate control loop: read IMU and servos, observe, infer, make safe, write, hand off a record.
 
-Absolute deadlines on a monotonic clock in integer nanoseconds; an overrun skips ahead to the next free
-deadline and is counted, never burst. Per-phase timing and lateness statistics are kept. The same loop
+The scheduler only: the state machine is the supervisor's transition table (``supervisor.py``), the
+fault triggers are here because they read the tick's measurements. Each tick ends with one immutable
+``TickRecord`` handed to the observers (``record.py``). Absolute deadlines on a monotonic clock in
+integer nanoseconds; an overrun skips ahead to the next free deadline and is counted, never burst. Per-phase timing and lateness statistics are kept. The same loop
 runs on the real clock (robot, ``run --sim``) and on a simulated clock (tests, replay).
 """
 
 from __future__ import annotations
 
 import gc
+import hashlib
 import logging
 import math
 import os
 import signal
-import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..feetech.tables import decode_error_bits
+from ..imu.mpu6050 import ImuError
 from ..robot.hardware import Robot, RobotError
 from ..timebase import Clock
 from .observation import ObservationBuilder
 from .policy import Policy
-from .safety import (TORQUE_OFF_STATES, Monitor, State, TargetShaper, Transition, action_problem,
-                     tilt_deg)
+from .record import Observers, SessionInfo, TickRecord, frozen
+from .safety import Monitor, State, TargetShaper, action_problem, tilt_deg
+from .supervisor import LATCHED_STATES, TORQUED_STATES, Action, Event, LatchStore, Supervisor
 
 log = logging.getLogger("spiderbot.loop")
 PHASES = ("imu", "bus_read", "sensors", "policy", "safety", "write", "log")  # sensors: imu || bus_read
@@ -80,16 +85,25 @@ class LoopStats:
 
 
 class ControlLoop:
+    """The scheduler: runs one tick at a time and carries out what the supervisor decides.
+
+    Public surface: ``run(duration_s)``, ``start()``, ``tick_once()``, ``run_for(seconds)`` (tests,
+    replay), ``request_stop()``, ``summary()``, ``state`` and the read-only ``supervisor``. Everything an
+    edge may know about a tick is in its ``TickRecord``, handed to ``observers``.
+    """
+
     def __init__(self, config, robot: Robot, imu, policy: Policy, clock: Clock, *, commands=None,
-                 recorder=None, notifier=None):
+                 recorder=None, observers=(), notifier=None, latch: LatchStore | None = None,
+                 simulated: bool = False):
         self.cfg = config
         self.robot = robot
         self.imu = imu
         self.policy = policy
         self.clock = clock
         self.commands = commands or FixedCommand()
-        self.recorder = recorder
+        self.observers = Observers([recorder, *observers], log)
         self.notifier = notifier
+        self.simulated = simulated
         self.period_ns = int(round(1e9 / config.control.rate_hz))
         self.builder = ObservationBuilder(policy.contract, config)
         n = len(robot.names)
@@ -101,110 +115,252 @@ class ControlLoop:
         self.sit_pose = self.default_pose.copy()
         for name, q in config.safety.sit_pose.items():
             self.sit_pose[idx[name]] = q
-        self.state = State.INIT
-        self.transitions: list[Transition] = []
-        self.faults: list[str] = []
+        self.supervisor = Supervisor(latch=latch)
+        self.faults: list[str] = []          # causes this run, cleared by a successful reset
         self.monitor = Monitor()
         self._servo_keys = [f"servo:{n}" for n in robot.names]
+        self._bus_keys = {b: f"bus:{b}" for b in robot.buses} if robot.buses else {}
         self.stats = LoopStats()
         self.last_action = np.zeros(policy.contract.act_dim, dtype=np.float32)
         self.targets = np.zeros(n)
         self.tick = 0
+        self.inference_ns = 0
+        self.battery_v = float("nan")
+        self.torque_problems: list[str] = []
+        self.stalls: list[str] = []
         self._standup_from = np.zeros(n)
         self._standup_t0 = 0
         self._shutdown_t0 = 0
-        self._stop = threading.Event()
+        self._stop_requests = 0
+        self._stops_handled = 0
+        self._exit = False
         self._ready_sent = False
         self._stop_since = None
         self._command_vector = np.zeros(3, dtype=np.float32)
         self._last_walk = np.zeros(3, dtype=np.float32)
         self._stand_pose = self.default_pose
-        self.last_imu = None
-        self.last_state = None
-        self.last_command = Command()
-        self.last_obs = np.zeros(policy.contract.obs_dim, dtype=np.float32)
-        self.last_raw_action = np.zeros(policy.contract.act_dim, dtype=np.float32)
-        self.inference_ns = 0
-        self.battery_v = float("nan")
+        self._pending: list = []  # transitions not yet carried by a tick record
+        self._latched_as: State | None = None
+        self._phases: dict = {}
+        self._imu_ns = 0
+        self._log_ns = 0
+        self._last_refusal: str | None = None
+        self._duration_over = False
+        self._deadline = 0
+        self._tick_start = 0
+        self._last_frame = None
+        self._stale_ticks = 0
+        self._next_deadline: int | None = None
+        self._started = False
+        self.session: SessionInfo | None = None
 
-    # -- state machine ------------------------------------------------------------------------------
-    def _go(self, new: State, reason: str) -> None:
-        if new == self.state:
-            return
-        tr = Transition(self.clock.now_ns(), self.tick, self.state, new, reason)
-        self.transitions.append(tr)
-        log.log(logging.WARNING if new in (State.FAULT, State.ESTOP) else logging.INFO,
-                "%s -> %s: %s", self.state.value, new.value, reason)
-        if new in (State.FAULT, State.ESTOP):
+    # -- the supervisor's decisions, carried out ------------------------------------------------------
+    @property
+    def state(self) -> State:
+        return self.supervisor.state
+
+    @property
+    def transitions(self):
+        return self.supervisor.history
+
+    def _event(self, event: Event, reason: str) -> None:
+        old = self.supervisor.state
+        before = len(self.supervisor.history)
+        actions = self.supervisor.handle(event, reason, tick=self.tick, t_ns=self.clock.now_ns())
+        new = self.supervisor.state
+        for tr in self.supervisor.history[before:]:
+            self._pending.append(tr)
+            alarming = event in (Event.FAULT, Event.ESTOP)
+            log.log(logging.WARNING if alarming else logging.INFO, "%s -> %s: %s", tr.old, tr.new, reason)
+        if new == old and not self.supervisor.history[before:] and actions:
+            log.info("%s: %s (%s)", new.value, reason, ", ".join(a.value for a in actions))
+        if event == Event.RESET_REFUSED and reason != self._last_refusal:  # a held reset button: say it once
+            log.warning("%s", reason)
             self.faults.append(reason)
-            self.robot.deactivate()
-        old = self.state
-        self.state = new
-        if self.recorder:
-            self.recorder.state(tr, list(self.faults))
-        if self.notifier:
-            # READY once the robot is up (standup done), or latched in a fault: either way started
-            if not self._ready_sent and (old == State.STANDUP or new in (State.FAULT, State.ESTOP)):
+        self._last_refusal = reason if event == Event.RESET_REFUSED else None
+        for action in actions:
+            self._do(action, event, reason)
+        if new != old and self.notifier:
+            # READY once the robot is up (standup done), or latched: either way started
+            if not self._ready_sent and (new == State.STAND or new in LATCHED_STATES):
                 self._ready_sent = True
                 self.notifier.ready(new.value)
             self.notifier.status(f"{new.value}: {reason}")
 
+    def _do(self, action: Action, event: Event, reason: str) -> None:
+        if action == Action.TORQUE_OFF:
+            self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+            for p in self.torque_problems:
+                log.error("torque off not verified: %s", p)
+        elif action == Action.LATCH:
+            self.faults.append(reason)
+            if event == Event.ESTOP or self.supervisor.state == State.ESTOP:
+                self._latched_as = State.ESTOP
+            elif self._latched_as is None:
+                self._latched_as = State.FAULT
+        elif action == Action.UNLATCH:
+            self.faults.clear()
+            self._latched_as = None
+            self.monitor = Monitor()
+        elif action == Action.TORQUE_ON:
+            self._begin_standup()
+        elif action == Action.FULL_TORQUE:
+            self.robot.set_torque_limit(1.0)
+            self.robot.set_speed_limit(None)
+            self._reset_policy()
+        elif action == Action.RESET_POLICY:
+            self._reset_policy()
+        elif action == Action.BEGIN_SHUTDOWN:
+            self._shutdown_t0 = self.clock.now_ns()
+            if self.cfg.safety.on_shutdown == "torque_off":
+                self._event(Event.SHUTDOWN_DONE, "shutdown: torque off (safety.on_shutdown)")
+        elif action == Action.EXIT:
+            self._exit = True
+
+    def _reset_policy(self) -> None:
+        self.builder.reset()
+        self.last_action[:] = 0
+
     def fault(self, reason: str) -> None:
-        self._go(State.FAULT, reason)
+        self._event(Event.FAULT, reason)
 
     def request_stop(self) -> None:
-        """Graceful stop (SIGTERM/SIGINT): stand, then sit or torque off, within safety.shutdown_s."""
-        self._stop.set()
+        """SIGTERM/SIGINT: stand, then sit or torque off, within safety.shutdown_s. A second request (or
+        one while latched) ends at once with torque off. Safe to call from a signal handler."""
+        self._stop_requests += 1
 
     # -- start-up -----------------------------------------------------------------------------------
-    def start(self) -> None:
-        """INIT -> IMU calibration -> STANDUP (torque on at a low limit, ramp to the default pose)."""
-        self._go(State.IMU_CALIBRATION, "start")
-        self.imu.estimate_gyro_bias()
-        self._begin_standup("calibrated")
+    def _session(self) -> SessionInfo:
+        return SessionInfo(
+            robot=getattr(self.cfg, "robot", "spiderbot"), joint_names=tuple(self.robot.names),
+            rate_hz=float(self.cfg.control.rate_hz),
+            observation_terms={k: list(v) for k, v in self.policy.contract.offsets().items()},
+            policy_metadata=dict(self.policy.metadata), policy_file=str(self.policy.path),
+            policy_sha256=_sha256(self.policy.path), simulated=self.simulated,
+            software_version=_version(),
+            joint_limits=tuple((float(j.limits[0]), float(j.limits[1])) for j in self.robot.joints))
 
-    def _begin_standup(self, reason: str) -> None:
-        state = self.robot.read()
-        self.robot.activate(torque_limit=self.cfg.safety.standup_torque_limit)
+    def start(self) -> None:
+        """INIT -> IMU calibration (torque off) -> pre-standup checks -> STANDUP; or straight to the
+        latched state a previous run persisted."""
+        if self._started:
+            return
+        self._started = True
+        self.session = self._session()
+        self.observers.start(self.session)
+        self._event(Event.START, "start")
+        previous = self.supervisor.latch.load()
+        try:
+            bias = self.imu.estimate_gyro_bias(cancelled=lambda: self._stop_requests > 0)
+        except ImuError as e:
+            bias = None
+            self._event(Event.FAULT, f"IMU calibration failed: {e}")
+        if self._stop_requests:
+            self._stops_handled = self._stop_requests
+            self._event(Event.STOP, "stop requested during IMU calibration")
+            return
+        if self.supervisor.latched:
+            return
+        if previous is not None:
+            state, causes = previous
+            reason = "latched from an earlier run: " + ("; ".join(causes[-3:]) or state.value) + \
+                " (send a reset once the cause is fixed)"
+            self.supervisor.causes.extend(causes)
+            self._event(Event.ESTOP if state == State.ESTOP else Event.FAULT, reason)
+            return
+        if bias is None:
+            return
+        problems = self._startup_problems()
+        cmd = self.commands.latest(self.clock.now_ns())
+        if cmd.estop:
+            self._event(Event.ESTOP, f"e-stop from {cmd.source} held at start-up")
+            return
+        if problems:
+            self._event(Event.FAULT, "start-up check: " + "; ".join(problems))
+            return
+        self._event(Event.CALIBRATED, "calibrated; start-up checks passed")
+
+    def _startup_problems(self) -> list[str]:
+        """Before any torque: read the sensors until every bus reported a supply voltage (bounded), then
+        apply the reset checks (tilt, IMU, servos, battery)."""
+        imu = rs = None
+        for _ in range(2 * max(1, len(self.robot.names))):
+            self.clock.sleep_ns(self.period_ns)  # as the loop would: new IMU samples, fresh health
+            imu, rs = self._read_imu(), self.robot.read()
+            self._stale_ticks = self._stale_ticks + 1 if self._imu_stale(imu) else 0
+            self._update_battery(rs)
+            if math.isfinite(self.battery_v) and rs.responded.all():
+                break
+        return self._reset_problems(imu, rs)
+
+    def _begin_standup(self) -> None:
+        s = self.cfg.safety
+        try:
+            state = self.robot.read()
+            self.robot.activate(torque_limit=s.standup_torque_limit, speed_limit_rad_s=s.standup_speed_rad_s,
+                                retries=s.torque_retries)
+        except RobotError as e:
+            self._event(Event.FAULT, f"torque on failed: {e}")
+            return
         self._standup_from = state.position.copy()
         self._standup_t0 = self.clock.now_ns()
         self.shaper.reset(self._standup_from)
         self.targets = self._standup_from.copy()
         self.monitor = Monitor()
-        self._go(State.STANDUP, reason)
 
     # -- one tick -------------------------------------------------------------------------------------
-    def step(self) -> None:
+    def tick_once(self) -> TickRecord:
+        """One tick: sense, decide, act, record. Returns the tick's record (also given to observers)."""
         clock = self.clock
         t0 = clock.now_ns()
+        wall = time.time_ns()
         # the IMU (I2C) and the two servo buses (USB) are independent: read all three at once
         imu, rs = clock.parallel([self._read_imu, self.robot.read])
         t2 = clock.now_ns()
         cmd = self.commands.latest(t2)
-        self.last_imu, self.last_state, self.last_command = imu, rs, cmd
-        self._handle_command(cmd)
+        self._update_battery(rs)
+        self._stale_ticks = self._stale_ticks + 1 if self._imu_stale(imu) else 0
+        self._handle_command(cmd, imu, rs)
         obs = self.builder.build(imu.gyro, imu.projected_gravity, rs.position, rs.velocity,
                                  self.last_action, self._command_vector)
         action = None
+        observation = None
         if self.state == State.RUNNING:
-            action = self.policy.act(obs)
-            self.last_obs = obs.copy()       # the builder reuses its buffer
-            self.last_raw_action = action    # onnxruntime returns a new array each run
+            action = self.policy.act(obs)       # onnxruntime returns a new array each run
+            observation = obs.copy()            # the builder reuses its buffer
         t3 = clock.now_ns()
         self.inference_ns = t3 - t2
-        self._check(imu, rs, action)
-        targets = self._targets(action, rs)
+        tracking = self._check(imu, rs, action)
+        targets = self._targets(action)
         t4 = clock.now_ns()
-        if self.state not in TORQUE_OFF_STATES and targets is not None:
-            self.targets = self.shaper.shape(targets)
-            self.robot.write(self.targets)
+        shaped = sent = None
+        if self.supervisor.torque_allowed and self.robot.active and targets is not None:
+            shaped = self.targets = self.shaper.shape(targets)
+            sent = self.robot.counts_for(shaped)
+            self.robot.write_counts(sent)
+        else:
+            self._keep_torque_off(rs)
         t5 = clock.now_ns()
-        if self.recorder:
-            self.recorder.tick(self, t0)
+        if self._phases:
+            self._phases["log"] = self._log_ns
+        record = TickRecord(
+            tick=self.tick, scheduled_ns=self._deadline or t0, t_ns=t0, wall_ns=wall,
+            state=self.state.value, torque_on=bool(self.robot.active), faults=tuple(self.faults),
+            transitions=tuple(self._pending), imu=imu, joints=rs, battery_v=self.battery_v,
+            command=cmd, observation=frozen(observation), action=frozen(action), targets=frozen(shaped),
+            sent_counts=frozen(sent), phases_ns=dict(self._phases), inference_ns=self.inference_ns,
+            overruns=self.stats.overruns, tracking_error=frozen(tracking))
+        self._pending = []
+        self.observers.tick(record)
         t6 = clock.now_ns()
+        self._log_ns = t6 - t5
         self._phases = {"imu": self._imu_ns, "bus_read": rs.io_ns, "sensors": t2 - t0, "policy": t3 - t2,
                         "safety": t4 - t3, "write": t5 - t4, "log": t6 - t5}
         self.tick += 1
+        self.last_record = record
+        return record
+
+    step = tick_once  # older name
 
     def _read_imu(self):
         t = self.clock.now_ns()
@@ -212,28 +368,38 @@ class ControlLoop:
         self._imu_ns = self.clock.now_ns() - t
         return reading
 
-    def _handle_command(self, cmd: Command) -> None:
-        if self.state == State.SHUTDOWN:
-            if cmd.estop and self.robot.active:  # stopping already: an e-stop only drops torque now
-                self.robot.deactivate()
-                self.faults.append(f"e-stop from {cmd.source} during shutdown")
-                self._shutdown_t0 -= int(self.cfg.safety.shutdown_s * 1e9)
+    def _update_battery(self, rs) -> None:
+        volts = [h.voltage for h in rs.health.values() if math.isfinite(h.voltage)]
+        if volts:
+            self.battery_v = min(volts)
+
+    def _keep_torque_off(self, rs) -> None:
+        """Not allowed torque (latched, not yet up): a servo whose read-back says torque is on (it missed
+        the broadcast, or something else turned it on) gets torque off again."""
+        on = getattr(rs, "torque_enabled", None)
+        if on is None or not self.robot.buses:
             return
-        if cmd.estop and self.state != State.ESTOP:
-            self._go(State.ESTOP, f"e-stop from {cmd.source}")
+        if np.any(on) and self.state != State.SHUTDOWN:
+            names = [n for n, v in zip(self.robot.names, on) if v]
+            log.error("torque read back on while %s: %s; torque off again", self.state.value, ", ".join(names))
+            self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+
+    def _handle_command(self, cmd: Command, imu, rs) -> None:
+        st = self.state
+        if cmd.estop:
+            if st != State.ESTOP:
+                self._event(Event.ESTOP, f"e-stop from {cmd.source}")
             return
-        if cmd.reset and self.state in (State.ESTOP, State.FAULT) and not cmd.estop:
-            try:
-                self._begin_standup(f"reset from {cmd.source}")
-                self.faults.clear()
-            except RobotError as e:  # e.g. a servo still silent: stay latched, say why
-                self.robot.deactivate()
-                self.state = State.ESTOP if self.state == State.ESTOP else State.FAULT
-                self.faults.append(f"reset refused: {e}")
+        if cmd.reset and st in LATCHED_STATES:
+            problems = self._reset_problems(imu, rs)
+            if problems:
+                self._event(Event.RESET_REFUSED, f"reset refused (from {cmd.source}): {'; '.join(problems)}")
+            else:
+                self._event(Event.RESET, f"reset from {cmd.source}")
             return
         walk = cmd.fresh and cmd.mode == "walk"
         self._stand_pose = self.sit_pose if cmd.fresh and cmd.mode == "sit" else self.default_pose
-        if self.state == State.RUNNING:
+        if st == State.RUNNING:
             if walk:
                 self._stop_since = None
                 self._command_vector = self._last_walk = cmd.vector()
@@ -248,54 +414,121 @@ class ControlLoop:
                 self._command_vector = self._last_walk * np.float32(left)
                 return
             self._stop_since = None
-            self._go(State.STAND, "command stale" if not cmd.fresh else f"mode {cmd.mode}")
-        elif self.state == State.STAND and walk:
-            self.builder.reset()
-            self.last_action[:] = 0
-            self._go(State.RUNNING, f"walk command from {cmd.source}")
+            self._event(Event.HALT, "command stale" if not cmd.fresh else f"mode {cmd.mode}")
+        elif st == State.STAND and walk:
+            self._event(Event.WALK, f"walk command from {cmd.source}")
+            if self.state == State.RUNNING:
+                self._command_vector = self._last_walk = cmd.vector()
+                return
         self._command_vector = np.zeros(3, dtype=np.float32)
 
-    def _check(self, imu, rs, action) -> None:
-        if self.state in (State.FAULT, State.ESTOP, State.INIT, State.IMU_CALIBRATION):
-            return
+    def _reset_problems(self, imu, rs) -> list[str]:
+        """What stands in the way of torque: re-checked from fresh readings at start-up and at a reset."""
+        s = self.cfg.safety
+        problems = []
+        if imu is None or rs is None:
+            return ["no sensor reading"]
+        if not imu.healthy:
+            problems.append(f"IMU unhealthy: {imu.reason}")
+        elif self._stale_ticks >= self.cfg.safety.imu_stale_ticks:
+            problems.append(f"IMU stale: no new sample for {self._stale_ticks} ticks")
+        tilt = tilt_deg(imu.projected_gravity)
+        if tilt > s.max_tilt_deg:
+            problems.append(f"tilt {tilt:.0f} deg > {s.max_tilt_deg:g}")
+        for bus, why in getattr(rs, "bus_errors", {}).items():
+            problems.append(f"bus {bus}: {why}")
+        silent = [n for n, ok in zip(self.robot.names, rs.responded) if not ok]
+        if silent:
+            problems.append(f"no answer from {', '.join(silent)}")
+        for i, bits in enumerate(rs.error_bits):
+            bad = [b for b in decode_error_bits(int(bits)) if b in s.fault_bits] if bits else []
+            if bad:
+                problems.append(f"servo {self.robot.names[i]} reports {', '.join(bad)}")
+        if not math.isfinite(self.battery_v):
+            problems.append("battery voltage unknown")
+        elif self.battery_v < s.battery_cutoff_v + s.reset_battery_margin_v:
+            problems.append(f"battery {self.battery_v:.2f} V below {s.battery_cutoff_v + s.reset_battery_margin_v:g} V "
+                            f"(cutoff {s.battery_cutoff_v:g} V + {s.reset_battery_margin_v:g} V margin)")
+        return problems
+
+    def _check(self, imu, rs, action):
+        """The fault triggers, in the states where torque may be on. Returns the tracking error (rad per
+        joint) while torqued, else None."""
+        st = self.state
+        if st not in TORQUED_STATES:
+            return None
         s = self.cfg.safety
         m = self.monitor
         if action is not None:
             problem = action_problem(action, s.max_abs_action)
             if problem:
-                return self.fault(problem)
+                self.fault(problem)
+                return None
             self.last_action[:] = action
         tilt = tilt_deg(imu.projected_gravity)
         if m.check("tilt", tilt > s.max_tilt_deg, s.tilt_ticks):
             return self.fault(f"tilt {tilt:.0f} deg > {s.max_tilt_deg:g} for {s.tilt_ticks} ticks")
         if m.check("imu", not imu.healthy, s.tilt_ticks):
             return self.fault(f"IMU unhealthy: {imu.reason}")
+        if self._stale_ticks >= s.imu_stale_ticks:
+            return self.fault(f"IMU stale: no new sample for {self._stale_ticks} ticks")
+        bus_errors = getattr(rs, "bus_errors", {})
+        for bus, key in self._bus_keys.items():
+            if m.check(key, bus in bus_errors, s.unresponsive_ticks):
+                return self.fault(f"bus {bus}: port failed for {s.unresponsive_ticks} ticks ({bus_errors[bus]})")
         for i, key in enumerate(self._servo_keys):
+            if self.robot.joints[i].bus in bus_errors:
+                continue  # named as its bus above
             if m.check(key, not rs.responded[i], s.unresponsive_ticks):
                 return self.fault(f"servo {self.robot.names[i]} unresponsive for {s.unresponsive_ticks} ticks")
             if rs.error_bits[i]:
                 bits = [b for b in decode_error_bits(int(rs.error_bits[i])) if b in s.fault_bits]
                 if bits:
                     return self.fault(f"servo {self.robot.names[i]} reports {', '.join(bits)}")
-        volts = [h.voltage for h in rs.health.values() if math.isfinite(h.voltage)]
-        if volts:
-            self.battery_v = min(volts)
+        torque = getattr(rs, "torque_enabled", None)
+        if torque is not None and self.robot.active and st != State.SHUTDOWN:
+            limp = [n for n, on, ok in zip(self.robot.names, torque, rs.responded) if ok and not on]
+            if limp:
+                return self.fault(f"servo {limp[0]} lost torque (reset or brown-out?)"
+                                  + (f" and {len(limp) - 1} more" if len(limp) > 1 else ""))
+        if math.isfinite(self.battery_v):
             if m.check("battery", self.battery_v < s.battery_cutoff_v, s.battery_ticks):
-                return self.fault(f"battery {self.battery_v:.2f} V below {s.battery_cutoff_v:g} V")
+                return self.fault(f"battery {self.battery_v:.2f} V below {s.battery_cutoff_v:g} V "
+                                  f"for {s.battery_ticks} ticks")
         if self.stats.consecutive_overruns >= s.overrun_limit:
             return self.fault(f"{self.stats.consecutive_overruns} consecutive overruns")
+        if not self.robot.active:
+            return None
+        error = np.abs(self.targets - rs.position)
+        error[~rs.responded] = 0.0
+        worst = int(np.argmax(error))
+        if m.check("tracking", error[worst] > s.max_tracking_error_rad and st != State.SHUTDOWN,
+                   s.tracking_ticks):
+            return self.fault(f"servo {self.robot.names[worst]} tracking error {error[worst]:.2f} rad > "
+                              f"{s.max_tracking_error_rad:g} for {s.tracking_ticks} ticks (jammed or limp)")
+        return error
 
-    def _targets(self, action, rs) -> np.ndarray | None:
+    def _imu_stale(self, imu) -> bool:
+        """No new sample this tick (FIFO mode), or a frame identical to the last one (a frozen chip still
+        answers, but noise never repeats to the last bit)."""
+        if getattr(self.imu, "fifo_mode", False) and imu.samples == 0:
+            return True
+        frame = (tuple(imu.accel), tuple(imu.gyro))
+        same = frame == self._last_frame
+        self._last_frame = frame
+        return same
+
+    def _targets(self, action) -> np.ndarray | None:
         st = self.state
         if st == State.STANDUP:
             a = min(1.0, (self.clock.now_ns() - self._standup_t0) / (self.cfg.safety.standup_s * 1e9))
+            pose = self._standup_from + a * (self.default_pose - self._standup_from)
             if a >= 1.0:
-                self.robot.set_torque_limit(1.0)
-                self.builder.reset()
-                self.last_action[:] = 0
-                self._go(State.RUNNING if self.commands.latest(self.clock.now_ns()).fresh else State.STAND,
-                         "standup complete")
-            return self._standup_from + a * (self.default_pose - self._standup_from)
+                self._event(Event.STANDUP_DONE, "standup complete")
+                if self.state == State.STAND and self.commands.latest(self.clock.now_ns()).fresh and \
+                        self.commands.latest(self.clock.now_ns()).mode == "walk":
+                    self._event(Event.WALK, "standup complete, walk command fresh")
+            return pose
         if st == State.RUNNING and action is not None:
             return self.builder.targets(action, self.default_pose)
         if st == State.STAND:
@@ -308,40 +541,57 @@ class ControlLoop:
         return None
 
     # -- running ----------------------------------------------------------------------------------------
-    def run(self, duration_s: float | None = None, on_tick=None) -> None:
-        """Start up, run until ``duration_s`` or a stop request, shut down. Torque is off on every exit."""
+    def run(self, duration_s: float | None = None, on_tick=None) -> dict:
+        """Start up, run until ``duration_s`` or a stop request, shut down. Every exit path ends with
+        torque off, verified by read-back (problems in ``summary()['torque_off_problems']``)."""
         try:
             self.start()
-            next_ns = self.clock.now_ns()
-            end_ns = None if duration_s is None else next_ns + int(duration_s * 1e9)
-            while True:
-                next_ns = self._wait(next_ns)
-                if self._stop.is_set() and self.state != State.SHUTDOWN:
-                    self._begin_shutdown()
-                if end_ns is not None and self.clock.now_ns() >= end_ns and not self._stop.is_set():
-                    self._stop.set()
-                    self._begin_shutdown()
-                self.step()
-                if on_tick:
-                    on_tick(self)
-                if self.state == State.SHUTDOWN and \
-                        self.clock.now_ns() - self._shutdown_t0 >= self.cfg.safety.shutdown_s * 1e9:
-                    break
+            end_ns = None if duration_s is None else self.clock.now_ns() + int(duration_s * 1e9)
+            self._run_ticks(end_ns, on_tick)
         finally:
-            self.robot.deactivate()
+            self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+            for p in self.torque_problems:
+                log.error("torque off at exit not verified: %s", p)
             if self.notifier:
                 self.notifier.stopping()
+            summary = self.summary()
+            summary["unrecorded_transitions"] = list(self._pending)  # after the last tick record
+            self._pending = []
+            self.observers.stop(summary)
+        return self.summary()
 
-    def _begin_shutdown(self) -> None:
-        self._shutdown_t0 = self.clock.now_ns()
-        if self.state in (State.FAULT, State.ESTOP) or self.cfg.safety.on_shutdown == "torque_off":
-            self._go(State.SHUTDOWN, "stop requested (torque off)")
-            self._shutdown_t0 -= int(self.cfg.safety.shutdown_s * 1e9)  # nothing to ramp
-        else:
-            self._go(State.SHUTDOWN, "stop requested")
+    def run_for(self, seconds: float, on_tick=None) -> None:
+        """Run ticks on the loop's clock for ``seconds`` (or until an exit), without starting or
+        shutting down: tests and replay drive the loop with this after ``start()``."""
+        self._run_ticks(self.clock.now_ns() + int(seconds * 1e9), on_tick, stop_at_end=False)
+
+    def _run_ticks(self, end_ns, on_tick, stop_at_end: bool = True) -> None:
+        if self._next_deadline is None:
+            self._next_deadline = self.clock.now_ns()
+        while not self._exit:
+            if end_ns is not None and self.clock.now_ns() >= end_ns:
+                if not stop_at_end:
+                    return
+                if not self._duration_over:
+                    self._duration_over = True
+                    self._stop_requests += 1  # the end of --duration counts as one stop request
+            if self._stop_requests > self._stops_handled:
+                self._stops_handled = self._stop_requests
+                self._event(Event.STOP, "stop requested")
+                if self._exit:
+                    break
+            self._next_deadline = self._wait(self._next_deadline)
+            self.tick_once()
+            if on_tick:
+                on_tick(self.last_record)
+            if self.state == State.SHUTDOWN and \
+                    self.clock.now_ns() - self._shutdown_t0 >= self.cfg.safety.shutdown_s * 1e9:
+                self._event(Event.SHUTDOWN_DONE, "shutdown complete")
 
     def _wait(self, deadline: int) -> int:
-        """Sleep to ``deadline``; record lateness; return the next deadline (skipping missed ones)."""
+        """Sleep to ``deadline``; record lateness; return the next deadline (skipping missed ones). One
+        gap that misses more than ``overrun_limit`` deadlines is a stall: a FAULT (or a warning, as
+        ``safety.stall_action`` says)."""
         now = self.clock.now_ns()
         on_time = True
         if self.tick:
@@ -349,14 +599,21 @@ class ControlLoop:
             self.stats.ticks += 1
             if now > deadline + self.period_ns // 2:
                 on_time = False
-                missed = (now - deadline) // self.period_ns
+                missed = (now - deadline) // self.period_ns + 1
                 self.stats.overruns += missed
                 self.stats.consecutive_overruns += 1
                 deadline += missed * self.period_ns
+                if missed > self.cfg.safety.overrun_limit:
+                    msg = f"stall of {(now - self._tick_start) / 1e6:.0f} ms at tick {self.tick}: {missed} deadlines missed"
+                    self.stalls.append(msg)
+                    if self.cfg.safety.stall_action == "fault" and self.state in TORQUED_STATES:
+                        self.fault(msg)
+                    else:
+                        log.warning("%s", msg)
             else:
                 self.stats.consecutive_overruns = 0
         # alive and on time: ping, in FAULT and ESTOP too, or a watchdog restart would stand the
-        # robot back up and undo the latch
+        # robot back up and undo the latch (the latch also persists, so a restart starts latched)
         if on_time and self.notifier:
             self.notifier.watchdog(now)
         self.clock.sleep_until_ns(deadline)
@@ -369,16 +626,40 @@ class ControlLoop:
         work = np.array(st.work_ns) / 1e6
         late = np.array(st.lateness_ns) / 1e6
         elapsed = (st.ticks / (1e9 / self.period_ns)) if st.ticks else 0.0
+        latched = self.supervisor.latched or bool(self.supervisor.causes)
+        ended = ("estop" if self._latched_as == State.ESTOP or self.state == State.ESTOP else "fault") \
+            if latched else "clean"
         return {
             "ticks": st.ticks, "overruns": st.overruns, "final_state": self.state.value,
-            "faults": list(self.faults),
-            "transitions": [(t.tick, t.old.value, t.new.value, t.reason) for t in self.transitions],
+            "ended": ended, "latched": latched, "causes": list(self.supervisor.causes),
+            "faults": list(self.faults), "stalls": list(self.stalls),
+            "torque_off_problems": list(self.torque_problems),
+            "transitions": [(t.tick, t.old, t.new, t.reason) for t in self.transitions],
             "lateness_ms_p50": LoopStats.pct(late, 50), "lateness_ms_p99": LoopStats.pct(late, 99),
             "work_ms_p50": LoopStats.pct(work, 50), "work_ms_p99": LoopStats.pct(work, 99),
             "phase_ms_p50": {p: LoopStats.pct(np.array(v) / 1e6, 50) for p, v in st.phase_ns.items()},
             "battery_v": self.battery_v, "clamped": self.shaper.clamped, "rate_limited": self.shaper.rate_limited,
             "seconds": elapsed,
         }
+
+
+EXIT_CODES = {"clean": 0, "fault": 3, "estop": 4}
+
+
+def _sha256(path) -> str:
+    try:
+        with open(path, "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()
+    except (OSError, TypeError):
+        return ""
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("spiderbot_rt")
+    except Exception:  # not installed (a source tree on PYTHONPATH)
+        return "0+unknown"
 
 
 def setup_realtime(priority: int, cpus: tuple[int, ...], lock_memory: bool) -> list[str]:

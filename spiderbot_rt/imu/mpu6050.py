@@ -299,26 +299,40 @@ class MPU6050:
             raise ImuError("no samples while calibrating")
         return np.mean(samples, axis=0)
 
-    def estimate_gyro_bias(self, progress=None) -> np.ndarray:
-        """Average the gyro while the robot is still; retry (bounded) while it moves."""
+    def estimate_gyro_bias(self, progress=None, cancelled=None) -> np.ndarray | None:
+        """Average the gyro while the robot is still; retry (bounded) while it moves.
+
+        ``cancelled()`` is polled every 20 ms: when it returns True the estimate stops and None is
+        returned (a stop request during calibration must not wait for it). An I2C error that leaves too
+        few samples is reported as such, with its errno, not as motion."""
+        last_error: OSError | None = None
         for attempt in range(self.cfg.bias_retries + 1):
             gyros, accels = [], []
             end = self.clock.now_ns() + int(self.cfg.bias_seconds * 1e9)
             saved = self.cal.gyro_bias.copy()
             self.cal.gyro_bias = np.zeros(3)
+            errors = 0
             while self.clock.now_ns() < end:
+                if cancelled is not None and cancelled():
+                    self.cal.gyro_bias = saved
+                    return None
                 self.clock.sleep_ns(20_000_000)
                 try:
                     for raw in (self._drain() if self.fifo_mode else [self._burst()[:6] + self._burst_cache[8:]]):
                         g, a = self._convert(struct.unpack(">6h", raw))
                         gyros.append(g)
                         accels.append(a)
-                except OSError:
+                except OSError as e:
+                    errors += 1
+                    last_error = e
                     continue
                 if progress:
                     progress(attempt, 1.0 - (end - self.clock.now_ns()) / (self.cfg.bias_seconds * 1e9))
             self.cal.gyro_bias = saved
             if len(gyros) < 10:
+                if errors and last_error is not None:
+                    raise ImuError(f"gyro bias: I2C errors during calibration ({errors} failed reads, last "
+                                   f"{errno_name(last_error.errno or 0)}: {last_error.strerror or last_error})")
                 continue
             g = np.array(gyros)
             a = np.linalg.norm(np.array(accels), axis=1)

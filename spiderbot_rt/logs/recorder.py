@@ -9,6 +9,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -25,8 +26,31 @@ def _ts(t_ns: int) -> dict:
     return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
 
 
+def _num(x):
+    """A float for strict JSON: NaN and infinities become null (JSON has no such numbers)."""
+    x = float(x)
+    return round(x, 6) if math.isfinite(x) else None
+
+
+def _strict_json(msg: dict) -> bytes:
+    try:
+        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:  # a non-finite float somewhere deeper: null it, the way readers expect
+        return json.dumps(_nulled(msg), separators=(",", ":"), allow_nan=False).encode()
+
+
+def _nulled(v):
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _nulled(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_nulled(x) for x in v]
+    return v
+
+
 def _lst(a) -> list:
-    return [round(float(x), 6) for x in a]
+    return [_num(x) for x in a]
 
 
 class Recorder:
@@ -80,29 +104,23 @@ class Recorder:
     def pending(self) -> int:
         return len(self.queue) + (1 if self._busy else 0)
 
-    def tick(self, loop, t0: int) -> None:
-        """Hand the tick over. No copies: every array here is made fresh each tick (the IMU reading,
-        the robot state, the ORT output, the shaped targets, the observation copy) and never written
-        again, so references are enough."""
-        imu, rs, cmd = loop.last_imu, loop.last_state, loop.last_command
-        rec = ("tick", self.clock_ns(), loop.tick, getattr(loop, "_deadline", t0), t0,
-               getattr(loop, "_phases", {}), loop.stats.overruns,
-               imu.accel, imu.gyro, imu.temperature_c, imu.projected_gravity, imu.healthy,
-               imu.reason, imu.samples,
-               rs.position, rs.velocity, rs.counts, rs.responded,
-               [h.load for h in rs.health.values()],
-               cmd.vx, cmd.vy, cmd.wz, cmd.mode, cmd.source, cmd.sequence, cmd.fresh,
-               loop.last_obs, loop.last_raw_action, loop.inference_ns, loop.state.value,
-               loop.targets)
-        self._put(rec)
-        if loop.tick % self._health_every == 0:
+    # -- TickObserver ------------------------------------------------------------------------------
+    def on_start(self, session) -> None:
+        self._session = session
+
+    def on_tick(self, r) -> None:
+        """Hand the tick's record over: references only (its arrays are fresh per tick and read-only)."""
+        for tr in r.transitions:
+            self._put(("state", self.clock_ns(), tr.tick, tr.old, tr.new, tr.reason, list(r.faults)))
+        self._put(("tick", self.clock_ns(), r))
+        if r.tick % self._health_every == 0:
             # the bus statistics are formatted by the writer thread, not here
-            health = {n: (h.load, h.voltage, h.temperature, h.error_bits) for n, h in rs.health.items()}
+            health = {n: (h.load, h.voltage, h.temperature, h.error_bits) for n, h in r.joints.health.items()}
             self._put(("health", self.clock_ns(), health))
 
-    def state(self, transition, faults) -> None:
-        self._put(("state", self.clock_ns(), transition.tick, transition.old.value, transition.new.value,
-                   transition.reason, list(faults)))
+    def on_stop(self, summary) -> None:
+        for tr in summary.get("unrecorded_transitions", []):
+            self._put(("state", self.clock_ns(), tr.tick, tr.old, tr.new, tr.reason, list(summary["faults"])))
 
     def log_message(self, level: int, message: str, name: str, file: str, line: int) -> None:
         self._put(("log", self.clock_ns(), level, message, name, file, line))
@@ -148,7 +166,7 @@ class Recorder:
     def _write(self, topic: str, t_ns: int, msg: dict) -> None:
         msg["timestamp"] = _ts(t_ns)
         self._writer.add_message(self._channels[topic], log_time=t_ns, publish_time=t_ns,
-                                 data=json.dumps(msg, separators=(",", ":")).encode())
+                                 data=_strict_json(msg))
         self.written += 1
 
     def _run(self) -> None:
@@ -188,28 +206,34 @@ class Recorder:
     def _encode(self, item) -> None:
         kind, t = item[0], item[1]
         if kind == "tick":
-            (_, t, tick, sched, actual, phases, overruns, acc, gyr, temp, grav, healthy, reason, samples,
-             pos, vel, counts, responded, load, vx, vy, wz, mode, source, seq, fresh, obs, action, inf_ns,
-             state, targets) = item
-            self._write("/imu", t, {"accel": _lst(acc), "gyro": _lst(gyr), "temperature": temp,
-                                    "projected_gravity": _lst(grav), "healthy": healthy, "reason": reason,
-                                    "samples": samples})
-            self._write("/joint_states", t, {"name": self._joint_names, "position": _lst(pos),
-                                             "velocity": _lst(vel), "load": _lst(load),
-                                             "counts": [int(c) for c in counts],
-                                             "responded": [bool(r) for r in responded]})
-            self._write("/command", t, {"vx": vx, "vy": vy, "wz": wz, "mode": mode, "source": source,
-                                        "sequence": seq, "fresh": fresh, "tick": tick})
-            self._write("/policy", t, {"observation": _lst(obs), "terms": self._term_slices,
-                                       "action": _lst(action), "inference_ms": inf_ns / 1e6,
-                                       "active": state == "RUNNING", "tick": tick})
-            robot_joints = self._robot.joints
-            self._write("/targets", t, {"name": self._joint_names, "position": _lst(targets),
-                                        "counts": [j.to_counts(float(x)) for j, x in zip(robot_joints, targets)]})
-            self._write("/timing", t, {"tick": tick, "scheduled_ns": sched, "actual_ns": actual,
-                                       "lateness_ms": (actual - sched) / 1e6, "state": state,
-                                       "phases_ms": {k: v / 1e6 for k, v in phases.items()},
-                                       "overruns": overruns})
+            r = item[2]
+            imu, rs, cmd = r.imu, r.joints, r.command
+            tick, state = r.tick, r.state
+            self._write("/imu", t, {"accel": _lst(imu.accel), "gyro": _lst(imu.gyro),
+                                    "temperature": _num(imu.temperature_c),
+                                    "projected_gravity": _lst(imu.projected_gravity), "healthy": imu.healthy,
+                                    "reason": imu.reason, "samples": imu.samples})
+            self._write("/joint_states", t, {"name": self._joint_names, "position": _lst(rs.position),
+                                             "velocity": _lst(rs.velocity),
+                                             "load": _lst([h.load for h in rs.health.values()]),
+                                             "counts": [int(c) for c in rs.counts],
+                                             "responded": [bool(x) for x in rs.responded]})
+            self._write("/command", t, {"vx": _num(cmd.vx), "vy": _num(cmd.vy), "wz": _num(cmd.wz),
+                                        "mode": cmd.mode, "source": cmd.source, "sequence": cmd.sequence,
+                                        "fresh": cmd.fresh, "tick": tick})
+            n_obs = sum(stop - start for start, stop in self._term_slices.values()) if self._term_slices else 0
+            self._write("/policy", t, {"observation": _lst(r.observation) if r.observation is not None
+                                       else [None] * n_obs, "terms": self._term_slices,
+                                       "action": _lst(r.action) if r.action is not None else [],
+                                       "inference_ms": r.inference_ns / 1e6,
+                                       "active": r.action is not None, "tick": tick})
+            if r.targets is not None:
+                self._write("/targets", t, {"name": self._joint_names, "position": _lst(r.targets),
+                                            "counts": [int(c) for c in r.sent_counts]})
+            self._write("/timing", t, {"tick": tick, "scheduled_ns": r.scheduled_ns, "actual_ns": r.t_ns,
+                                       "lateness_ms": (r.t_ns - r.scheduled_ns) / 1e6, "state": state,
+                                       "phases_ms": {k: v / 1e6 for k, v in r.phases_ns.items()},
+                                       "overruns": r.overruns})
         elif kind == "health":
             _, t, health = item
             buses = self._robot.bus_stats()  # plain counters, read from this thread

@@ -113,6 +113,15 @@ class SafetyConfig:
     shutdown_s: float = 2.0
     sit_pose: dict[str, float] = field(default_factory=dict)
     fault_bits: tuple[str, ...] = ("voltage", "overheat", "overload", "overcurrent")
+    stall_action: str = "fault"         # fault | warn: one gap that misses more than overrun_limit deadlines
+    imu_stale_ticks: int = 5            # ticks without a new IMU sample before the IMU counts as unhealthy
+    max_tracking_error_rad: float = 0.35  # |target - measured| while torqued ...
+    tracking_ticks: int = 25            # ... for this many consecutive ticks -> FAULT (jammed or limp joint)
+    standup_speed_rad_s: float = 1.0    # goal-speed limit during standup (the SC15 has no RAM torque limit)
+    reset_battery_margin_v: float = 0.2  # a reset needs the battery this far above the cutoff
+    torque_retries: int = 3             # torque on/off rounds before a servo is reported unverified
+    state_dir: str = ""                 # where a latched FAULT/ESTOP persists ("": $SPIDERBOT_STATE_DIR,
+                                        # /var/lib/spiderbot if writable, else ~/.local/state/spiderbot)
 
 
 @dataclass(frozen=True)
@@ -387,6 +396,14 @@ def _safety(s: Section, joints: dict[str, JointConfig]) -> SafetyConfig:
         on_shutdown=s.get("on_shutdown", str, d.on_shutdown, _one_of("sit", "torque_off")),
         shutdown_s=s.get("shutdown_s", float, d.shutdown_s, _positive),
         sit_pose=sit,
+        stall_action=s.get("stall_action", str, d.stall_action, _one_of("fault", "warn")),
+        imu_stale_ticks=s.get("imu_stale_ticks", int, d.imu_stale_ticks, _positive),
+        max_tracking_error_rad=s.get("max_tracking_error_rad", float, d.max_tracking_error_rad, _positive),
+        tracking_ticks=s.get("tracking_ticks", int, d.tracking_ticks, _positive),
+        standup_speed_rad_s=s.get("standup_speed_rad_s", float, d.standup_speed_rad_s, _positive),
+        reset_battery_margin_v=s.get("reset_battery_margin_v", float, d.reset_battery_margin_v, _non_negative),
+        torque_retries=s.get("torque_retries", int, d.torque_retries, _positive),
+        state_dir=s.get("state_dir", str, d.state_dir),
     )
     s.finish()
     return cfg

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..feetech.bus import FeetechBus, GroupRead
-from ..feetech.errors import BusError, FeetechError
+from ..feetech.errors import BusError, FeetechError, ServoTimeout
 from ..feetech.tables import BROADCAST_ID, MODELS_BY_NUMBER, STS
 from ..timebase import Clock, RealClock
 from .config import Config, JointConfig
@@ -44,6 +44,7 @@ class RobotState:
     error_bits: np.ndarray        # status byte per joint (last reply)
     health: dict[str, JointHealth] = field(default_factory=dict)
     io_ns: int = 0
+    bus_errors: dict[str, str] = field(default_factory=dict)  # bus name -> why its port failed this tick
 
 
 class Robot:
@@ -55,6 +56,8 @@ class Robot:
         self.index = {n: i for i, n in enumerate(self.names)}
         self.buses: dict[str, FeetechBus] = {}
         self.active = False
+        self.torque_problems: list[str] = []
+        self._bus_errors: dict[str, str] = {}
         n = len(self.joints)
         self._last_counts = np.array([j.zero for j in self.joints], dtype=float)
         self._position = np.zeros(n)
@@ -99,10 +102,15 @@ class Robot:
                                 f"expected {j.model.name} ({j.model.model_number})")
         return problems
 
-    def activate(self, torque_limit: float = 1.0) -> None:
-        """Torque on, holding the present pose. A servo's goal register still holds its last target from
-        an earlier run, so goal := present is written first, read back, and only then torque goes on;
-        a servo that cannot be brought to that state stops the activation (torque stays off)."""
+    def activate(self, torque_limit: float = 1.0, speed_limit_rad_s: float | None = None,
+                 retries: int = 3) -> None:
+        """Torque on, holding the present pose, verified. A servo's goal register still holds its last
+        target from an earlier run, so goal := present is written first, read back, and only then torque
+        goes on; every servo must then read back torque_enable = 1, or torque goes off again everywhere
+        and RobotError names the servos that did not come on.
+
+        ``speed_limit_rad_s`` limits the servos' own goal speed (the SC15 has no RAM torque limit: its
+        standup is made gentle by speed instead)."""
         state = self.read()
         for _ in range(2):
             if state.responded.all():
@@ -113,14 +121,20 @@ class Robot:
             raise RobotError(f"cannot enable torque: no position from {', '.join(missing)}")
         for name, bus in self.buses.items():
             goals = {j.id: int(state.counts[i]) for i, j in self._by_bus[name]}
-            bus.sync_write("goal_position", goals)  # no reply: read back
-            seen = bus.read_group(["goal_position"]).values
-            for sid, goal in goals.items():
-                if seen.get(sid, {}).get("goal_position") != goal:
-                    bus.write(sid, "goal_position", goal)  # acknowledged write, retried by the bus
+            try:
+                bus.sync_write("goal_position", goals)  # no reply: read back
+                seen = bus.read_group(["goal_position"]).values
+                for sid, goal in goals.items():
+                    if seen.get(sid, {}).get("goal_position") != goal:
+                        bus.write(sid, "goal_position", goal)  # acknowledged write, retried by the bus
+            except FeetechError as e:
+                raise RobotError(f"cannot enable torque: bus {name}: {e}") from None
         self.set_torque_limit(torque_limit)
-        for bus in self.buses.values():
-            bus.write_raw(BROADCAST_ID, 40, b"\x01")  # torque_enable is register 40 on both families
+        self.set_speed_limit(speed_limit_rad_s)
+        problems = self._set_torque(True, retries)
+        if problems:
+            self.deactivate(retries)
+            raise RobotError("torque on not verified: " + "; ".join(problems))
         self.active = True
 
     def set_torque_limit(self, fraction: float) -> None:
@@ -129,16 +143,67 @@ class Robot:
         for name, bus in self.buses.items():
             sts = {j.id: value for _, j in self._by_bus[name] if j.model.family is STS}
             if sts:
-                bus.sync_write("torque_limit", sts)
+                try:
+                    bus.sync_write("torque_limit", sts)
+                except BusError:
+                    pass  # a dead bus is reported by read() and the torque checks
 
-    def deactivate(self) -> None:
-        """Torque off on every servo of every bus: one broadcast write per bus, works with missing servos."""
-        for bus in self.buses.values():
+    def set_speed_limit(self, rad_s: float | None) -> None:
+        """Goal speed of every servo (counts/s, 0 = the servo's maximum): a gentle standup on both models."""
+        for name, bus in self.buses.items():
+            values = {j.id: 0 if not rad_s else max(1, int(round(rad_s * j.counts_per_rad)))
+                      for _, j in self._by_bus[name]}
             try:
-                bus.write_raw(BROADCAST_ID, 40, b"\x00")  # torque_enable is 40 on both families
-            except FeetechError:
+                bus.sync_write("goal_speed", values)
+            except BusError:
                 pass
+
+    def deactivate(self, retries: int = 3) -> list[str]:
+        """Torque off on every servo of every bus, verified: a broadcast per bus, then every servo's
+        torque_enable is read back; servos still on get the write again (unicast), up to ``retries``
+        rounds. Returns the problems left (empty: every servo reads back 0), each naming its bus and
+        servo; a bus whose port fails is reported as that bus. Never raises."""
+        problems = self._set_torque(False, retries)
         self.active = False
+        self.torque_problems = problems
+        return problems
+
+    def _set_torque(self, on: bool, retries: int) -> list[str]:
+        value = 1 if on else 0
+        pending: dict[str, dict[int, str]] = {b: {j.id: j.name for _, j in self._by_bus[b]} for b in self.buses}
+        problems: dict[str, str] = {}
+        for attempt in range(max(1, retries)):
+            problems = {}
+            for bus_name, bus in self.buses.items():
+                todo = pending[bus_name]
+                if not todo:
+                    continue
+                try:
+                    if attempt == 0:
+                        bus.write_raw(BROADCAST_ID, 40, bytes([value]))  # torque_enable is 40 on both
+                    else:
+                        for sid in todo:
+                            try:
+                                bus.write_raw(sid, 40, bytes([value]))  # acknowledged, retried by the bus
+                            except ServoTimeout:
+                                pass  # the read-back below names it
+                    seen = bus.read_group(["torque_enable"], list(todo))
+                except (BusError, OSError) as e:
+                    problems[bus_name] = f"bus {bus_name}: port failed ({e}); its torque state is unknown"
+                    continue
+                for sid in list(todo):
+                    got = seen.values.get(sid, {}).get("torque_enable")
+                    if got is not None and (got != 0) == on:
+                        del todo[sid]
+                    elif got is None:
+                        problems[f"{bus_name}/{sid}"] = (f"bus {bus_name}: {todo[sid]} (ID {sid}) did not answer "
+                                                         f"the torque read-back")
+                    else:
+                        problems[f"{bus_name}/{sid}"] = (f"bus {bus_name}: {todo[sid]} (ID {sid}) still reads "
+                                                         f"torque_enable={got}")
+            if not any(pending.values()):
+                return []
+        return list(problems.values())
 
     def close(self) -> None:
         for bus in self.buses.values():
@@ -153,6 +218,7 @@ class Robot:
         responded = np.zeros(n, dtype=bool)
         error_bits = np.zeros(n, dtype=np.int64)
         speeds = np.zeros(n)
+        self._bus_errors = {}
         results = self.clock.parallel([lambda b=b: self._read_bus(b) for b in self.buses])
         for bus_name, (group, health) in zip(self.buses, results):
             for i, j in self._by_bus[bus_name]:
@@ -178,7 +244,7 @@ class Robot:
         self._last_counts = counts
         t1 = self.clock.now_ns()
         return RobotState(t1, self._position.copy(), self._velocity.copy(), counts, responded, error_bits,
-                          self.health, io_ns=t1 - t0)
+                          self.health, io_ns=t1 - t0, bus_errors=self._bus_errors)
 
     def _read_bus(self, bus_name: str):
         """Position and speed of every servo, plus load/voltage/temperature of one servo per tick in
@@ -205,16 +271,25 @@ class Robot:
             group = bus.read_group(POSITION_SPEED, extra=extra)
             if separate and j.id in group.values:
                 group.values[j.id].update(bus.read_group(HEALTH, [j.id]).values.get(j.id, {}))
-        except BusError:
+        except BusError as e:
             group = GroupRead(missing=[m.id for _, m in members])
+            self._bus_errors[bus_name] = str(e)
         vals = group.values.get(j.id) if j is not None else None
         health = (i, vals) if vals and "present_voltage" in vals else None
         return group, health
 
+    def counts_for(self, targets_rad: np.ndarray) -> np.ndarray:
+        """Goal counts for joint targets (rad), in joint order: what ``write`` puts on the wire."""
+        return np.array([j.to_counts(float(x)) for j, x in zip(self.joints, targets_rad)], dtype=np.int64)
+
     def write(self, targets_rad: np.ndarray) -> int:
         """Goal positions for every joint: one SYNC_WRITE per bus, in parallel. Returns bytes sent."""
+        return self.write_counts(self.counts_for(targets_rad))
+
+    def write_counts(self, counts: np.ndarray) -> int:
+        """Goal counts for every joint (joint order): one SYNC_WRITE per bus, in parallel."""
         def send(bus_name: str) -> int:
-            goals = {j.id: j.to_counts(float(targets_rad[i])) for i, j in self._by_bus[bus_name]}
+            goals = {j.id: int(counts[i]) for i, j in self._by_bus[bus_name]}
             try:
                 return self.buses[bus_name].sync_write("goal_position", goals)
             except BusError:

@@ -75,8 +75,14 @@ class SimSerial(SerialBase):
         self._check_open()
         return self._arrived(self.clock.now_ns())
 
+    def _check_plugged(self) -> None:
+        if self.wire.faults.unplugged:  # what pyserial raises when a USB adapter disappears
+            raise SerialException("device reports readiness to read but returned no data "
+                                  "(device disconnected or multiple access on port?)")
+
     def write(self, data) -> int:
         self._check_open()
+        self._check_plugged()
         data = bytes(data)
         replies, _ = self.wire.transmit(data, self.clock.now_ns(), self._baudrate)
         self._rx.extend(replies)
@@ -84,6 +90,7 @@ class SimSerial(SerialBase):
 
     def read(self, size: int = 1) -> bytes:
         self._check_open()
+        self._check_plugged()
         if size <= 0:
             return b""
         now = self.clock.now_ns()

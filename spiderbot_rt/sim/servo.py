@@ -37,6 +37,7 @@ class InjectedFaults:
     corrupt_reply: int = 0
     truncate_reply: int = 0
     error_bits: int = 0  # ORed into every status byte while set
+    jammed: bool = False  # the horn is blocked: the position stops following the goal
 
 
 class SimServo:
@@ -104,6 +105,12 @@ class SimServo:
     def clear_faults(self) -> None:
         self.faults = InjectedFaults()
 
+    def reboot(self, t_ns: int, boot_ns: int = 60_000_000) -> None:
+        """Fault: a brown-out or watchdog reset. RAM is lost (torque off, goal = present) and the servo
+        answers nothing for ``boot_ns``, then answers again as if nothing happened."""
+        self.power_cycle(t_ns)
+        self.booting_until = t_ns + boot_ns
+
     def wrong_baud(self, baud: int) -> None:
         """The servo was left at another baud (as if set up elsewhere): it hears only that baud."""
         self.mem[6] = _baud_code(baud)
@@ -143,7 +150,7 @@ class SimServo:
         max_speed = self.model.max_speed_counts_s * min(1.0, self.physics.supply_voltage / 7.4)
         goal_speed = abs(self.get("goal_speed"))
         speed = min(max_speed, goal_speed) if goal_speed else max_speed
-        if self._torque_on():
+        if self._torque_on() and not self.faults.jammed:
             error = self._target_actual - self.actual
             if self.family is STS:  # shortest way round on a full-turn encoder
                 span = self.model.position_max + 1

@@ -32,6 +32,7 @@ class BusTiming:
 class WireFaults:
     echo: bool = False          # adapter jumpers on "A": the host hears its own request
     noise_bytes: int = 0        # garbage bytes prepended to the next reply stream
+    unplugged: bool = False     # the USB adapter is gone: the port raises on every read and write
     rng: random.Random = field(default_factory=lambda: random.Random(1234))
 
 

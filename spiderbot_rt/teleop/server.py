@@ -51,7 +51,8 @@ class TeleopServer:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="teleop", daemon=True)
-        self.status_source = None  # the ControlLoop, for status replies
+        self._record = None   # the latest TickRecord, for status replies
+        self._session = None
 
     def start(self) -> "TeleopServer":
         self._thread.start()
@@ -117,13 +118,24 @@ class TeleopServer:
             self._bucket.clear()
         return True
 
+    # -- TickObserver: status replies come from the latest tick record ---------------------------------
+    def on_start(self, session) -> None:
+        self._session = session
+
+    def on_tick(self, record) -> None:
+        self._record = record  # a reference: the reply is built on the server's thread
+
+    def on_stop(self, summary) -> None:
+        pass
+
     def _reply(self, cmd: TeleopCommand, addr) -> None:
-        loop = self.status_source
-        status = {"ack": cmd.seq, "estop_latched": self._estop}
-        if loop is not None:
-            status.update(state=loop.state.value, battery_v=round(loop.battery_v, 2)
-                          if loop.battery_v == loop.battery_v else None,
-                          rate_hz=round(1e9 / loop.period_ns, 1), faults=list(loop.faults)[-5:], tick=loop.tick)
+        r = getattr(self, "_record", None)
+        session = getattr(self, "_session", None)
+        status = {"ack": cmd.seq, "estop_latched": self._estop, "state": "INIT", "battery_v": None,
+                  "rate_hz": session.rate_hz if session else None, "faults": [], "tick": 0}
+        if r is not None:
+            status.update(state=r.state, battery_v=round(r.battery_v, 2) if r.battery_v == r.battery_v else None,
+                          faults=list(r.faults)[-5:], tick=r.tick)
         try:
             self.sock.sendto(json.dumps(status).encode(), addr)
         except OSError:
