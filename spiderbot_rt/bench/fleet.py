@@ -53,6 +53,8 @@ def robot_config(base_path: str, directory: str, name: str, endpoint: str, key_f
         doc.setdefault(section, {}).update(values)
     doc["robot"] = name
     doc["calibration_file"] = ""
+    # each robot its own persisted e-stop/fault latch, away from the user's
+    doc.setdefault("safety", {})["state_dir"] = os.path.join(directory, f"{name}-state")
     doc.setdefault("teleop", {})["key_file"] = key_file
     doc["fleet"] = {"enabled": True, "mode": "client", "connect": [endpoint], **doc.get("fleet", {})}
     path = os.path.join(directory, f"{name}.yaml")
