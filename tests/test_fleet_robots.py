@@ -107,11 +107,13 @@ def test_eight_robots_status_commands_estop_and_liveliness(tmp_path):
             assert not any(a["accepted"] for a in acks if a["robot"] == "r3")
             assert "bad_hmac" not in fleet.log("r3") and "Traceback" not in fleet.log("r3")
 
-            # a fleet e-stop: every robot latches within 100 ms (put -> the tick that latched, robot clock)
+            # a fleet e-stop: every robot latches within 100 ms, put -> the loop's ESTOP transition, both
+            # on CLOCK_MONOTONIC (one machine); the robot reports it in its event
             latched = estop_and_wait(view, cmd, names)
-            print(f"fleet e-stop latency ms: {sorted(round(v, 1) for v in latched.values())}")
+            print("fleet e-stop ms (latched, event received here):",
+                  sorted((round(a, 1), round(b, 1)) for a, b in latched.values()))
             assert set(latched) == set(names)
-            assert max(latched.values()) < 100, latched
+            assert all(0 < at < 100 for at, _ in latched.values()), latched
             walk(cmd, ["r0"], 0.5, vx=0.3)              # latched: a walk command does not release it
             assert wait_states(view, names, ("ESTOP",), 2)
             assert all(view.status[n][0]["torque_on"] is False for n in names)

@@ -4,8 +4,8 @@ Two measurements, the way a user runs the program:
 
 * e-stop latency: N simulated robots (``spiderbot-rt run --sim`` processes, UDP teleop off, fleet on)
   behind one zenoh router on loopback; one signed e-stop on ``spiderbot/fleet/cmd``; per robot, the time
-  from the put to the start of the tick in which its loop latched ESTOP (the robot's own tick wall clock,
-  same machine so the same clock), then a reset and the next trial.
+  from the put to the moment its loop latched ESTOP, and to the operator receiving the robot's ESTOP
+  event (see ``estop_and_wait``); then a reset and the next trial.
 * CPU per tick: one ``FleetLink`` in this process fed a realistic TickRecord stream at the loop's rate,
   publishing through the same router to a subscriber, against the same stream with no link; the
   difference in process CPU (zenoh's own threads included) divided by the ticks.
@@ -151,14 +151,20 @@ class SimFleet:
             self._tmp.cleanup()
 
 
-def estop_and_wait(view, commander, names, timeout: float = 2.0) -> dict[str, float]:
-    """One signed fleet-wide e-stop; per robot the ms until its loop latched ESTOP (its tick wall clock)."""
-    t0 = time.time_ns()
+def estop_and_wait(view, commander, names, timeout: float = 2.0) -> dict[str, tuple[float, float]]:
+    """One signed fleet-wide e-stop. Per robot, ms from the put to (a) the moment its loop latched ESTOP:
+    the transition's ``t_ns`` on the loop's clock, CLOCK_MONOTONIC, which every process on this machine
+    shares; and (b) the operator receiving the robot's ESTOP event: an upper bound, the return trip and
+    this process's scheduling included."""
+    t0_mono, t0 = time.monotonic_ns(), time.time_ns()
     commander.send(None, estop=True, mode="stand")
 
     def latched(v):
-        return {ev["robot"]: (ev["wall_ns"] - t0) / 1e6 for _, ev in list(v.events)
-                if ev.get("new") == "ESTOP" and ev.get("wall_ns", 0) >= t0}
+        out = {}
+        for recv_ns, ev in list(v.events):
+            if ev.get("new") == "ESTOP" and recv_ns >= t0 and ev["robot"] not in out:
+                out[ev["robot"]] = ((ev["t_ns"] - t0_mono) / 1e6, (recv_ns - t0) / 1e6)
+        return out
     view.wait(lambda v: set(names) <= latched(v).keys(), timeout)
     return latched(view)
 
@@ -182,6 +188,7 @@ def run_estop(n: int, trials: int, base_config: str, rate_hz: float = 50.0) -> d
     import re
     from ..fleet.client import Commander, FleetView
     lat: list[float] = []
+    confirmed: list[float] = []
     missed = 0
     overrides = {"control": {"rate_hz": rate_hz}, "safety": {"overrun_limit": 100000}}
     fleet = SimFleet(n, base_config, overrides=overrides)
@@ -195,7 +202,8 @@ def run_estop(n: int, trials: int, base_config: str, rate_hz: float = 50.0) -> d
                                    ", ".join(f"{k}={v[0].get('state')}" for k, v in view.status.items()))
             for _ in range(trials):
                 got = estop_and_wait(view, cmd, fleet.names)
-                lat += list(got.values())
+                lat += [tick for tick, _ in got.values()]
+                confirmed += [recv for _, recv in got.values()]
                 missed += len(set(fleet.names) - got.keys())
                 t_reset = time.time_ns()
                 cmd.send(None, reset=True, mode="stand")
@@ -212,7 +220,9 @@ def run_estop(n: int, trials: int, base_config: str, rate_hz: float = 50.0) -> d
                 ticks, overruns = ticks + int(m.group(1)), overruns + int(m.group(2))
     return {"robots": n, "rate_hz": rate_hz, "trials": trials, "samples": len(lat), "missed": missed,
             "robot_ticks": ticks, "robot_overruns": overruns,
-            "estop_ms_p50": pct(lat, 50), "estop_ms_p99": pct(lat, 99), "estop_ms_max": max(lat, default=None)}
+            "estop_ms_p50": pct(lat, 50), "estop_ms_p99": pct(lat, 99), "estop_ms_max": max(lat, default=None),
+            "confirmed_ms_p50": pct(confirmed, 50), "confirmed_ms_p99": pct(confirmed, 99),
+            "confirmed_ms_max": max(confirmed, default=None)}
 
 
 def run_cpu(seconds: float, rate_hz: float = 50.0) -> dict:
@@ -290,9 +300,11 @@ def report(r: dict) -> str:
         f"fleet link CPU: {c['cpu_us_per_tick']:.1f} us per robot per tick at {c['rate_hz']:.0f} Hz, "
         f"zenoh's threads included (published {c['published']})",
         f"  on the loop's thread (on_tick): {c['on_tick_us_mean']:.2f} us mean",
-        f"fleet e-stop across {e['robots']} robots at {e['rate_hz']:.0f} Hz x {e['trials']} trials: "
-        f"p50 {e['estop_ms_p50']:.1f} ms, p99 {e['estop_ms_p99']:.1f} ms, max {e['estop_ms_max']:.1f} ms, "
-        f"missed {e['missed']}",
-        "  (put -> the latching tick's wall_ns, robot's clock = this machine's; includes up to one tick)",
+        f"fleet e-stop across {e['robots']} robots at {e['rate_hz']:.0f} Hz x {e['trials']} trials "
+        f"({e['samples']} samples, missed {e['missed']}):",
+        f"  put -> the robot's loop latched ESTOP (its transition time, CLOCK_MONOTONIC): "
+        f"p50 {e['estop_ms_p50']:.1f} ms, p99 {e['estop_ms_p99']:.1f} ms, max {e['estop_ms_max']:.1f} ms",
+        f"  put -> operator has the robot's ESTOP event (upper bound, return trip included): "
+        f"p50 {e['confirmed_ms_p50']:.1f} ms, p99 {e['confirmed_ms_p99']:.1f} ms, max {e['confirmed_ms_max']:.1f} ms",
         f"  robots' loops: {e['robot_overruns']} overruns in {e['robot_ticks']} ticks (the machine's load)",
     ])
