@@ -97,7 +97,7 @@ def gated(tmp_path, sessions, config):
     op = sessions()
     view = FleetView(op)
     assert view.wait(lambda v: "a" in v.alive, 5)
-    yield server, clock, Commander(op, load_key(key_file), sender="op"), op, view, tmp_path
+    yield server, clock, Commander(op, load_key(key_file), sender="op"), op, view, link
     view.close()
     link.close()
     server.stop()
@@ -109,7 +109,7 @@ def _acked(view, n, timeout=3.0):
 
 
 def test_fleet_commands_get_exactly_the_teleop_checks(gated):
-    server, clock, cmd, op, view, tmp_path = gated
+    server, clock, cmd, op, view, _ = gated
     cmd.send(["a"], vx=0.2)
     assert _acked(view, 1)
     c = server.latest(clock.t)
@@ -235,3 +235,31 @@ def test_fleet_record_writes_every_robot_into_one_mcap(router, sessions, tmp_pat
         topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
     assert {"/e/status", "/f/status", "/e/alive", "/f/alive"} <= topics
     assert os.path.dirname(path) == str(tmp_path)
+
+
+def test_fleet_estop_cli_reports_each_robot_confirmation(gated, router, tmp_path):
+    """`fleet estop` with a stand-in for the loop: when the validated command latches, the next record
+    carries the ESTOP transition (the 8-robot test does this with real daemons)."""
+    import threading
+    server, clock, cmd, op, view, link = gated
+    stop = threading.Event()
+
+    def loop_stand_in():
+        tick = 0
+        while not stop.is_set():
+            tick += 1
+            if server.latest(clock.t).estop:
+                link.on_tick(_record(tick, "ESTOP", (TransitionRecord(tick, 0, "STAND", "ESTOP", "e-stop"),)))
+                return
+            time.sleep(0.02)
+    t = threading.Thread(target=loop_stand_in, daemon=True)
+    t.start()
+    key_file = str(tmp_path / "teleop.key")
+    r = CliRunner().invoke(main, ["fleet", "--connect", router, "--key", key_file, "estop", "--robots", "a"])
+    stop.set()
+    assert r.exit_code == 0, r.output
+    assert r.output.startswith("a ") and "ESTOP confirmed after" in r.output
+    r = CliRunner().invoke(main, ["fleet", "--connect", router, "--key", key_file, "estop", "--robots", "nobody",
+                                  "--wait", "0.3"])
+    assert r.exit_code == 1 and "NOT CONFIRMED" in r.output
+

@@ -193,16 +193,17 @@ def fleet_estop(obj, robots, all_, wait):
         latched = _latched_since(view, t0)
     for name in sorted(expected):
         ms = latched.get(name)
-        click.echo(f"{name:16s} " + (f"ESTOP after {ms:.1f} ms" if ms is not None else "NOT CONFIRMED"))
+        click.echo(f"{name:16s} " + (f"ESTOP confirmed after {ms:.1f} ms" if ms is not None else "NOT CONFIRMED"))
     sys.exit(0 if expected <= latched.keys() else 1)
 
 
 def _latched_since(view, t0_ns: int) -> dict[str, float]:
-    """robot -> ms from t0 to its ESTOP transition (the robot's own tick wall clock)."""
+    """robot -> ms from t0 until this process had its ESTOP event (a round trip: valid across machines
+    whatever their clocks)."""
     out = {}
-    for _, ev in list(view.events):
-        if ev.get("new") == "ESTOP" and ev.get("wall_ns", 0) >= t0_ns and ev["robot"] not in out:
-            out[ev["robot"]] = (ev["wall_ns"] - t0_ns) / 1e6
+    for recv_ns, ev in list(view.events):
+        if ev.get("new") == "ESTOP" and recv_ns >= t0_ns and ev["robot"] not in out:
+            out[ev["robot"]] = (recv_ns - t0_ns) / 1e6
     return out
 
 

@@ -124,6 +124,8 @@ class FleetLink:
 
     def on_stop(self, summary: dict) -> None:
         self._final = {"final_state": summary.get("final_state"), "ticks": summary.get("ticks")}
+        # transitions after the last tick record (the loop's shutdown) still become events
+        self._transitions.extend(t for t in summary.get("unrecorded_transitions", ()) if hasattr(t, "new"))
         self._wake.set()
 
     # -- commands: zenoh's thread -> bounded queue -> validation -------------------------------------
@@ -215,6 +217,7 @@ class FleetLink:
         return st
 
     def close(self) -> None:
+        self.publish_once()
         if self._final is not None:
             self._put("status", self.status())  # the last word: final state
         self._stop.set()
