@@ -6,6 +6,7 @@ in the decimated tick records), not from the command the daemon believes it foll
 """
 
 import json
+import signal
 import time
 
 import numpy as np
@@ -54,7 +55,11 @@ def walk(cmd, robots, seconds, **fields):
 
 
 def test_eight_robots_status_commands_estop_and_liveliness(tmp_path):
-    with SimFleet(N, CONFIG, str(tmp_path), duration=90, overrides=LIGHT) as fleet:
+    # a 2 s zenoh lease (default 10 s), through the robots' own zenoh config file
+    lease = tmp_path / "zenoh.json5"
+    lease.write_text("{transport: {link: {tx: {lease: 2000}}}}")
+    light = {**LIGHT, "fleet": {"zenoh_config": str(lease)}}
+    with SimFleet(N, CONFIG, str(tmp_path), duration=90, overrides=light) as fleet:
         s = fleet.session()
         try:
             view, pos = FleetView(s), Positions(s)
@@ -118,15 +123,23 @@ def test_eight_robots_status_commands_estop_and_liveliness(tmp_path):
             assert wait_states(view, names, ("ESTOP",), 2)
             assert all(view.status[n][0]["torque_on"] is False for n in names)
 
-            # a killed robot disappears within the liveliness timeout (zenoh lease, 10 s by default)
+            # a killed robot disappears at once (its TCP link closes) ...
             t_kill = time.monotonic()
             fleet.kill("r7")
-            assert view.wait(lambda v: "r7" not in v.alive, 10)
+            assert view.wait(lambda v: "r7" not in v.alive, 2)
             print(f"killed robot gone after {time.monotonic() - t_kill:.2f} s")
+            # ... and a frozen one (a dead host: no FIN) within the liveliness timeout, the 2 s lease
+            t_stop = time.monotonic()
+            fleet.robots["r6"].send_signal(signal.SIGSTOP)
+            try:
+                assert view.wait(lambda v: "r6" not in v.alive, 2.0 + 1.5)
+                print(f"frozen robot gone after {time.monotonic() - t_stop:.2f} s")
+            finally:
+                fleet.robots["r6"].send_signal(signal.SIGCONT)
             r = CliRunner().invoke(main, ["fleet", "--mode", "client", "--connect", fleet.endpoint, "status",
                                           "--json", "--wait", "0.5"])
             alive = {row["robot"] for row in json.loads(r.output) if row["alive"]}
-            assert alive == set(names) - {"r7"}
+            assert "r7" not in alive and set(names) - {"r6", "r7"} <= alive
             view.close()
         finally:
             s.close()
