@@ -75,6 +75,10 @@ def test_eight_robots_status_commands_estop_and_liveliness(tmp_path):
             rows = json.loads(r.output)
             assert sorted(row["robot"] for row in rows if row["alive"]) == sorted(names)
             assert all(row["rate_hz"] and row["battery_v"] for row in rows)
+            r = CliRunner().invoke(main, ["fleet", "--mode", "client", "--connect", fleet.endpoint, "status"])
+            table = r.output.splitlines()
+            assert r.exit_code == 0 and table[0].split()[:3] == ["robot", "alive", "state"]
+            assert sorted(line.split()[0] for line in table[1:]) == sorted(names)
 
             # everyone stands (the fixed fallback walks on the spot), then only r0 and r1 walk
             cmd.send(None, mode="stand")

@@ -217,14 +217,14 @@ class FleetLink:
         return st
 
     def close(self) -> None:
-        self.publish_once()
-        if self._final is not None:
-            self._put("status", self.status())  # the last word: final state
         self._stop.set()
         self._wake.set()
         for t in self._threads:
             if t.is_alive():
                 t.join(timeout=1)
+        self.publish_once()  # the shutdown's transitions, then the last word: the final state
+        if self._final is not None:
+            self._put("status", self.status())
         for s in self._subs:
             try:
                 s.undeclare()
