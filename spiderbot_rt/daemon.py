@@ -15,7 +15,7 @@ log = logging.getLogger("spiderbot")
 
 def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
         fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None, inject=None,
-        latch_file=None) -> dict:
+        latch_file=None, fleet=True) -> dict:
     """Run the daemon. ``status`` is a TickObserver for the terminal's status line; ``inject`` a fault
     scenario for the simulator (``sim.scenario``). The summary's ``ended`` says how the run ended
     (clean, fault, estop) and ``control.loop.EXIT_CODES`` maps it to the process exit code."""
@@ -35,6 +35,15 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
                               clock_ns=clock.now_ns, state_dir=config.resolve(config.teleop.state_dir) or None)
         server.start()
         commands = server
+    link = None
+    if fleet and config.fleet.enabled:  # fleet commands go through the same teleop validation
+        from .fleet.link import attach
+        try:
+            link, commands = attach(config, server, commands, clock.now_ns)
+        except BaseException:
+            if server:
+                server.stop()
+            raise
     recorder = None
     if record and config.logging.enabled:
         from .logs.recorder import Recorder
@@ -43,7 +52,7 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     crashed = False
     try:
         rt = runtime.build(config, sim=sim, clock=clock, policy_path=policy_path, commands=commands,
-                           recorder=recorder, notifier=notifier, observers=[server, status],
+                           recorder=recorder, notifier=notifier, observers=[server, status, link],
                            latch_file=latch_file)
         if inject:
             from .sim.scenario import apply as apply_scenario
@@ -66,6 +75,8 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         summary["crashed"] = crashed
         if recorder:
             summary["log"] = recorder.close()
+        if link:
+            link.close()
         if server:
             summary["teleop"] = server.stop()
         if rt:
