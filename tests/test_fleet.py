@@ -103,6 +103,17 @@ def gated(tmp_path, sessions, config):
     server.stop()
 
 
+def _rejected(server, reason, n, timeout=3.0):
+    """The teleop gate process counted ``n`` rejects for ``reason`` (its counters arrive periodically)."""
+    import time
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        time.sleep(0.05)  # the server's pump thread takes the gate's counters in
+        if server.gate_stats.get("rejects", {}).get(reason, 0) == n:
+            return True
+    return False
+
+
 def _acked(view, n, timeout=3.0):
     assert view.wait(lambda v: len(v.acks) >= n, timeout), list(view.acks)
     return view.acks[n - 1][1]["accepted"]
@@ -119,16 +130,16 @@ def test_fleet_commands_get_exactly_the_teleop_checks(gated):
     op.put("spiderbot/a/cmd", replay)
     assert _acked(view, 2)
     op.put("spiderbot/a/cmd", replay)                    # the same bytes again
-    assert not _acked(view, 3) and server.rejects["duplicate_seq"] == 1
+    assert not _acked(view, 3) and _rejected(server, "duplicate_seq", 1)
     cmd.seq -= 5
     cmd.send(["a"], vx=0.1)                               # an older sequence number
-    assert not _acked(view, 4) and server.rejects["old_seq"] == 1
+    assert not _acked(view, 4) and _rejected(server, "old_seq", 1)
     cmd.seq += 10
 
     Commander(op, None, sender="op").send(["a"], vx=0.3)                 # unsigned
-    assert not _acked(view, 5) and server.rejects["unauthenticated"] == 1
+    assert not _acked(view, 5) and _rejected(server, "unsigned", 1)
     Commander(op, b"some-other-key-0123456789", sender="op").send(["a"], vx=0.3)   # wrong key
-    assert not _acked(view, 6) and server.rejects["bad_hmac"] == 1
+    assert not _acked(view, 6) and _rejected(server, "bad_hmac", 1)
     op.put("spiderbot/a/cmd", b"\xff not json")
     assert not _acked(view, 7)
     assert server.latest(clock.t).vx == pytest.approx(0.4)  # none of those changed the command
