@@ -158,6 +158,10 @@ class SimConfig:
     battery_v: float = 8.2
     battery_internal_ohm: float = 0.08
     seed: int = 1
+    world: str = "kinematic"         # kinematic | physics (MuJoCo: the `physics` extra)
+    physics_model: str = ""          # MJCF path (relative to the config); "": the packaged Spiderbot model
+    physics_joint_map: dict = field(default_factory=dict)  # config joint -> MJCF joint (default: same name)
+    physics_imu_site: str = "imu"    # the MJCF site the simulated MPU-6050 is mounted at
 
 
 @dataclass(frozen=True)
@@ -440,9 +444,20 @@ def _sim(s: Section) -> SimConfig:
         battery_v=s.get("battery_v", float, d.battery_v, _positive),
         battery_internal_ohm=s.get("battery_internal_ohm", float, d.battery_internal_ohm, _non_negative),
         seed=s.get("seed", int, d.seed),
+        world=s.get("world", str, d.world, _one_of("kinematic", "physics")),
+        physics_model=s.get("physics_model", str, d.physics_model),
+        physics_joint_map=_joint_map(s),
+        physics_imu_site=s.get("physics_imu_site", str, d.physics_imu_site),
     )
     s.finish()
     return cfg
+
+
+def _joint_map(s: Section) -> dict:
+    m = s.get("physics_joint_map", dict, {})
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in m.items()):
+        raise s.error("physics_joint_map", "expected {config joint: MJCF joint name}")
+    return dict(m)
 
 
 PACKAGED_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "spiderbot.yaml")

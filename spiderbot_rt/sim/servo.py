@@ -53,6 +53,7 @@ class SimServo:
         self.mem = bytearray(self.family.memory_size)
         t = self._table
         self._r_load, self._r_speed, self._r_position = t["present_load"], t["present_speed"], t["present_position"]
+        self._r_current = t.get("present_current")
         self._a_overload, self._a_protection_time = t["overload_torque"].address, t["protection_time"].address
         for name, value in model.defaults.items():
             self._poke(self.family.register(name), value)
@@ -68,6 +69,7 @@ class SimServo:
         self.temperature = self.physics.ambient_c
         self.booting_until = 0
         self._pending: tuple[int, bytes] | None = None
+        self.drive = None  # physics world: position/velocity come from a joint (see motor_torque)
         self._hold_present()  # the firmware loads goal = present at boot
 
     # -- register access -------------------------------------------------------------------------
@@ -136,6 +138,10 @@ class SimServo:
 
     def advance(self, t_ns: int) -> None:
         """Integrate the motion model up to time ``t_ns``."""
+        if self.drive is not None:  # the physics world moves the horn; the firmware only reads it
+            self._t = max(self._t, t_ns)
+            self.actual, self.velocity = self.drive.state()
+            return
         dt = (t_ns - self._t) / NS
         if dt <= 0:
             return
@@ -183,7 +189,11 @@ class SimServo:
             effort = max(-1.0, min(1.0, err * ph.load_per_count_error + ph.external_load))
         else:
             effort = 0.0
-        if self.family is STS:
+        if self.drive is not None:  # physics: the load is the torque the position loop applied
+            effort = self.drive.torque / self.motor.stall_nm
+            if self.family is STS:
+                self._poke(self._r_current, int(round(self.drive.current_a / 0.0065)))
+        elif self.family is STS:
             limit = int.from_bytes(mem[48:50], "little") / 1000.0
             effort = max(-limit, min(limit, effort))
         self._poke(self._r_load, int(round(effort * 1000)))
@@ -349,6 +359,71 @@ class SimServo:
 
     def _status(self, data: bytes, extra_error: int = 0) -> bytes:
         return protocol.status_packet(self.servo_id, (self.mem[65] | extra_error) & 0x7F, data)
+
+    # -- physics coupling (sim.world: physics) ----------------------------------------------------
+    @property
+    def motor(self) -> "MotorSpec":
+        return MOTORS[self.model.name]
+
+    def motor_torque(self) -> float:
+        """The torque (Nm, + towards increasing counts) the firmware's position loop drives now, from
+        the horn's position/velocity (``self.actual``/``self.velocity``, set by the physics world):
+        a speed-limited position loop (goal speed register, or the no-load speed) cascaded into a
+        velocity loop, limited by the torque-limit register (STS; SCS: max_torque) and by the motor's
+        voltage-dependent torque-speed line. Torque off: 0."""
+        mem = self.mem
+        if mem[40] not in (1, 128):
+            return 0.0
+        m = self.motor
+        cpr = self.model.counts_per_rad
+        err = self._target_actual - self.actual
+        if self.family is STS:
+            span = self.model.position_max + 1
+            err = (err + span / 2) % span - span / 2
+        err /= cpr
+        v = self.velocity / cpr
+        volts = max(0.0, self.physics.supply_voltage) / m.nominal_v
+        w0 = m.no_load_rad_s * volts
+        goal_speed = abs(self.get("goal_speed")) / cpr
+        speed = min(w0, goal_speed) if goal_speed else w0
+        kp = m.kp_nm_rad * mem[21] / m.p_default  # the P coefficient register scales the loop gain
+        kd = m.kd_nm_s_rad
+        v_ref = max(-speed, min(speed, err * kp / kd))
+        tau = kd * (v_ref - v)
+        limit_reg = int.from_bytes(mem[48:50], "little") if self.family is STS else \
+            int.from_bytes(mem[16:18], "big")
+        t_max = m.stall_nm * volts * min(1.0, limit_reg / 1000.0)
+        if tau * v > 0 and w0 > 0:  # driving: the torque-speed line; braking: up to stall
+            t_max *= max(0.0, 1.0 - abs(v) / w0)
+        return max(-t_max, min(t_max, tau))
+
+
+@dataclass(frozen=True)
+class MotorSpec:
+    """A servo's motor and position loop in physics mode (stall torque: the paper's 7.4 V ratings)."""
+
+    stall_nm: float
+    no_load_rad_s: float
+    stall_current_a: float
+    kp_nm_rad: float        # at the factory P coefficient
+    kd_nm_s_rad: float
+    p_default: int          # factory P coefficient register value
+    idle_current_a: float = 0.05
+    nominal_v: float = 7.4
+
+
+def _motors() -> dict[str, MotorSpec]:
+    from ..robot import geometry as G
+    # APPROX: the loop saturates at ~0.12 rad of error; D from a damping ratio ~0.6 on the joint's inertia
+    return {
+        "st3215": MotorSpec(G.ST3215_STALL_NM, G.ST3215_NO_LOAD_RAD_S, 2.7,
+                            G.ST3215_STALL_NM / 0.12, 0.4, 32),
+        "sc15": MotorSpec(G.SC15_STALL_NM, G.SC15_NO_LOAD_RAD_S, 2.0,   # stall current APPROX
+                          G.SC15_STALL_NM / 0.12, 0.3, 15),
+    }
+
+
+MOTORS = _motors()
 
 
 def _baud_code(baud: int) -> int:

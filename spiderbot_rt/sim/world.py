@@ -128,3 +128,17 @@ class SimWorld:
         for name in self._registered:
             unregister_bus(name)
         self._registered.clear()
+
+
+def create_world(config: Config, clock: Clock | None = None, **kwargs) -> SimWorld:
+    """The world ``sim.world`` selects: ``kinematic`` (SimWorld, no dependencies) or ``physics``
+    (MuJoCo, the ``physics`` extra)."""
+    if config.sim.world == "physics":
+        try:
+            import mujoco  # noqa: F401
+        except ImportError:
+            from ..errors import SpiderbotError
+            raise SpiderbotError("sim.world: physics needs MuJoCo: pip install 'spiderbot-rt[physics]'") from None
+        from .physics.world import PhysicsWorld
+        return PhysicsWorld(config, clock, **kwargs)
+    return SimWorld(config, clock, **kwargs)

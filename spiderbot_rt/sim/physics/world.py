@@ -1,0 +1,212 @@
+"""The physics world: MuJoCo behind the same byte-level servos and register-level IMU.
+
+``PhysicsWorld`` is a ``SimWorld`` (same wires, servos, IMU, battery, scripts and ``sim://`` ports) whose
+body is a MuJoCo model. It steps on the world clock: whenever a servo wire transmits or the IMU samples,
+the physics is brought up to that time in fixed steps (5 ms, the paper's 200 Hz). At each step every
+servo's firmware computes its motor torque from its own registers (goal, speed, torque limit, torque
+enable) and the joint's position/velocity (``SimServo.motor_torque``); the servo's present position,
+speed, load and current are read from the physics; the battery sags with the total current; the IMU's
+samples come from the IMU site (gyro in the site frame, acceleration including gravity).
+
+Simulation-only ground truth: ``ground_truth()`` -> ``GroundTruth`` (base pose/velocity, foot contacts,
+joint torque and mechanical power |tau qdot|, cumulative energy).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..world import SimWorld
+from .model import load
+
+IDLE_CURRENT_A = 0.4   # the boards, the UNO Q and the IMU (same as the kinematic world's battery)
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """One snapshot of the physics state (simulation only: nothing on the robot can know it)."""
+
+    t_ns: int
+    base_pos: np.ndarray         # m, world
+    base_quat: np.ndarray        # w, x, y, z (world <- base)
+    base_lin_vel: np.ndarray     # m/s, world frame
+    base_ang_vel: np.ndarray     # rad/s, base frame
+    foot_contact: tuple          # bool per leg (geometry.LEGS order); () for a model without named feet
+    joint_torque: np.ndarray     # Nm applied by each servo, config joint order
+    joint_vel: np.ndarray        # rad/s, config joint order
+    joint_power: np.ndarray      # W, |tau * qdot| per joint
+    energy_j: float              # J, the integral of sum |tau qdot| since the world started
+    battery_current_a: float
+
+
+class _Drive:
+    """The link between one servo's horn and its joint: counts <-> rad through the mounting."""
+
+    __slots__ = ("world", "q_adr", "d_adr", "direction", "cpr", "a0", "span", "sts", "torque", "current_a")
+
+    def __init__(self, world, q_adr, d_adr, direction, cpr, a0, span, sts):
+        self.world, self.q_adr, self.d_adr = world, q_adr, d_adr
+        self.direction, self.cpr, self.a0, self.span, self.sts = direction, cpr, a0, span, sts
+        self.torque = 0.0
+        self.current_a = 0.0
+
+    def state(self) -> tuple[float, float]:
+        d = self.world.data
+        k = self.direction * self.cpr
+        a = self.a0 + k * d.qpos[self.q_adr]
+        a = a % self.span if self.sts else min(max(a, 0.0), self.span - 1.0)
+        return a, k * d.qvel[self.d_adr]
+
+
+class PhysicsWorld(SimWorld):
+    def __init__(self, config, clock=None, *, register: bool = True,
+                 servo_positions: dict[str, float] | None = None):
+        import mujoco
+        self._mj = mujoco
+        self.binding = b = load(config)
+        self.model = b.model
+        self.data = mujoco.MjData(self.model)
+        self._ready = False
+        super().__init__(config, clock, register=register, servo_positions=servo_positions)
+        m, d = self.model, self.data
+        pos = servo_positions or {}
+        for i, jn in enumerate(b.joint_names):
+            d.qpos[b.qpos_adr[i]] = pos.get(jn, 0.0)
+            if b.builtin and jn.endswith("_femur"):
+                tib = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jn.replace("_femur", "_tibia"))
+                d.qpos[m.jnt_qposadr[tib]] = -pos.get(jn, 0.0)
+        mujoco.mj_forward(m, d)
+        # put the lowest colliding geom just above the floor
+        colliding = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0 and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        lowest = min(d.geom_xpos[g][2] - m.geom_rbound[g] if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_SPHERE
+                     else d.geom_xpos[g][2] - m.geom_size[g][0] for g in colliding) if colliding else 0.0
+        free_q = m.jnt_qposadr[m.body_jntadr[b.base_body]]
+        d.qpos[free_q + 2] += 0.002 - lowest
+        mujoco.mj_forward(m, d)
+        self._drives = []
+        for i, jn in enumerate(b.joint_names):
+            j = config.joints[jn]
+            s = self.servos[jn]
+            k = j.direction * j.model.counts_per_rad
+            a0 = s.actual - k * d.qpos[b.qpos_adr[i]]
+            drive = _Drive(self, int(b.qpos_adr[i]), int(b.dof_adr[i]), j.direction, j.model.counts_per_rad,
+                           a0, j.model.position_max + 1, s.family.name == "sts")
+            s.drive = drive
+            self._drives.append((s, drive))
+        self._dof = np.array(b.dof_adr)
+        self._dirs = np.array([float(config.joints[jn].direction) for jn in b.joint_names])
+        self._tau = np.zeros(len(self._drives))      # joint-frame torque, config order
+        self.dt_ns = int(round(m.opt.timestep * 1e9))
+        self.t_phys_ns = self.clock.now_ns()
+        self.energy_j = 0.0
+        self.battery_current_a = IDLE_CURRENT_A
+        self.steps = 0
+        self._push: tuple[np.ndarray, int] | None = None
+        self._site_vel = np.zeros(6)
+        self._lin_acc_w = np.zeros(3)
+        self._prev_lin_w = self._site_velocity()[3:]
+        self._ready = True
+
+    # -- clock ------------------------------------------------------------------------------------
+    def update(self, t_ns: int | None = None) -> None:
+        """Bring the physics (and the scripts) to ``t_ns`` in whole physics steps."""
+        t = self.clock.now_ns() if t_ns is None else t_ns
+        if not self._ready:
+            return
+        while self.t_phys_ns + self.dt_ns <= t:
+            self._run_scripts(self.t_phys_ns)
+            self._step()
+        self._run_scripts(t)
+
+    def _run_scripts(self, t: int) -> None:
+        while self._scripts and self._scripts[0][0] <= t:
+            _, action = self._scripts.pop(0)
+            action(self)
+
+    def _step(self) -> None:
+        mj, m, d = self._mj, self.model, self.data
+        tau = self._tau
+        total_a = IDLE_CURRENT_A
+        for i, (servo, drive) in enumerate(self._drives):
+            servo.actual, servo.velocity = drive.state()
+            t = servo.motor_torque()
+            drive.torque = t
+            spec = servo.motor
+            drive.current_a = spec.idle_current_a + spec.stall_current_a * abs(t) / spec.stall_nm
+            total_a += drive.current_a
+            tau[i] = drive.direction * t
+        d.qfrc_applied[self._dof] = tau
+        if self._push is not None:
+            force, until = self._push
+            d.xfrc_applied[self.binding.base_body, :3] = force if self.t_phys_ns < until else 0.0
+            if self.t_phys_ns >= until:
+                self._push = None
+        mj.mj_step(m, d)
+        dt = m.opt.timestep
+        self.energy_j += float(np.abs(tau * d.qvel[self._dof]).sum()) * dt
+        self.t_phys_ns += self.dt_ns
+        self.steps += 1
+        vel = self._site_velocity()
+        self._lin_acc_w = (vel[3:] - self._prev_lin_w) / dt
+        self._prev_lin_w = vel[3:]
+        self._site_vel = vel
+        bat = self.battery
+        self.battery_current_a = total_a
+        v = max(0.0, bat.open_circuit_v - bat.internal_ohm * total_a - bat.offset_v)
+        for servo, _ in self._drives:
+            servo.physics.supply_voltage = v
+
+    def _site_velocity(self) -> np.ndarray:
+        """[angular (site frame), linear (world frame)] of the IMU site."""
+        mj, m, d = self._mj, self.model, self.data
+        local, world = np.zeros(6), np.zeros(6)
+        mj.mj_objectVelocity(m, d, mj.mjtObj.mjOBJ_SITE, self.binding.imu_site, local, 1)
+        mj.mj_objectVelocity(m, d, mj.mjtObj.mjOBJ_SITE, self.binding.imu_site, world, 0)
+        return np.concatenate([local[:3], world[3:]])
+
+    # -- the IMU's view -------------------------------------------------------------------------
+    def _body_state(self):
+        self.update()
+        r = self.data.site_xmat[self.binding.imu_site].reshape(3, 3).copy()
+        return r, self._site_vel[:3].copy(), self._lin_acc_w.copy()
+
+    # -- scripted disturbances ------------------------------------------------------------------
+    def push(self, force_n, seconds: float) -> None:
+        """A push on the base (world-frame force, N) for ``seconds`` from now (use with ``at``)."""
+        self._push = (np.asarray(force_n, dtype=float), self.t_phys_ns + int(seconds * 1e9))
+
+    # -- ground truth (simulation only) -----------------------------------------------------------
+    def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        d = self.data
+        return d.xpos[self.binding.base_body].copy(), d.xquat[self.binding.base_body].copy()
+
+    def foot_contacts(self) -> tuple:
+        feet = self.binding.foot_geoms
+        if not feet:
+            return ()
+        d = self.data
+        touching = set()
+        for c in d.contact[:d.ncon]:
+            touching.add(c.geom1)
+            touching.add(c.geom2)
+        return tuple(g in touching for g in feet)
+
+    def ground_truth(self) -> GroundTruth:
+        self.update()
+        mj, m, d = self._mj, self.model, self.data
+        b = self.binding
+        vel = np.zeros(6)
+        mj.mj_objectVelocity(m, d, mj.mjtObj.mjOBJ_BODY, b.base_body, vel, 0)
+        ang = np.zeros(6)
+        mj.mj_objectVelocity(m, d, mj.mjtObj.mjOBJ_BODY, b.base_body, ang, 1)
+        pos, quat = self.base_pose()
+        qd = d.qvel[self._dof].copy()
+        tau = self._tau.copy()
+        return GroundTruth(self.t_phys_ns, pos, quat, vel[3:].copy(), ang[:3].copy(), self.foot_contacts(),
+                           tau, qd, np.abs(tau * qd), self.energy_j, self.battery_current_a)
+
+    def joint_positions(self) -> np.ndarray:
+        """Joint angles (rad, config order) straight from the physics."""
+        return self.data.qpos[self.binding.qpos_adr].copy()
