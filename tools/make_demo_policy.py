@@ -2,14 +2,21 @@
 """Generate the DEMO policy ``spiderbot_rt/data/demo_tripod.onnx`` (reproducible, no training).
 
 This is NOT a trained policy. It is a hand-built ONNX graph in mjlab's export format (input ``obs``
-[1, 45], output ``actions`` [1, 12], mjlab 1.6 metadata) so that ``spiderbot-rt run --sim`` works out of
-the box. It holds the stand pose when the command is zero and steps a tripod gait when commanded:
+[1, 45], output ``actions`` [1, 12], mjlab 1.6 metadata): a CPG-like tripod gait, tuned on the approximate
+physics model (``sim.world: physics``) to track vx, vy and wz. It holds the default pose at zero command.
 
-* phase: an oscillator whose state is the previous raw action of the FL leg (coxa ~ cos, femur ~ sin),
-  read back through the ``actions`` observation term, normalised and rotated by one step per tick;
-* amplitude gate g = clip(|command| / 0.1, 0, 1): zero command -> zero action -> default pose;
-* coxa of leg i: -s_i * cos(phase) * (vx term + side * wz term) (FL: -g * cos(phase), it carries the
-  phase); femur: s_i * g * sin(phase). A leg swings forward while lifted and back in stance.
+* phase: an oscillator (cos p, sin p) recovered from the previous raw action (the ``actions`` observation
+  term): sin p from FL_femur - ML_femur (opposite tripods, rectified lifts), cos p from the coxas weighted
+  by their stride amplitudes; normalised, then rotated by 2 pi f / 50 per tick;
+* step frequency f = F0 + KF * |command| (command speed, wz scaled by the body radius), gate
+  g = clip(|command| / 0.05, 0, 1);
+* stride: each leg's coxa sweeps back in stance at a speed along its tangent chosen per tripod so that
+  the body motion that best fits the three stance feet is (vx, vy, wz) (``stance_speed_map``), over
+  stance half a period at radius R_i;
+  coxa_i = -s_i amp_i cos p (s_i: its tripod);
+* lift: femur_i = g (LIFT relu(s_i sin p) - PRESS relu(-s_i sin p)): swing legs lift, stance legs press.
+
+Geometry (foot positions, coxa tangents, default pose) comes from spiderbot_rt/robot/geometry.py.
 
 Usage: python tools/make_demo_policy.py [OUT.onnx]   (needs the ``onnx`` package: pip install onnx)
 """
@@ -22,70 +29,145 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-LEGS = ["FL", "ML", "RL", "FR", "MR", "RR"]
-JOINTS = [f"{leg}_{p}" for leg in LEGS for p in ("coxa", "femur")]
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from spiderbot_rt.robot import geometry as G  # noqa: E402
+
+LEGS = list(G.LEGS)
+JOINTS = list(G.JOINT_NAMES)
 TRIPOD = {"FL": 1, "MR": 1, "RL": 1, "ML": -1, "FR": -1, "RR": -1}
-SIDE = {leg: (1 if leg.endswith("L") else -1) for leg in LEGS}
-DEFAULT = {"coxa": 0.0, "femur": 0.2}
 OBS_TERMS = ["base_ang_vel", "projected_gravity", "joint_pos", "joint_vel", "actions", "command"]
 N = len(JOINTS)
 OBS_DIM = 3 + 3 + N + N + N + 3
 ACT0 = 3 + 3 + N + N          # start of the last-action term
 CMD0 = ACT0 + N
-A_COXA, B_FEMUR = 0.6, 0.6    # raw-action amplitudes (x action_scale 0.5 -> 0.3 rad)
-OMEGA = 2 * math.pi * 1.0 / 50.0  # 1 Hz stepping at 50 Hz
 ACTION_SCALE = 0.5
+DT = 1.0 / 50.0
+F0, KF = 1.4, 2.0             # step frequency (Hz) at zero speed and per m/s of command
+TURN_RADIUS = 0.25            # m, scales wz into the command speed for f and the gate
+LIFT, PRESS = 0.30, 0.04      # rad: femur lift in swing, extra press in stance
+STRIDE_GAIN = 1.3            # > 1: makes up for the servos' lag and the feet's slip (tuned)
+TURN_GAIN = 0.8                # x STRIDE_GAIN for wz: turning slips less than walking (tuned)
+AMP_MAX = 0.5                 # rad, coxa amplitude cap (limits are +-0.6)
+
+
+def leg_geometry(leg):
+    """Foot position r (base frame), coxa tangent t (foot motion per + coxa) and radius R at the default."""
+    f = G.DEFAULT_FEMUR
+    r = G.foot_position(leg, 0.0, f)
+    d = (G.foot_position(leg, 1e-4, f) - r) / 1e-4
+    radius = float(np.linalg.norm(d[:2]))
+    return r, d / radius, radius
+
+
+def stance_speed_map() -> np.ndarray:
+    """(3, 6): command (vx, vy, wz) -> each foot's stance speed along its coxa tangent. A foot can only
+    move along its tangent, so per tripod the speeds are chosen such that the body motion that best
+    fits the three feet (least squares over V, wz with feet fixed on the ground) is the command."""
+    w = np.zeros((3, 6))
+    for group in (1, -1):
+        legs = [leg for leg in LEGS if TRIPOD[leg] == group]
+        rows, tangents = [], np.zeros((2 * len(legs), len(legs)))
+        for k, leg in enumerate(legs):
+            r, t, _ = leg_geometry(leg)
+            rows += [[1.0, 0.0, -r[1]], [0.0, 1.0, r[0]]]
+            tangents[2 * k:2 * k + 2, k] = t[:2]
+        b = np.array(rows)
+        m = np.linalg.solve(b.T @ b, b.T @ tangents)     # foot speeds -> fitted body motion
+        inv = np.linalg.inv(m)
+        for k, leg in enumerate(legs):
+            w[:, LEGS.index(leg)] = inv[k]
+    return w
 
 
 def build() -> onnx.ModelProto:
-    fl_c, fl_f = JOINTS.index("FL_coxa"), JOINTS.index("FL_femur")
-    sel = np.zeros((OBS_DIM, 2), np.float32)      # obs -> (p, q) = last FL action / amplitude
-    sel[ACT0 + fl_c, 0] = -1.0 / A_COXA  # FL coxa carries -A*g*cos(phase), like its tripod group
-    sel[ACT0 + fl_f, 1] = 1.0 / B_FEMUR
-    seed = np.array([[1e-3, 0.0]], np.float32)    # restarts the oscillator from rest
-    rot = np.array([[math.cos(OMEGA), math.sin(OMEGA)], [-math.sin(OMEGA), math.cos(OMEGA)]], np.float32)
     cmd_sel = np.zeros((OBS_DIM, 3), np.float32)
     cmd_sel[CMD0:CMD0 + 3, :] = np.eye(3)
-    w_coxa = np.zeros((3, N), np.float32)         # command -> coxa amplitude per leg
-    fl_coxa_gain = np.zeros((1, N), np.float32)
-    femur_gain = np.zeros((1, N), np.float32)
-    for leg in LEGS:
-        c, f = JOINTS.index(f"{leg}_coxa"), JOINTS.index(f"{leg}_femur")
+    w_t = np.zeros((3, 6), np.float32)     # command -> tangential foot speed per leg (m/s)
+    inv_r = np.zeros((1, 6), np.float32)   # stride -> raw coxa amplitude: 1 / (4 R scale)
+    sgn = np.zeros((1, 6), np.float32)
+    coxa_sel = np.zeros((OBS_DIM, 6), np.float32)   # last raw coxa action per leg
+    coxa_put = np.zeros((6, N), np.float32)         # -s_i amp_i cos p -> coxa column
+    w_up = np.zeros((1, N), np.float32)
+    w_dn = np.zeros((1, N), np.float32)
+    for i, leg in enumerate(LEGS):
+        r, t, radius = leg_geometry(leg)
         s = TRIPOD[leg]
-        femur_gain[0, f] = s * B_FEMUR
-        if leg == "FL":
-            fl_coxa_gain[0, c] = -A_COXA  # the phase carrier: amplitude g only, sign of its group
-        else:
-            w_coxa[0, c] = -s * A_COXA / 0.5             # vx: stance legs sweep back
-            w_coxa[2, c] = -s * SIDE[leg] * A_COXA / 0.5  # wz: the sides sweep opposite
+        c, fe = JOINTS.index(f"{leg}_coxa"), JOINTS.index(f"{leg}_femur")
+        inv_r[0, i] = STRIDE_GAIN / (4 * radius * ACTION_SCALE)
+        sgn[0, i] = s
+        coxa_sel[ACT0 + c, i] = 1.0
+        coxa_put[i, c] = -s
+        w_up[0, fe] = (LIFT if s > 0 else -PRESS) / ACTION_SCALE
+        w_dn[0, fe] = (-PRESS if s > 0 else LIFT) / ACTION_SCALE
+    w_t[:] = stance_speed_map()
+    w_t[2] *= TURN_GAIN
+    sin_sel = np.zeros((OBS_DIM, 1), np.float32)
+    sin_sel[ACT0 + JOINTS.index("FL_femur"), 0] = 1.0
+    sin_sel[ACT0 + JOINTS.index("ML_femur"), 0] = -1.0
+    lift_press = (LIFT + PRESS) / ACTION_SCALE
+    speed_w = np.array([[1.0, 1.0, TURN_RADIUS]], np.float32)
+    c = lambda v: np.array(v, np.float32)  # noqa: E731
     inits = [numpy_helper.from_array(a, n) for a, n in [
-        (sel, "sel"), (seed, "seed"), (rot, "rot"), (cmd_sel, "cmd_sel"), (w_coxa, "w_coxa"),
-        (fl_coxa_gain, "fl_coxa_gain"), (femur_gain, "femur_gain"),
-        (np.array(1e-6, np.float32), "eps"), (np.array(10.0, np.float32), "gate_gain"),
-        (np.array(0.0, np.float32), "zero"), (np.array(1.0, np.float32), "one"),
-        (np.array([0], np.int64), "i0"), (np.array([1], np.int64), "i1"), (np.array([2], np.int64), "i2"),
+        (cmd_sel, "cmd_sel"), (w_t, "w_t"), (inv_r, "inv_r"), (sgn, "sgn"), (coxa_sel, "coxa_sel"),
+        (coxa_put, "coxa_put"), (w_up, "w_up"), (w_dn, "w_dn"), (sin_sel, "sin_sel"), (speed_w, "speed_w"),
+        (c(lift_press), "lift_press"), (c(1e-6), "eps"), (c(1e-4), "eps_den"), (c(20.0), "gate_gain"),
+        (c(0.0), "zero"), (c(1.0), "one"), (c(-1.0), "minus_one"), (c(0.6), "speed_cap"), (c(F0), "f0"),
+        (c(KF), "kf"), (c(2 * math.pi * DT), "two_pi_dt"), (c(-AMP_MAX / ACTION_SCALE), "amp_lo"),
+        (c(AMP_MAX / ACTION_SCALE), "amp_hi"), (np.array([[0.0, -1e-3]], np.float32), "seed"),
         (np.array([1], np.int64), "axis1"),
     ]]
+    mk = helper.make_node
     nodes = [
-        helper.make_node("MatMul", ["obs", "sel"], ["pq0"]),
-        helper.make_node("Add", ["pq0", "seed"], ["pq"]),
-        helper.make_node("ReduceL2", ["pq", "axis1"], ["norm"], keepdims=1),
-        helper.make_node("Max", ["norm", "eps"], ["norm_safe"]),
-        helper.make_node("Div", ["pq", "norm_safe"], ["unit"]),
-        helper.make_node("MatMul", ["unit", "rot"], ["phase"]),
-        helper.make_node("Slice", ["phase", "i0", "i1", "axis1"], ["cosp"]),
-        helper.make_node("Slice", ["phase", "i1", "i2", "axis1"], ["sinp"]),
-        helper.make_node("MatMul", ["obs", "cmd_sel"], ["cmd"]),
-        helper.make_node("ReduceL2", ["cmd", "axis1"], ["cmd_norm"], keepdims=1),
-        helper.make_node("Mul", ["cmd_norm", "gate_gain"], ["g0"]),
-        helper.make_node("Clip", ["g0", "zero", "one"], ["g"]),
-        helper.make_node("MatMul", ["cmd", "w_coxa"], ["coxa_amp"]),
-        helper.make_node("Mul", ["g", "fl_coxa_gain"], ["fl_amp"]),
-        helper.make_node("Add", ["coxa_amp", "fl_amp"], ["amp"]),
-        helper.make_node("Mul", ["amp", "cosp"], ["coxa_out"]),
-        helper.make_node("Mul", ["g", "sinp"], ["gs"]),
-        helper.make_node("Mul", ["gs", "femur_gain"], ["femur_out"]),
-        helper.make_node("Add", ["coxa_out", "femur_out"], ["actions"]),
+        # command, speed, gate, frequency
+        mk("MatMul", ["obs", "cmd_sel"], ["cmd"]),
+        mk("Mul", ["cmd", "speed_w"], ["cmd_w"]),
+        mk("ReduceL2", ["cmd_w", "axis1"], ["speed"], keepdims=1),
+        mk("Mul", ["speed", "gate_gain"], ["g0"]),
+        mk("Clip", ["g0", "zero", "one"], ["g"]),
+        mk("Clip", ["speed", "zero", "speed_cap"], ["speed_c"]),
+        mk("Mul", ["speed_c", "kf"], ["f1"]),
+        mk("Add", ["f1", "f0"], ["freq"]),
+        # stride amplitude per leg (raw action units)
+        mk("MatMul", ["cmd", "w_t"], ["vt"]),
+        mk("Mul", ["vt", "inv_r"], ["amp0"]),
+        mk("Div", ["amp0", "freq"], ["amp1"]),
+        mk("Clip", ["amp1", "amp_lo", "amp_hi"], ["amp"]),
+        # phase from the last action
+        mk("MatMul", ["obs", "coxa_sel"], ["coxa_last"]),
+        mk("Mul", ["coxa_last", "amp"], ["ca"]),
+        mk("Mul", ["ca", "sgn"], ["cas"]),
+        mk("ReduceSum", ["cas", "axis1"], ["num"], keepdims=1),
+        mk("Mul", ["amp", "amp"], ["amp2"]),
+        mk("ReduceSum", ["amp2", "axis1"], ["den0"], keepdims=1),
+        mk("Add", ["den0", "eps_den"], ["den"]),
+        mk("Div", ["num", "den"], ["c_neg"]),
+        mk("Mul", ["c_neg", "minus_one"], ["c_est"]),
+        mk("MatMul", ["obs", "sin_sel"], ["s_raw"]),
+        mk("Mul", ["g", "lift_press"], ["s_den0"]),
+        mk("Add", ["s_den0", "eps"], ["s_den"]),
+        mk("Div", ["s_raw", "s_den"], ["s_est"]),
+        mk("Concat", ["c_est", "s_est"], ["pq0"], axis=1),
+        mk("Add", ["pq0", "seed"], ["pq"]),
+        mk("ReduceL2", ["pq", "axis1"], ["norm"], keepdims=1),
+        mk("Max", ["norm", "eps"], ["norm_safe"]),
+        mk("Div", ["pq", "norm_safe"], ["unit"]),
+        mk("Split", ["unit"], ["cu", "su"], axis=1, num_outputs=2),
+        mk("Mul", ["freq", "two_pi_dt"], ["dphi"]),
+        mk("Cos", ["dphi"], ["cd"]),
+        mk("Sin", ["dphi"], ["sd"]),
+        mk("Mul", ["cu", "cd"], ["t1"]), mk("Mul", ["su", "sd"], ["t2"]), mk("Sub", ["t1", "t2"], ["cosp"]),
+        mk("Mul", ["su", "cd"], ["t3"]), mk("Mul", ["cu", "sd"], ["t4"]), mk("Add", ["t3", "t4"], ["sinp"]),
+        # outputs
+        mk("Mul", ["amp", "cosp"], ["amp_cos"]),
+        mk("MatMul", ["amp_cos", "coxa_put"], ["coxa_out"]),
+        mk("Relu", ["sinp"], ["up"]),
+        mk("Neg", ["sinp"], ["nsinp"]),
+        mk("Relu", ["nsinp"], ["dn"]),
+        mk("Mul", ["up", "w_up"], ["fu"]),
+        mk("Mul", ["dn", "w_dn"], ["fd"]),
+        mk("Add", ["fu", "fd"], ["fud"]),
+        mk("Mul", ["fud", "g"], ["femur_out"]),
+        mk("Add", ["coxa_out", "femur_out"], ["actions"]),
     ]
     graph = helper.make_graph(
         nodes, "spiderbot_demo_tripod",
@@ -96,11 +178,11 @@ def build() -> onnx.ModelProto:
     model.ir_version = 9
     f3 = lambda xs: ",".join(f"{x:.3f}" for x in xs)  # noqa: E731  mjlab's list_to_csv_str
     meta = {
-        "run_path": "demo-tripod (hand-built, not trained)",
+        "run_path": "demo-tripod-cpg (hand-built, not trained)",
         "joint_names": ",".join(JOINTS),
         "joint_stiffness": f3([10.0] * N),
         "joint_damping": f3([0.5] * N),
-        "default_joint_pos": f3([DEFAULT[j.split("_")[1]] for j in JOINTS]),
+        "default_joint_pos": f3([G.DEFAULT_STANCE[j] for j in JOINTS]),
         "command_names": "twist",
         "observation_names": ",".join(OBS_TERMS),
         "observation_terms_scale": ",".join(["1.000"] * len(OBS_TERMS)),
