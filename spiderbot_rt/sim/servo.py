@@ -299,6 +299,8 @@ class SimServo:
             addr, n = p
             if addr + n > len(self.mem):
                 return self._status(b"", extra_error=0)  # real firmware returns what it has; keep it empty
+            if self.drive is not None:
+                self.drive.sample()  # sim2sim parity: the joint state behind the registers now read
             return self._status(bytes(self.mem[addr:addr + n]))
         if inst == Instruction.SYNC_READ:
             if not self.family.supports_sync_read or len(p) < 3:
@@ -306,6 +308,8 @@ class SimServo:
             addr, n, ids = p[0], p[1], p[2:]
             if self.servo_id not in ids:
                 return None
+            if self.drive is not None:
+                self.drive.sample()
             return self._status(bytes(self.mem[addr:addr + n]))
         reply_ok = (srl >= 1) and not broadcast
         if inst in (Instruction.WRITE, Instruction.REG_WRITE):

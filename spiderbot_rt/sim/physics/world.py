@@ -44,13 +44,15 @@ class GroundTruth:
 class _Drive:
     """The link between one servo's horn and its joint: counts <-> rad through the mounting."""
 
-    __slots__ = ("world", "q_adr", "d_adr", "direction", "cpr", "a0", "span", "sts", "torque", "current_a")
+    __slots__ = ("world", "q_adr", "d_adr", "direction", "cpr", "a0", "span", "sts", "torque", "current_a",
+                 "sampled")
 
     def __init__(self, world, q_adr, d_adr, direction, cpr, a0, span, sts):
         self.world, self.q_adr, self.d_adr = world, q_adr, d_adr
         self.direction, self.cpr, self.a0, self.span, self.sts = direction, cpr, a0, span, sts
         self.torque = 0.0
         self.current_a = 0.0
+        self.sampled = (0.0, 0.0)   # (q rad, qdot rad/s) when the firmware last read its sensors
 
     def state(self) -> tuple[float, float]:
         d = self.world.data
@@ -58,6 +60,11 @@ class _Drive:
         a = self.a0 + k * d.qpos[self.q_adr]
         a = a % self.span if self.sts else min(max(a, 0.0), self.span - 1.0)
         return a, k * d.qvel[self.d_adr]
+
+    def sample(self) -> None:
+        """The firmware answers a READ now: remember the joint state behind its registers (parity)."""
+        d = self.world.data
+        self.sampled = (float(d.qpos[self.q_adr]), float(d.qvel[self.d_adr]))
 
 
 class PhysicsWorld(SimWorld):
@@ -107,6 +114,7 @@ class PhysicsWorld(SimWorld):
         self._site_vel = np.zeros(6)
         self._lin_acc_w = np.zeros(3)
         self._prev_lin_w = self._site_velocity()[3:]
+        self.imu_sampled = (self.t_phys_ns, np.zeros(3))
         self._ready = True
 
     # -- clock ------------------------------------------------------------------------------------
@@ -170,6 +178,7 @@ class PhysicsWorld(SimWorld):
     def _body_state(self):
         self.update()
         r = self.data.site_xmat[self.binding.imu_site].reshape(3, 3).copy()
+        self.imu_sampled = (self.t_phys_ns, self._site_vel[:3].copy())   # what the IMU saw (parity)
         return r, self._site_vel[:3].copy(), self._lin_acc_w.copy()
 
     # -- scripted disturbances ------------------------------------------------------------------
