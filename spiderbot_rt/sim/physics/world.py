@@ -114,7 +114,7 @@ class PhysicsWorld(SimWorld):
         self._site_vel = np.zeros(6)
         self._lin_acc_w = np.zeros(3)
         self._prev_lin_w = self._site_velocity()[3:]
-        self.imu_sampled = (self.t_phys_ns, np.zeros(3))
+        self.imu_sampled: list[tuple[int, np.ndarray]] = [(self.t_phys_ns, np.zeros(3))]
         self._ready = True
 
     # -- clock ------------------------------------------------------------------------------------
@@ -148,7 +148,7 @@ class PhysicsWorld(SimWorld):
         d.qfrc_applied[self._dof] = tau
         if self._push is not None:
             force, until = self._push
-            d.xfrc_applied[self.binding.base_body, :3] = force if self.t_phys_ns < until else 0.0
+            d.xfrc_applied[self.binding.base_body] = force if self.t_phys_ns < until else 0.0
             if self.t_phys_ns >= until:
                 self._push = None
         mj.mj_step(m, d)
@@ -178,13 +178,16 @@ class PhysicsWorld(SimWorld):
     def _body_state(self):
         self.update()
         r = self.data.site_xmat[self.binding.imu_site].reshape(3, 3).copy()
-        self.imu_sampled = (self.t_phys_ns, self._site_vel[:3].copy())   # what the IMU saw (parity)
+        self.imu_sampled.append((self.t_phys_ns, self._site_vel[:3].copy()))   # what the IMU saw (parity)
+        del self.imu_sampled[:-8]
         return r, self._site_vel[:3].copy(), self._lin_acc_w.copy()
 
     # -- scripted disturbances ------------------------------------------------------------------
-    def push(self, force_n, seconds: float) -> None:
-        """A push on the base (world-frame force, N) for ``seconds`` from now (use with ``at``)."""
-        self._push = (np.asarray(force_n, dtype=float), self.t_phys_ns + int(seconds * 1e9))
+    def push(self, force_n, seconds: float, torque_nm=(0.0, 0.0, 0.0)) -> None:
+        """A push on the base (world-frame force N and torque Nm at its centre of mass) for ``seconds``
+        from now (use with ``at``)."""
+        self._push = (np.concatenate([np.asarray(force_n, float), np.asarray(torque_nm, float)]),
+                      self.t_phys_ns + int(seconds * 1e9))
 
     # -- ground truth (simulation only) -----------------------------------------------------------
     def base_pose(self) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,188 @@
+"""The physics world (MuJoCo) behind the byte-level servos and the register-level IMU, on the simulated
+clock: standing, walking, turning, a push that trips the tilt fault, sim2sim parity, a user MJCF."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+
+from spiderbot_rt import runtime  # noqa: E402
+from spiderbot_rt.control.loop import Command, FixedCommand  # noqa: E402
+from spiderbot_rt.control.safety import State  # noqa: E402
+from spiderbot_rt.robot import geometry as G  # noqa: E402
+from spiderbot_rt.robot.config import load_config  # noqa: E402
+from spiderbot_rt.sim.physics.model import PhysicsModelError, spiderbot_mjcf  # noqa: E402
+from spiderbot_rt.sim.physics.parity import ParityCheck  # noqa: E402
+from spiderbot_rt.sim.world import create_world  # noqa: E402
+from spiderbot_rt.timebase import SimClock  # noqa: E402
+
+from conftest import CONFIG  # noqa: E402
+
+
+def physics_config(**sim):
+    c = load_config(CONFIG)
+    return dataclasses.replace(c, sim=dataclasses.replace(c.sim, world="physics", **sim))
+
+
+@pytest.fixture
+def make_rt():
+    built = []
+
+    def make(vx=0.0, vy=0.0, wz=0.0, config=None):
+        cfg = config or physics_config()
+        clock = SimClock()
+        world = create_world(cfg, clock)
+        rt = runtime.build(cfg, clock=clock, world=world,
+                           commands=FixedCommand(Command(vx=vx, vy=vy, wz=wz, source="test")))
+        built.append((rt, world))
+        rt.loop.start()
+        return rt, world
+
+    yield make
+    for rt, world in built:
+        rt.close()
+        world.close()
+
+
+def run_for(rt, seconds, each=None):
+    loop = rt.loop
+    end = rt.clock.now_ns() + int(seconds * 1e9)
+    nxt = rt.clock.now_ns()
+    while rt.clock.now_ns() < end:
+        nxt = loop._wait(nxt)
+        loop.step()
+        if each:
+            each()
+
+
+def yaw_of(quat):
+    w, x, y, z = quat
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def torque_registers(world):
+    return [s.get("torque_enable") for s in world.servos.values()]
+
+
+def test_geometry_fk_matches_the_generated_mjcf():
+    """robot/geometry.py's forward kinematics and the MJCF built from it put every foot at the same place."""
+    m = mujoco.MjModel.from_xml_string(spiderbot_mjcf())
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(3)
+    for leg in G.LEGS:
+        coxa, femur = rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.8)
+        d.qpos[:] = m.qpos0
+        for name, v in ((f"{leg}_coxa", coxa), (f"{leg}_femur", femur), (f"{leg}_tibia", -femur)):
+            d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]] = v
+        mujoco.mj_kinematics(m, d)
+        base = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "base")]
+        foot = d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{leg}_foot")]
+        np.testing.assert_allclose(foot - base, G.leg_frames(leg, coxa, femur)["foot"][:3, 3], atol=1e-6)
+    assert sum(m.body_mass) == pytest.approx(G.robot_mass())
+
+
+def test_standing_with_torque_holds_the_body_height(make_rt):
+    rt, world = make_rt()
+    run_for(rt, rt.config.safety.standup_s + 5.0)
+    assert rt.loop.state == State.RUNNING
+    assert torque_registers(world) == [1] * 12
+    pos, _ = world.base_pose()
+    assert pos[2] == pytest.approx(G.stance_height(G.DEFAULT_FEMUR), abs=0.006)
+    gt = world.ground_truth()
+    assert all(gt.foot_contact) and len(gt.foot_contact) == 6
+    # the spring carries the weight: the femur servos' load registers stay low
+    loads = [abs(world.servos[f"{leg}_femur"].get("present_load")) / 1000 for leg in G.LEGS]
+    assert max(loads) < 0.15
+
+
+def test_walk_forward_and_sim2sim_parity(make_rt):
+    """vx = 0.3 for 10 s: >= 1 m forward, upright; over a 20 s walk the observation built through bytes
+    and registers matches the one computed from the physics state within the quantisation bounds."""
+    rt, world = make_rt(vx=0.3)
+    run_for(rt, rt.config.safety.standup_s + 0.5)
+    loop = rt.loop
+    parity = ParityCheck(world, loop.policy.contract, rt.config)
+    prev = {"a": loop.last_action.copy()}
+    tilt = []
+
+    def each():
+        if loop.state == State.RUNNING:
+            parity.compare(loop.builder.out, prev["a"], loop._command_vector)
+        prev["a"] = loop.last_action.copy()
+        tilt.append(world.ground_truth().base_quat)
+
+    p0, q0 = world.base_pose()
+    run_for(rt, 10.0, each)
+    p1, _ = world.base_pose()
+    run_for(rt, 10.0, each)
+    c, s = math.cos(yaw_of(q0)), math.sin(yaw_of(q0))
+    forward = c * (p1 - p0)[0] + s * (p1 - p0)[1]
+    assert forward >= 1.0
+    assert loop.state == State.RUNNING and torque_registers(world) == [1] * 12
+    up = [1 - 2 * (q[1] ** 2 + q[2] ** 2) for q in tilt]   # z of the body's up axis in the world
+    assert min(up) > math.cos(math.radians(20))
+    assert parity.count >= 990
+    assert parity.violations() == []
+    rep = parity.report()
+    assert rep["joint_pos"]["max"] > 0   # quantisation is visible: the check compares real bytes
+
+
+def test_turn_in_place(make_rt):
+    rt, world = make_rt(wz=0.4)
+    run_for(rt, rt.config.safety.standup_s + 0.5)
+    turned = 0.0
+    last = [yaw_of(world.base_pose()[1])]
+
+    def each():
+        y = yaw_of(world.base_pose()[1])
+        nonlocal turned
+        turned += (y - last[0] + math.pi) % (2 * math.pi) - math.pi
+        last[0] = y
+
+    run_for(rt, 10.0, each)
+    assert math.degrees(turned) >= 45
+    assert rt.loop.state == State.RUNNING
+
+
+def test_push_over_trips_the_tilt_fault_and_the_servos_unload(make_rt):
+    rt, world = make_rt()
+    run_for(rt, rt.config.safety.standup_s + 1.0)
+    assert rt.loop.state == State.RUNNING and torque_registers(world) == [1] * 12
+    world.at(rt.clock.now_ns() / 1e9 + 0.1, lambda w: w.push((0, 0, 0), 0.3, torque_nm=(25, 0, 0)))
+    run_for(rt, 1.5)
+    assert rt.loop.state == State.FAULT
+    assert any("tilt" in f for f in rt.loop.faults)
+    assert torque_registers(world) == [0] * 12          # the firmware's own torque_enable registers
+    assert all(world.servos[n].motor_torque() == 0.0 for n in world.servos)
+
+
+def test_user_mjcf_through_a_joint_map(tmp_path, make_rt):
+    """A user's MJCF with its own joint and site names plugs in by config; the servos drive its joints."""
+    xml = spiderbot_mjcf()
+    jmap = {}
+    for leg in G.LEGS:
+        for j in ("coxa", "femur"):
+            xml = xml.replace(f'name="{leg}_{j}"', f'name="{leg.lower()}_{j}_joint"')
+            xml = xml.replace(f'joint="{leg}_{j}"', f'joint="{leg.lower()}_{j}_joint"')
+            xml = xml.replace(f'joint2="{leg}_{j}"', f'joint2="{leg.lower()}_{j}_joint"')
+            jmap[f"{leg}_{j}"] = f"{leg.lower()}_{j}_joint"
+    xml = xml.replace('site name="imu"', 'site name="imu_link"').replace('site="imu"', 'site="imu_link"')
+    path = tmp_path / "user.xml"
+    path.write_text(xml)
+    cfg = physics_config(physics_model=str(path), physics_joint_map=jmap, physics_imu_site="imu_link")
+    rt, world = make_rt(config=cfg)
+    assert not world.binding.builtin
+    run_for(rt, rt.config.safety.standup_s + 1.0)
+    assert rt.loop.state == State.RUNNING
+    q = world.joint_positions()
+    femurs = [i for i, n in enumerate(cfg.joints) if n.endswith("femur")]
+    np.testing.assert_allclose(q[femurs], G.DEFAULT_FEMUR, atol=0.02)
+    assert world.base_pose()[0][2] == pytest.approx(G.stance_height(), abs=0.01)
+    bad = physics_config(physics_model=str(path), physics_joint_map={}, physics_imu_site="imu_link")
+    with pytest.raises(PhysicsModelError, match="no joint 'FL_coxa'"):
+        create_world(bad, SimClock(), register=False)
