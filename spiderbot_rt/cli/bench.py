@@ -57,3 +57,15 @@ def bench_log(config_path, seconds, as_json):
     from ..bench import logging as b
     r = b.run(_load(config_path), seconds)
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+
+
+@bench.command("walk")
+@config_option
+@click.option("--seconds", type=float, default=10.0, help="measurement window per commanded speed")
+@click.option("--json", "as_json", is_flag=True)
+def bench_walk(config_path, seconds, as_json):
+    """The paper's flat-terrain protocol on the physics model: speed, tracking, CoT, standing power,
+    real-time factor (needs the physics extra)."""
+    from ..bench import walk as b
+    r = b.run(_load(config_path), seconds)
+    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))

@@ -412,7 +412,7 @@ class MotorSpec:
     kp_nm_rad: float        # at the factory P coefficient
     kd_nm_s_rad: float
     p_default: int          # factory P coefficient register value
-    idle_current_a: float = 0.05
+    idle_current_a: float = 0.01   # APPROX: the servo's electronics, holding without load
     nominal_v: float = 7.4
 
 

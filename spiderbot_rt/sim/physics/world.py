@@ -14,6 +14,7 @@ joint torque and mechanical power |tau qdot|, cumulative energy).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +40,7 @@ class GroundTruth:
     joint_power: np.ndarray      # W, |tau * qdot| per joint
     energy_j: float              # J, the integral of sum |tau qdot| since the world started
     battery_current_a: float
+    servo_electrical_j: float = 0.0   # J, the integral of the servos' current x supply voltage (current model)
 
 
 class _Drive:
@@ -76,6 +78,7 @@ class PhysicsWorld(SimWorld):
         self.model = b.model
         self.data = mujoco.MjData(self.model)
         self._ready = False
+        self._lock = threading.RLock()   # the two buses' threads (real clock) both bring the world up to date
         super().__init__(config, clock, register=register, servo_positions=servo_positions)
         m, d = self.model, self.data
         pos = servo_positions or {}
@@ -108,6 +111,7 @@ class PhysicsWorld(SimWorld):
         self.dt_ns = int(round(m.opt.timestep * 1e9))
         self.t_phys_ns = self.clock.now_ns()
         self.energy_j = 0.0
+        self.servo_electrical_j = 0.0
         self.battery_current_a = IDLE_CURRENT_A
         self.steps = 0
         self._push: tuple[np.ndarray, int] | None = None
@@ -123,10 +127,11 @@ class PhysicsWorld(SimWorld):
         t = self.clock.now_ns() if t_ns is None else t_ns
         if not self._ready:
             return
-        while self.t_phys_ns + self.dt_ns <= t:
-            self._run_scripts(self.t_phys_ns)
-            self._step()
-        self._run_scripts(t)
+        with self._lock:
+            while self.t_phys_ns + self.dt_ns <= t:
+                self._run_scripts(self.t_phys_ns)
+                self._step()
+            self._run_scripts(t)
 
     def _run_scripts(self, t: int) -> None:
         while self._scripts and self._scripts[0][0] <= t:
@@ -154,6 +159,8 @@ class PhysicsWorld(SimWorld):
         mj.mj_step(m, d)
         dt = m.opt.timestep
         self.energy_j += float(np.abs(tau * d.qvel[self._dof]).sum()) * dt
+        v_supply = self._drives[0][0].physics.supply_voltage if self._drives else 0.0
+        self.servo_electrical_j += (total_a - IDLE_CURRENT_A) * v_supply * dt
         self.t_phys_ns += self.dt_ns
         self.steps += 1
         vel = self._site_velocity()
@@ -176,6 +183,10 @@ class PhysicsWorld(SimWorld):
 
     # -- the IMU's view -------------------------------------------------------------------------
     def _body_state(self):
+        with self._lock:
+            return self._imu_view()
+
+    def _imu_view(self):
         self.update()
         r = self.data.site_xmat[self.binding.imu_site].reshape(3, 3).copy()
         self.imu_sampled.append((self.t_phys_ns, self._site_vel[:3].copy()))   # what the IMU saw (parity)
@@ -206,6 +217,10 @@ class PhysicsWorld(SimWorld):
         return tuple(g in touching for g in feet)
 
     def ground_truth(self) -> GroundTruth:
+        with self._lock:
+            return self._ground_truth()
+
+    def _ground_truth(self) -> GroundTruth:
         self.update()
         mj, m, d = self._mj, self.model, self.data
         b = self.binding
@@ -217,7 +232,8 @@ class PhysicsWorld(SimWorld):
         qd = d.qvel[self._dof].copy()
         tau = self._tau.copy()
         return GroundTruth(self.t_phys_ns, pos, quat, vel[3:].copy(), ang[:3].copy(), self.foot_contacts(),
-                           tau, qd, np.abs(tau * qd), self.energy_j, self.battery_current_a)
+                           tau, qd, np.abs(tau * qd), self.energy_j, self.battery_current_a,
+                           self.servo_electrical_j)
 
     def joint_positions(self) -> np.ndarray:
         """Joint angles (rad, config order) straight from the physics."""
