@@ -186,3 +186,20 @@ def test_user_mjcf_through_a_joint_map(tmp_path, make_rt):
     bad = physics_config(physics_model=str(path), physics_joint_map={}, physics_imu_site="imu_link")
     with pytest.raises(PhysicsModelError, match="no joint 'FL_coxa'"):
         create_world(bad, SimClock(), register=False)
+
+
+def test_ground_truth_tap_marks_its_channel_simulation_only(make_rt):
+    import json
+    from types import SimpleNamespace
+
+    from spiderbot_rt.sim.physics import truth
+    rt, world = make_rt()
+    run_for(rt, 0.5)
+    tap = truth.GroundTruthTap(world)
+    tap.on_start(None)
+    tap.on_tick(SimpleNamespace(tick=rt.loop.tick))
+    tick, gt = tap.snapshots[-1]
+    msg = json.loads(json.dumps(truth.message(gt, list(rt.config.joints))))
+    assert msg["simulation_only"] and "SIMULATION ONLY" in truth.SCHEMA["description"]
+    assert len(msg["joint_power"]) == 12 and len(msg["foot_contact"]) == 6
+    assert set(msg) <= set(truth.SCHEMA["properties"])
