@@ -92,3 +92,7 @@ logging:
 sim:
   turnaround_us: 100
   usb_latency_us: 500
+  world: kinematic        # kinematic | physics (MuJoCo, extra `physics`; `run --sim --physics`)
+  # physics_model: my_robot.xml      # a user MJCF instead of the packaged model (relative to this file)
+  # physics_joint_map: {FL_coxa: fl_hip_joint}   # config joint -> MJCF joint (default: the same name)
+  # physics_imu_site: imu
