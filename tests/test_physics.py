@@ -203,3 +203,25 @@ def test_ground_truth_tap_marks_its_channel_simulation_only(make_rt):
     assert msg["simulation_only"] and "SIMULATION ONLY" in truth.SCHEMA["description"]
     assert len(msg["joint_power"]) == 12 and len(msg["foot_contact"]) == 6
     assert set(msg) <= set(truth.SCHEMA["properties"])
+
+
+def test_cli_bad_physics_model_is_one_line(tmp_path):
+    from click.testing import CliRunner
+
+    from spiderbot_rt.cli import main
+    text = open(CONFIG).read().replace("  world: kinematic", "  world: physics\n  physics_model: missing.xml")
+    cfg = tmp_path / "spiderbot.yaml"
+    cfg.write_text(text)
+    for args in (["run", "--sim", "--duration", "1", "--no-log", "--no-teleop", "--quiet"], ["bench", "walk"]):
+        r = CliRunner().invoke(main, [*args[:1], *args[1:2], "--config", str(cfg), *args[2:]]
+                               if args[0] == "bench" else [args[0], "--config", str(cfg), *args[1:]])
+        assert r.exit_code == 2, r.output
+        assert "missing.xml: no such file" in r.output and "Traceback" not in r.output
+
+
+def test_bench_walk_reports_the_paper_table(config):
+    from spiderbot_rt.bench import walk
+    r = walk.run(config, seconds=0.5, settle_s=0.2, speeds=(0.2,))
+    text = walk.report(r)
+    assert "0.192" in text and "1.936" in text and "real-time factor" in text
+    assert r["rows"][0]["speed"] > 0 and r["standing"]["power_w"] < 0.5

@@ -82,6 +82,8 @@ def trial(config, vx: float, settle_s: float, seconds: float) -> dict:
 
 
 def run(config, seconds: float = 10.0, settle_s: float = 2.0, speeds=(0.2, 0.35, 0.5)) -> dict:
+    from ..sim.world import check_world
+    check_world(dataclasses.replace(config, sim=dataclasses.replace(config.sim, world="physics")))
     rows = [trial(config, vx, settle_s, seconds) for vx in speeds]
     stand = trial(config, 0.0, settle_s, seconds)
     sim_s = sum(r["sim_s"] for r in rows) + stand["sim_s"]

@@ -43,6 +43,9 @@ def run(config_path, sim, physics, policy_path, duration, log_dir, no_log, vx, v
         import dataclasses
         sim = True
         config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, world="physics"))
+    if sim:
+        from ..sim.world import check_world
+        check_world(config)   # a bad physics model is one line here, before the daemon starts
     summary = daemon.run(config, sim=sim, policy_path=policy_path, duration=duration, log_dir=log_dir,
                          record=not no_log, fixed=(vx, vy, wz), teleop=not no_teleop,
                          status=None if quiet or not sys.stderr.isatty() else

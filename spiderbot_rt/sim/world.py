@@ -134,11 +134,21 @@ def create_world(config: Config, clock: Clock | None = None, **kwargs) -> SimWor
     """The world ``sim.world`` selects: ``kinematic`` (SimWorld, no dependencies) or ``physics``
     (MuJoCo, the ``physics`` extra)."""
     if config.sim.world == "physics":
-        try:
-            import mujoco  # noqa: F401
-        except ImportError:
-            from ..errors import SpiderbotError
-            raise SpiderbotError("sim.world: physics needs MuJoCo: pip install 'spiderbot-rt[physics]'") from None
+        check_world(config)
         from .physics.world import PhysicsWorld
         return PhysicsWorld(config, clock, **kwargs)
     return SimWorld(config, clock, **kwargs)
+
+
+def check_world(config: Config) -> None:
+    """Raise the one-line SpiderbotError a world of this config would fail with (before anything starts):
+    MuJoCo missing, a model that does not load, a joint map or IMU site that does not fit."""
+    if config.sim.world != "physics":
+        return
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        from ..errors import SpiderbotError
+        raise SpiderbotError("sim.world: physics needs MuJoCo: pip install 'spiderbot-rt[physics]'") from None
+    from .physics.model import load
+    load(config)

@@ -133,6 +133,10 @@ def load(config) -> Binding:
         raise PhysicsModelError(f"physics model {path or '(builtin)'}: {str(e).splitlines()[0]}") from None
     jmap = dict(getattr(sim, "physics_joint_map", {}) or {})
     names = list(config.joints)
+    unknown = sorted(set(jmap) - set(names))
+    if unknown:
+        raise PhysicsModelError(f"sim.physics_joint_map: {', '.join(unknown)} not a config joint "
+                                f"(joints: {', '.join(names)})")
     mj_names = [jmap.get(n, n) for n in names]
     qadr, dadr = [], []
     for n, mn in zip(names, mj_names):
@@ -157,9 +161,7 @@ def load(config) -> Binding:
         g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{leg}_foot")
         if g >= 0:
             feet.append(g)
-    if not path:
-        pass
-    else:
+    if path:
         # a user's actuators (position servos from mjlab, say) would fight ours: silence them; our
         # servo torques go in through qfrc_applied
         model.actuator_gainprm[:] = 0.0
