@@ -6,14 +6,15 @@ This is NOT a trained policy. It is a hand-built ONNX graph in mjlab's export fo
 physics model (``sim.world: physics``) to track vx, vy and wz. It holds the default pose at zero command.
 
 * phase: an oscillator (cos p, sin p) recovered from the previous raw action (the ``actions`` observation
-  term): sin p from FL_femur - ML_femur (opposite tripods, rectified lifts), cos p from the coxas weighted
-  by their stride amplitudes; normalised, then rotated by 2 pi f / 50 per tick;
+  term): sin p from FL_femur - ML_femur (opposite tripods, rectified lifts), cos p = sin(pi/2 tri) from
+  the coxas weighted by their stride amplitudes; normalised, then rotated by 2 pi f / 50 per tick;
 * step frequency f = F0 + KF * |command| (command speed, wz scaled by the body radius), gate
   g = clip(|command| / 0.05, 0, 1);
 * stride: each leg's coxa sweeps back in stance at a speed along its tangent chosen per tripod so that
   the body motion that best fits the three stance feet is (vx, vy, wz) (``stance_speed_map``), over
   stance half a period at radius R_i;
-  coxa_i = -s_i amp_i cos p (s_i: its tripod);
+  coxa_i = -s_i amp_i tri(p), tri(p) = (2/pi) asin(cos p) a triangle wave (constant sweep speed, so
+  the servos' speed limit is met at pi/2 times the speed of a sine sweep) (s_i: its tripod);
 * lift: femur_i = g (LIFT relu(s_i sin p) - PRESS relu(-s_i sin p)): swing legs lift, stance legs press.
 
 Geometry (foot positions, coxa tangents, default pose) comes from spiderbot_rt/robot/geometry.py.
@@ -46,7 +47,7 @@ F0, KF = 1.4, 2.0             # step frequency (Hz) at zero speed and per m/s of
 TURN_RADIUS = 0.25            # m, scales wz into the command speed for f and the gate
 LIFT, PRESS = 0.30, 0.04      # rad: femur lift in swing, extra press in stance
 STRIDE_GAIN = 1.3            # > 1: makes up for the servos' lag and the feet's slip (tuned)
-TURN_GAIN = 0.8                # x STRIDE_GAIN for wz: turning slips less than walking (tuned)
+TURN_GAIN = 0.95               # x STRIDE_GAIN for wz: turning slips less than walking (tuned)
 AMP_MAX = 0.5                 # rad, coxa amplitude cap (limits are +-0.6)
 
 
@@ -111,7 +112,7 @@ def build() -> onnx.ModelProto:
         (cmd_sel, "cmd_sel"), (w_t, "w_t"), (inv_r, "inv_r"), (sgn, "sgn"), (coxa_sel, "coxa_sel"),
         (coxa_put, "coxa_put"), (w_up, "w_up"), (w_dn, "w_dn"), (sin_sel, "sin_sel"), (speed_w, "speed_w"),
         (c(lift_press), "lift_press"), (c(1e-6), "eps"), (c(1e-4), "eps_den"), (c(20.0), "gate_gain"),
-        (c(0.0), "zero"), (c(1.0), "one"), (c(-1.0), "minus_one"), (c(0.6), "speed_cap"), (c(F0), "f0"),
+        (c(0.0), "zero"), (c(1.0), "one"), (c(-1.0), "minus_one"), (c(0.6), "speed_cap"), (c(math.pi / 2), "half_pi"), (c(2 / math.pi), "two_over_pi"), (c(F0), "f0"),
         (c(KF), "kf"), (c(2 * math.pi * DT), "two_pi_dt"), (c(-AMP_MAX / ACTION_SCALE), "amp_lo"),
         (c(AMP_MAX / ACTION_SCALE), "amp_hi"), (np.array([[0.0, -1e-3]], np.float32), "seed"),
         (np.array([1], np.int64), "axis1"),
@@ -141,7 +142,10 @@ def build() -> onnx.ModelProto:
         mk("ReduceSum", ["amp2", "axis1"], ["den0"], keepdims=1),
         mk("Add", ["den0", "eps_den"], ["den"]),
         mk("Div", ["num", "den"], ["c_neg"]),
-        mk("Mul", ["c_neg", "minus_one"], ["c_est"]),
+        mk("Mul", ["c_neg", "minus_one"], ["tri_last"]),
+        mk("Clip", ["tri_last", "minus_one", "one"], ["tri_c"]),
+        mk("Mul", ["tri_c", "half_pi"], ["tri_a"]),
+        mk("Sin", ["tri_a"], ["c_est"]),           # the coxas carry tri(p) = (2/pi) asin(cos p)
         mk("MatMul", ["obs", "sin_sel"], ["s_raw"]),
         mk("Mul", ["g", "lift_press"], ["s_den0"]),
         mk("Add", ["s_den0", "eps"], ["s_den"]),
@@ -158,7 +162,10 @@ def build() -> onnx.ModelProto:
         mk("Mul", ["cu", "cd"], ["t1"]), mk("Mul", ["su", "sd"], ["t2"]), mk("Sub", ["t1", "t2"], ["cosp"]),
         mk("Mul", ["su", "cd"], ["t3"]), mk("Mul", ["cu", "sd"], ["t4"]), mk("Add", ["t3", "t4"], ["sinp"]),
         # outputs
-        mk("Mul", ["amp", "cosp"], ["amp_cos"]),
+        mk("Clip", ["cosp", "minus_one", "one"], ["cosp_c"]),
+        mk("Asin", ["cosp_c"], ["asin_c"]),
+        mk("Mul", ["asin_c", "two_over_pi"], ["tri"]),   # a triangle wave: constant sweep speed in stance
+        mk("Mul", ["amp", "tri"], ["amp_cos"]),
         mk("MatMul", ["amp_cos", "coxa_put"], ["coxa_out"]),
         mk("Relu", ["sinp"], ["up"]),
         mk("Neg", ["sinp"], ["nsinp"]),
