@@ -102,6 +102,7 @@ def build() -> onnx.ModelProto:
         w_dn[0, fe] = (-PRESS if s > 0 else LIFT) / ACTION_SCALE
     w_t[:] = stance_speed_map()
     w_t[2] *= TURN_GAIN
+    femur_gain = np.array([[1.0 if j.endswith("femur") else 0.0 for j in JOINTS]], np.float32)  # lift scale
     sin_sel = np.zeros((OBS_DIM, 1), np.float32)
     sin_sel[ACT0 + JOINTS.index("FL_femur"), 0] = 1.0
     sin_sel[ACT0 + JOINTS.index("ML_femur"), 0] = -1.0
@@ -110,7 +111,7 @@ def build() -> onnx.ModelProto:
     c = lambda v: np.array(v, np.float32)  # noqa: E731
     inits = [numpy_helper.from_array(a, n) for a, n in [
         (cmd_sel, "cmd_sel"), (w_t, "w_t"), (inv_r, "inv_r"), (sgn, "sgn"), (coxa_sel, "coxa_sel"),
-        (coxa_put, "coxa_put"), (w_up, "w_up"), (w_dn, "w_dn"), (sin_sel, "sin_sel"), (speed_w, "speed_w"),
+        (coxa_put, "coxa_put"), (femur_gain, "femur_gain"), (w_up, "w_up"), (w_dn, "w_dn"), (sin_sel, "sin_sel"), (speed_w, "speed_w"),
         (c(lift_press), "lift_press"), (c(1e-6), "eps"), (c(1e-4), "eps_den"), (c(20.0), "gate_gain"),
         (c(0.0), "zero"), (c(1.0), "one"), (c(-1.0), "minus_one"), (c(0.6), "speed_cap"), (c(math.pi / 2), "half_pi"), (c(2 / math.pi), "two_over_pi"), (c(F0), "f0"),
         (c(KF), "kf"), (c(2 * math.pi * DT), "two_pi_dt"), (c(-AMP_MAX / ACTION_SCALE), "amp_lo"),
@@ -173,7 +174,8 @@ def build() -> onnx.ModelProto:
         mk("Mul", ["up", "w_up"], ["fu"]),
         mk("Mul", ["dn", "w_dn"], ["fd"]),
         mk("Add", ["fu", "fd"], ["fud"]),
-        mk("Mul", ["fud", "g"], ["femur_out"]),
+        mk("Mul", ["fud", "g"], ["femur_g"]),
+        mk("Mul", ["femur_g", "femur_gain"], ["femur_out"]),
         mk("Add", ["coxa_out", "femur_out"], ["actions"]),
     ]
     graph = helper.make_graph(
