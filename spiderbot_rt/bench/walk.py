@@ -49,21 +49,31 @@ def trial(config, vx: float, settle_s: float, seconds: float) -> dict:
     try:
         loop = rt.loop
         wall0 = time.perf_counter()
+        cpu0 = time.process_time()
         loop.start()
         nxt = clock.now_ns()
 
+        parity = None
+        prev = loop.last_action.copy()
+
         def run(sec):
-            nonlocal nxt
+            nonlocal nxt, prev
             end = clock.now_ns() + int(sec * 1e9)
             while clock.now_ns() < end:
                 nxt = loop._wait(nxt)
                 loop.step()
+                if parity is not None and loop.state == State.RUNNING:
+                    parity.compare(loop.builder.out, prev, loop._command_vector)
+                prev = loop.last_action.copy()
 
         run(cfg.safety.standup_s + settle_s)
+        from ..sim.physics.parity import ParityCheck
+        parity = ParityCheck(world, loop.policy.contract, cfg)
         g0 = world.ground_truth()
         run(seconds)
         g1 = world.ground_truth()
         wall = time.perf_counter() - wall0
+        cpu = time.process_time() - cpu0
         sim_s = clock.now_ns() / 1e9
         t = (g1.t_ns - g0.t_ns) / 1e9
         h = _yaw(g0.base_quat)
@@ -74,8 +84,9 @@ def trial(config, vx: float, settle_s: float, seconds: float) -> dict:
         mass = float(sum(world.model.body_mass))
         return {"command": vx, "speed": v, "tracking": v / vx if vx else float("nan"), "power_w": p, "servo_electrical_w": p_el,
                 "cot": p / (mass * G * v) if vx and v > 0 else float("nan"), "mass_kg": mass,
-                "upright": loop.state == State.RUNNING, "sim_s": sim_s, "wall_s": wall,
-                "physics_wall_s": physics_ns[0] / 1e9, "battery_a": g1.battery_current_a}
+                "upright": loop.state == State.RUNNING, "sim_s": sim_s, "wall_s": wall, "cpu_s": cpu,
+                "physics_wall_s": physics_ns[0] / 1e9, "battery_a": g1.battery_current_a,
+                "parity": parity.report(), "parity_ticks": parity.count}
     finally:
         rt.close()
         world.close()
@@ -89,7 +100,16 @@ def run(config, seconds: float = 10.0, settle_s: float = 2.0, speeds=(0.2, 0.35,
     sim_s = sum(r["sim_s"] for r in rows) + stand["sim_s"]
     wall = sum(r["wall_s"] for r in rows) + stand["wall_s"]
     phys = sum(r["physics_wall_s"] for r in rows) + stand["physics_wall_s"]
-    return {"rows": rows, "standing": stand, "sim_s": sim_s, "wall_s": wall, "realtime_factor": sim_s / wall,
+    cpu = sum(r["cpu_s"] for r in rows) + stand["cpu_s"]
+    parity = {}
+    for r in [*rows, stand]:
+        for term, v in r["parity"].items():
+            p = parity.setdefault(term, {"max": 0.0, "bound": v["bound"], "ticks": 0})
+            p["max"] = max(p["max"], v["max"])
+        for p in parity.values():
+            p["ticks"] += r["parity_ticks"]
+    return {"rows": rows, "standing": stand, "parity": parity, "sim_s": sim_s, "wall_s": wall, "realtime_factor": sim_s / wall,
+            "cpu_s": cpu, "realtime_factor_cpu": sim_s / cpu,
             "physics_share": phys / wall, "window_s": seconds, "machine": machine()}
 
 
@@ -107,9 +127,13 @@ def report(r: dict) -> str:
     out += ["", f"standing power: mechanical {s['power_w']:.2f} W (nothing moves), servos electrical "
             f"{s['servo_electrical_w']:.2f} W (current model, APPROX); paper (hardware, electrical): "
             f"{PAPER_STANDING_W} W", "",
-            f"real-time factor: {r['realtime_factor']:.1f}x ({r['sim_s']:.0f} simulated s in {r['wall_s']:.1f} s wall, "
-            f"one thread, byte-level servos + IMU + policy included; physics steps {100 * r['physics_share']:.0f} % "
-            f"of the wall time)",
+            f"real-time factor: {r['realtime_factor']:.1f}x wall ({r['sim_s']:.0f} simulated s in {r['wall_s']:.1f} s), "
+            f"{r['realtime_factor_cpu']:.1f}x CPU ({r['cpu_s']:.1f} s of process CPU); one thread, byte-level "
+            f"servos + IMU + policy included; physics steps {100 * r['physics_share']:.0f} % of the wall time; "
+            f"a wall figure below the CPU one means the machine is shared",
+            "sim2sim parity (runtime observation vs mjlab terms from the physics state, every tick of the "
+            "windows): " + ", ".join(f"{t} {p['max']:.4f}/{p['bound']:g}" for t, p in r["parity"].items()
+                                     if t != "base_lin_vel") + " (max |diff| / bound)",
             f"machine: {r['machine']}",
             "note: ours is a hand-built CPG demo on an approximate model; the paper's is a trained policy "
             "on its released model."]
