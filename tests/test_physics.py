@@ -109,8 +109,10 @@ def test_walk_forward_and_sim2sim_parity(make_rt):
     parity = ParityCheck(world, loop.policy.contract, rt.config)
     prev = {"a": loop.last_action.copy()}
     tilt = []
+    volts = []
 
     def each():
+        volts.append(world.servos["FL_femur"].get("present_voltage"))
         if loop.state == State.RUNNING:
             parity.compare(loop.builder.out, prev["a"], loop._command_vector)
         prev["a"] = loop.last_action.copy()
@@ -128,6 +130,8 @@ def test_walk_forward_and_sim2sim_parity(make_rt):
     assert min(up) > math.cos(math.radians(20))
     assert parity.count >= 990
     assert parity.violations() == []
+    # the battery sags with the servos' current: the servos' own voltage registers see it
+    assert min(volts) <= max(volts) - 3 and world.battery_current_a > 1.0
     rep = parity.report()
     assert rep["joint_pos"]["max"] > 0   # quantisation is visible: the check compares real bytes
 
@@ -225,3 +229,49 @@ def test_bench_walk_reports_the_paper_table(config):
     text = walk.report(r)
     assert "0.192" in text and "1.936" in text and "real-time factor" in text
     assert r["rows"][0]["speed"] > 0 and r["standing"]["power_w"] < 0.5
+
+
+class _Horn:
+    """A joint held at a given position/velocity (counts, counts/s): isolates the firmware's torque law."""
+
+    def __init__(self, position, velocity=0.0):
+        self.position, self.velocity = position, velocity
+        self.torque, self.current_a = 0.0, 0.0
+
+    def state(self):
+        return self.position, self.velocity
+
+    def sample(self):
+        pass
+
+
+def test_servo_torque_law_follows_its_registers():
+    """Torque from the firmware's registers: torque_enable, torque_limit, goal_speed, supply voltage,
+    the torque-speed line; the load register reports it."""
+    from spiderbot_rt.feetech.tables import ST3215
+    from spiderbot_rt.sim.servo import SimServo
+    s = SimServo(ST3215, 1, position=2048)
+    horn = _Horn(2048.0)
+    s.drive = horn
+    s.advance(1)
+    stall = s.motor.stall_nm
+    assert s.motor_torque() == 0.0                          # torque off
+    s.set("torque_enable", 1)
+    s._write_memory(42, (2548).to_bytes(2, "little"))       # goal 500 counts (0.77 rad) ahead
+    s.physics.supply_voltage = 7.4
+    assert s.motor_torque() == pytest.approx(stall)          # saturated at stall
+    s._write_memory(48, (300).to_bytes(2, "little"))        # torque_limit 30 %
+    assert s.motor_torque() == pytest.approx(0.3 * stall)
+    s._write_memory(48, (1000).to_bytes(2, "little"))
+    s.physics.supply_voltage = 6.0
+    assert s.motor_torque() == pytest.approx(stall * 6.0 / 7.4)
+    s.physics.supply_voltage = 7.4
+    horn.velocity = 0.5 * s.motor.no_load_rad_s * ST3215.counts_per_rad   # half no-load speed, driving
+    s.advance(2)
+    assert s.motor_torque() == pytest.approx(0.5 * stall, rel=1e-6)      # the torque-speed line
+    s._write_memory(46, (200).to_bytes(2, "little"))        # goal_speed 200 counts/s: already faster -> brake
+    assert s.motor_torque() < 0
+    horn.torque = s.motor_torque()                          # what the physics world applies
+    s.refresh(10**9)
+    assert s.get("present_load") == round(1000 * horn.torque / stall) < 0 and s.get("present_speed") == round(horn.velocity)
+    assert s.get("present_position") == 2048

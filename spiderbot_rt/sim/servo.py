@@ -372,9 +372,9 @@ class SimServo:
     def motor_torque(self) -> float:
         """The torque (Nm, + towards increasing counts) the firmware's position loop drives now, from
         the horn's position/velocity (``self.actual``/``self.velocity``, set by the physics world):
-        a speed-limited position loop (goal speed register, or the no-load speed) cascaded into a
-        velocity loop, limited by the torque-limit register (STS; SCS: max_torque) and by the motor's
-        voltage-dependent torque-speed line. Torque off: 0."""
+        a PD position loop whose drive is cut back as the horn nears its speed limit (goal speed
+        register, or the no-load speed at this voltage), limited by the torque-limit register (STS;
+        SCS: max_torque) and by the motor's voltage-dependent torque-speed line. Torque off: 0."""
         mem = self.mem
         if mem[40] not in (1, 128):
             return 0.0
@@ -392,8 +392,8 @@ class SimServo:
         speed = min(w0, goal_speed) if goal_speed else w0
         kp = m.kp_nm_rad * mem[21] / m.p_default  # the P coefficient register scales the loop gain
         kd = m.kd_nm_s_rad
-        v_ref = max(-speed, min(speed, err * kp / kd))
-        tau = kd * (v_ref - v)
+        kv = 2.0 * kd   # speed governor gain: no more drive at the speed limit, braking beyond it
+        tau = max(kv * (-speed - v), min(kv * (speed - v), kp * err - kd * v))
         limit_reg = int.from_bytes(mem[48:50], "little") if self.family is STS else \
             int.from_bytes(mem[16:18], "big")
         t_max = m.stall_nm * volts * min(1.0, limit_reg / 1000.0)
