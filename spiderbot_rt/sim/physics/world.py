@@ -210,10 +210,8 @@ class PhysicsWorld(SimWorld):
         if not feet:
             return ()
         d = self.data
-        touching = set()
-        for c in d.contact[:d.ncon]:
-            touching.add(c.geom1)
-            touching.add(c.geom2)
+        n = d.ncon
+        touching = set(d.contact.geom1[:n].tolist()) | set(d.contact.geom2[:n].tolist())
         return tuple(g in touching for g in feet)
 
     def ground_truth(self) -> GroundTruth:
