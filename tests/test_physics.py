@@ -275,3 +275,33 @@ def test_servo_torque_law_follows_its_registers():
     s.refresh(10**9)
     assert s.get("present_load") == round(1000 * horn.torque / stall) < 0 and s.get("present_speed") == round(horn.velocity)
     assert s.get("present_position") == 2048
+
+
+def test_parity_catches_a_zero_error_the_runtime_cannot_see():
+    """The world is mounted per the true config; the runtime runs with a coxa zero 60 counts off (a bad
+    calibration). Everything the runtime checks itself looks fine; the parity check does not."""
+    true_cfg = physics_config()
+    j = true_cfg.joints["FL_coxa"]
+    bad_cfg = dataclasses.replace(true_cfg, joints={**true_cfg.joints,
+                                                    "FL_coxa": dataclasses.replace(j, zero=j.zero + 60)})
+    clock = SimClock()
+    world = create_world(true_cfg, clock)
+    rt = runtime.build(bad_cfg, clock=clock, world=world, commands=FixedCommand(Command(source="test")))
+    try:
+        rt.loop.start()
+        run_for(rt, rt.config.safety.standup_s + 0.3)
+        assert rt.loop.state == State.RUNNING
+        parity = ParityCheck(world, rt.loop.policy.contract, bad_cfg)
+        prev = {"a": rt.loop.last_action.copy()}
+
+        def each():
+            parity.compare(rt.loop.builder.out, prev["a"], rt.loop._command_vector)
+            prev["a"] = rt.loop.last_action.copy()
+
+        run_for(rt, 0.2, each)
+        v = parity.violations()
+        assert len(v) == 1 and v[0].startswith("joint_pos")
+        assert parity.report()["joint_pos"]["max"] == pytest.approx(60 / j.counts_per_rad, abs=0.01)
+    finally:
+        rt.close()
+        world.close()
