@@ -305,3 +305,18 @@ def test_parity_catches_a_zero_error_the_runtime_cannot_see():
     finally:
         rt.close()
         world.close()
+
+
+def test_load_register_saturates_at_full_scale_on_a_full_battery():
+    from spiderbot_rt.feetech.tables import ST3215
+    from spiderbot_rt.sim.servo import SimServo
+    s = SimServo(ST3215, 1, position=2048)
+    horn = _Horn(2048.0)
+    s.drive = horn
+    s.set("torque_enable", 1)
+    s._write_memory(42, (3000).to_bytes(2, "little"))
+    s.physics.supply_voltage = 8.4
+    horn.torque = s.motor_torque()
+    assert horn.torque > s.motor.stall_nm          # more than rated at 8.4 V
+    s.refresh(10**9)
+    assert s.get("present_load") == 1000

@@ -190,7 +190,8 @@ class SimServo:
         else:
             effort = 0.0
         if self.drive is not None:  # physics: the load is the torque the position loop applied
-            effort = self.drive.torque / self.motor.stall_nm
+            # of the rated (7.4 V) torque; above 7.4 V the motor gives more, the register tops out at 100 %
+            effort = max(-1.0, min(1.0, self.drive.torque / self.motor.stall_nm))
             if self.family is STS:
                 self._poke(self._r_current, int(round(self.drive.current_a / 0.0065)))
         elif self.family is STS:
