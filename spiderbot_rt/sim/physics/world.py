@@ -61,7 +61,8 @@ class _Drive:
         k = self.direction * self.cpr
         a = self.a0 + k * d.qpos[self.q_adr]
         a = a % self.span if self.sts else min(max(a, 0.0), self.span - 1.0)
-        return a, k * d.qvel[self.d_adr]
+        v = k * d.qvel[self.d_adr]
+        return a, max(-32767.0, min(32767.0, v))   # the speed register's range (a fall can spin a joint fast)
 
     def sample(self) -> None:
         """The firmware answers a READ now: remember the joint state behind its registers (parity)."""
