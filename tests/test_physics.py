@@ -320,3 +320,15 @@ def test_load_register_saturates_at_full_scale_on_a_full_battery():
     assert horn.torque > s.motor.stall_nm          # more than rated at 8.4 V
     s.refresh(10**9)
     assert s.get("present_load") == 1000
+
+
+def test_scripted_fall_through_world_body_trips_the_tilt_fault(make_rt):
+    """The kinematic world's script hook (``world.body.roll = pi``, what ``--inject 'fall'`` does) works
+    on the physics world too: the base is turned over and the physics takes it from there."""
+    rt, world = make_rt()
+    run_for(rt, rt.config.safety.standup_s + 0.5)
+    world.at(rt.clock.now_ns() / 1e9 + 0.1, lambda w: setattr(w.body, "roll", math.pi))
+    run_for(rt, 1.5)
+    assert abs(world.body.roll) > math.radians(150)
+    assert rt.loop.state == State.FAULT and any("tilt" in f for f in rt.loop.faults)
+    assert torque_registers(world) == [0] * 12

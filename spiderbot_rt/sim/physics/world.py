@@ -15,6 +15,7 @@ joint torque and mechanical power |tau qdot|, cumulative energy).
 from __future__ import annotations
 
 import threading
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,6 +71,53 @@ class _Drive:
         self.sampled = (float(d.qpos[self.q_adr]), float(d.qvel[self.d_adr]))
 
 
+def _quat_zyx(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
+class _PhysicsBody:
+    """``world.body`` of a physics world: roll/pitch/yaw read from the base; setting one turns the base
+    to that attitude over half a second (a scripted fall or tilt, e.g. ``run --inject '5s body fall'``)
+    and the physics takes it from there. ``rate``/``lin_acc`` are the IMU site's (setting them does
+    nothing)."""
+
+    def __init__(self, world):
+        object.__setattr__(self, "_w", world)
+
+    def _rpy(self):
+        w, x, y, z = self._w.base_pose()[1]
+        roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+        pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        return roll, pitch, yaw
+
+    def __getattr__(self, name):
+        if name in ("roll", "pitch", "yaw"):
+            return self._rpy()[("roll", "pitch", "yaw").index(name)]
+        if name == "rate":
+            return self._w._site_vel[:3].copy()
+        if name == "lin_acc":
+            return self._w._lin_acc_w.copy()
+        raise AttributeError(name)
+
+    def __setattr__(self, name, value):
+        if name not in ("roll", "pitch", "yaw"):
+            return  # rates and accelerations come from the physics
+        rpy = dict(zip(("roll", "pitch", "yaw"), self._rpy()))
+        rpy[name] = float(value)
+        self._w.set_base_attitude(rpy["roll"], rpy["pitch"], rpy["yaw"])
+
+    def rotation(self) -> np.ndarray:
+        return self._w.data.xmat[self._w.binding.base_body].reshape(3, 3).copy()
+
+    def projected_gravity(self) -> np.ndarray:
+        return self.rotation().T @ np.array([0.0, 0.0, -1.0])
+
+
 class PhysicsWorld(SimWorld):
     def __init__(self, config, clock=None, *, register: bool = True,
                  servo_positions: dict[str, float] | None = None):
@@ -116,9 +164,11 @@ class PhysicsWorld(SimWorld):
         self.battery_current_a = IDLE_CURRENT_A
         self.steps = 0
         self._push: tuple[np.ndarray, int] | None = None
+        self._tumble = None
         self._site_vel = np.zeros(6)
         self._lin_acc_w = np.zeros(3)
         self._prev_lin_w = self._site_velocity()[3:]
+        self.body = _PhysicsBody(self)
         self.imu_sampled: list[tuple[int, np.ndarray]] = [(self.t_phys_ns, np.zeros(3))]
         self._ready = True
 
@@ -157,6 +207,8 @@ class PhysicsWorld(SimWorld):
             d.xfrc_applied[self.binding.base_body] = force if self.t_phys_ns < until else 0.0
             if self.t_phys_ns >= until:
                 self._push = None
+        if self._tumble is not None:
+            self._drive_tumble()
         mj.mj_step(m, d)
         dt = m.opt.timestep
         self.energy_j += float(np.abs(tau * d.qvel[self._dof]).sum()) * dt
@@ -173,6 +225,22 @@ class PhysicsWorld(SimWorld):
         v = max(0.0, bat.open_circuit_v - bat.internal_ohm * total_a - bat.offset_v)
         for servo, _ in self._drives:
             servo.physics.supply_voltage = v
+
+    def _drive_tumble(self) -> None:
+        """During a scripted fall the base's attitude and rate are set, not integrated."""
+        q_from, omega, t0, dur = self._tumble
+        m, d = self.model, self.data
+        j = m.body_jntadr[self.binding.base_body]
+        qa, da = m.jnt_qposadr[j], m.jnt_dofadr[j]
+        frac = min(1.0, (self.t_phys_ns - t0) / dur)
+        q = q_from.copy()
+        self._mj.mju_quatIntegrate(q, omega, frac * dur / 1e9)
+        d.qpos[qa + 3:qa + 7] = q
+        d.qpos[qa + 2] = max(d.qpos[qa + 2], 0.25)
+        d.qvel[da:da + 3] = 0.0
+        d.qvel[da + 3:da + 6] = omega if frac < 1.0 else 0.0
+        if frac >= 1.0:
+            self._tumble = None
 
     def _site_velocity(self) -> np.ndarray:
         """[angular (site frame), linear (world frame)] of the IMU site."""
@@ -200,6 +268,22 @@ class PhysicsWorld(SimWorld):
         from now (use with ``at``)."""
         self._push = (np.concatenate([np.asarray(force_n, float), np.asarray(torque_nm, float)]),
                       self.t_phys_ns + int(seconds * 1e9))
+
+    def set_base_attitude(self, roll: float, pitch: float, yaw: float, seconds: float = 0.5) -> None:
+        """Turn the base to this attitude (ZYX) over ``seconds`` at a constant rate, lifted clear of the
+        floor (a scripted fall: the gyro sees the rotation, as it would in a real one), then let go."""
+        mj = self._mj
+        with self._lock:
+            m, d = self.model, self.data
+            adr = m.jnt_qposadr[m.body_jntadr[self.binding.base_body]]
+            q_from = d.qpos[adr + 3:adr + 7].copy()
+            q_to = _quat_zyx(yaw, pitch, roll)
+            inv, rel = np.zeros(4), np.zeros(4)
+            mj.mju_negQuat(inv, q_from)
+            mj.mju_mulQuat(rel, inv, q_to)
+            omega = np.zeros(3)                    # body-frame rate that turns q_from into q_to
+            mj.mju_quat2Vel(omega, rel, seconds)
+            self._tumble = (q_from, omega, self.t_phys_ns, int(seconds * 1e9))
 
     # -- ground truth (simulation only) -----------------------------------------------------------
     def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
