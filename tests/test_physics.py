@@ -332,3 +332,18 @@ def test_scripted_fall_through_world_body_trips_the_tilt_fault(make_rt):
     assert abs(world.body.roll) > math.radians(150)
     assert rt.loop.state == State.FAULT and any("tilt" in f for f in rt.loop.faults)
     assert torque_registers(world) == [0] * 12
+
+
+def test_jammed_servo_holds_its_joint(make_rt):
+    rt, world = make_rt(vx=0.3)
+    run_for(rt, rt.config.safety.standup_s + 0.5)
+    servo = world.servos["ML_coxa"]
+    i = list(rt.config.joints).index("ML_coxa")
+    servo.faults.jammed = True          # main's servo fault (sim/servo.py InjectedFaults.jammed)
+    run_for(rt, 0.02)
+    q0 = world.joint_positions()[i]
+    run_for(rt, 0.5)
+    assert world.joint_positions()[i] == q0
+    servo.faults.jammed = False
+    run_for(rt, 0.5)
+    assert world.joint_positions()[i] != q0

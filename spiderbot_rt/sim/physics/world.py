@@ -165,6 +165,7 @@ class PhysicsWorld(SimWorld):
         self.steps = 0
         self._push: tuple[np.ndarray, int] | None = None
         self._tumble = None
+        self._jam: dict[int, float] = {}
         self._site_vel = np.zeros(6)
         self._lin_acc_w = np.zeros(3)
         self._prev_lin_w = self._site_velocity()[3:]
@@ -202,6 +203,12 @@ class PhysicsWorld(SimWorld):
             total_a += drive.current_a
             tau[i] = drive.direction * t
         d.qfrc_applied[self._dof] = tau
+        for i, (servo, drive) in enumerate(self._drives):
+            if getattr(servo.faults, "jammed", False):   # a blocked horn: the joint does not move
+                q = self._jam.setdefault(i, float(d.qpos[drive.q_adr]))
+                d.qpos[drive.q_adr], d.qvel[drive.d_adr] = q, 0.0
+            else:
+                self._jam.pop(i, None)
         if self._push is not None:
             force, until = self._push
             d.xfrc_applied[self.binding.base_body] = force if self.t_phys_ns < until else 0.0
