@@ -203,12 +203,6 @@ class PhysicsWorld(SimWorld):
             total_a += drive.current_a
             tau[i] = drive.direction * t
         d.qfrc_applied[self._dof] = tau
-        for i, (servo, drive) in enumerate(self._drives):
-            if getattr(servo.faults, "jammed", False):   # a blocked horn: the joint does not move
-                q = self._jam.setdefault(i, float(d.qpos[drive.q_adr]))
-                d.qpos[drive.q_adr], d.qvel[drive.d_adr] = q, 0.0
-            else:
-                self._jam.pop(i, None)
         if self._push is not None:
             force, until = self._push
             d.xfrc_applied[self.binding.base_body] = force if self.t_phys_ns < until else 0.0
@@ -217,6 +211,12 @@ class PhysicsWorld(SimWorld):
         if self._tumble is not None:
             self._drive_tumble()
         mj.mj_step(m, d)
+        for i, (servo, drive) in enumerate(self._drives):
+            if getattr(servo.faults, "jammed", False):   # a blocked horn: the joint does not move
+                q = self._jam.setdefault(i, float(d.qpos[drive.q_adr]))
+                d.qpos[drive.q_adr], d.qvel[drive.d_adr] = q, 0.0
+            else:
+                self._jam.pop(i, None)
         dt = m.opt.timestep
         self.energy_j += float(np.abs(tau * d.qvel[self._dof]).sum()) * dt
         v_supply = self._drives[0][0].physics.supply_voltage if self._drives else 0.0
