@@ -58,8 +58,8 @@ def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path:
     clock = clock or RealClock()
     closers = []
     if sim and world is None:
-        from .sim.world import create_world
-        world = create_world(config, clock)
+        from .sim.world import SimWorld
+        world = SimWorld(config, clock)
         closers.append(world.close)
     if world is not None:
         config = config.with_ports(world.port_urls())

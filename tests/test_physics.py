@@ -209,18 +209,26 @@ def test_ground_truth_tap_marks_its_channel_simulation_only(make_rt):
     assert set(msg) <= set(truth.SCHEMA["properties"])
 
 
-def test_cli_bad_physics_model_is_one_line(tmp_path):
+@pytest.fixture
+def unforced_world():
+    from spiderbot_rt.sim.world import force_world
+    yield
+    force_world(None)   # `run --physics` in-process forces the world for the rest of the process
+
+
+def test_cli_bad_physics_model_is_one_line(tmp_path, unforced_world):
     from click.testing import CliRunner
 
     from spiderbot_rt.cli import main
-    text = open(CONFIG).read().replace("  world: kinematic", "  world: physics\n  physics_model: missing.xml")
+    text = open(CONFIG).read().replace("  # physics_model: my_robot.xml", "  physics_model: missing.xml")
     cfg = tmp_path / "spiderbot.yaml"
     cfg.write_text(text)
-    for args in (["run", "--sim", "--duration", "1", "--no-log", "--no-teleop", "--quiet"], ["bench", "walk"]):
-        r = CliRunner().invoke(main, [*args[:1], *args[1:2], "--config", str(cfg), *args[2:]]
-                               if args[0] == "bench" else [args[0], "--config", str(cfg), *args[1:]])
+    for args in (["run", "--config", str(cfg), "--physics", "--duration", "1", "--no-log", "--no-teleop",
+                  "--quiet"], ["bench", "walk", "--config", str(cfg)]):
+        r = CliRunner().invoke(main, args)
         assert r.exit_code == 2, r.output
-        assert "missing.xml: no such file" in r.output and "Traceback" not in r.output
+        assert "sim.physics_model: " in r.output and "missing.xml: no such file" in r.output
+        assert "Traceback" not in r.output
 
 
 def test_bench_walk_reports_the_paper_table(config):
@@ -347,3 +355,14 @@ def test_jammed_servo_holds_its_joint(make_rt):
     servo.faults.jammed = False
     run_for(rt, 0.5)
     assert world.joint_positions()[i] != q0
+
+
+def test_the_config_and_run_physics_choose_the_world(config, unforced_world):
+    from spiderbot_rt.sim.physics.world import PhysicsWorld
+    from spiderbot_rt.sim.world import SimWorld, force_world
+    kinematic = SimWorld(config, SimClock(), register=False)
+    assert type(kinematic) is SimWorld
+    physics = SimWorld(physics_config(), SimClock(), register=False)
+    assert isinstance(physics, PhysicsWorld)
+    force_world("physics")                      # what `run --sim --physics` does
+    assert isinstance(SimWorld(config, SimClock(), register=False), PhysicsWorld)

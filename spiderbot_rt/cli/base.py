@@ -29,11 +29,10 @@ class _Group(click.Group):
         from ..robot.hardware import RobotError
         from ..robot.calibrate import CalibrationError
         from ..robot.setup import SetupError
-        from ..errors import SpiderbotError
         try:
             return super().invoke(ctx)
-        except (SpiderbotError, ConfigError, FeetechError, RobotError, SetupError, ImuError, PolicyError,
-                ContractError, CalibrationError) as e:
+        except (ConfigError, FeetechError, RobotError, SetupError, ImuError, PolicyError, ContractError,
+                CalibrationError) as e:
             click.echo(f"error: {e}", err=True)
             sys.exit(2)
         except OSError as e:

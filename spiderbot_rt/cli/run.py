@@ -21,10 +21,23 @@ def _status_line(loop) -> str:
             f"overruns {st.overruns}  battery {bat}  cmd {c.vx:+.2f} {c.vy:+.2f} {c.wz:+.2f}   ")
 
 
+def _physics_option(ctx, param, value):
+    """``--physics``: the MuJoCo world for this run (sim.world: physics); implies --sim."""
+    if value:
+        from ..sim.world import check_world, force_world
+        force_world("physics")
+        ctx.default_map = {**(ctx.default_map or {}), "sim": True}
+        if "config_path" in ctx.params:   # --config came first: check the model now, before anything starts
+            check_world(_load(ctx.params["config_path"]))
+    return value
+
+
+# above @main.command() so this hunk stays apart from the option list other branches edit
+@click.option("--physics", is_flag=True, expose_value=False, callback=_physics_option,
+              help="with --sim: the MuJoCo physics world (sim.world: physics; extra `physics`)")
 @main.command()
 @config_option
 @click.option("--sim", is_flag=True, help="run on the simulated robot (servos, IMU, battery)")
-@click.option("--physics", is_flag=True, help="with --sim: the MuJoCo physics world (sim.world: physics)")
 @click.option("--policy", "policy_path", default=None, type=click.Path(dir_okay=False),
               help="ONNX policy (default: policy.file from the config)")
 @click.option("--duration", type=float, default=None, help="seconds, then a graceful shutdown")
@@ -35,17 +48,10 @@ def _status_line(loop) -> str:
 @click.option("--wz", type=float, default=0.0)
 @click.option("--no-teleop", is_flag=True, help="ignore UDP teleop; use the fixed command")
 @click.option("--quiet", is_flag=True, help="no live status line")
-def run(config_path, sim, physics, policy_path, duration, log_dir, no_log, vx, vy, wz, no_teleop, quiet):
+def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no_teleop, quiet):
     """Run the 50 Hz control loop: stand up, walk on commands, shut down on SIGINT/SIGTERM."""
     from .. import daemon
     config = _load(config_path)
-    if physics:
-        import dataclasses
-        sim = True
-        config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, world="physics"))
-    if sim:
-        from ..sim.world import check_world
-        check_world(config)   # a bad physics model is one line here, before the daemon starts
     summary = daemon.run(config, sim=sim, policy_path=policy_path, duration=duration, log_dir=log_dir,
                          record=not no_log, fixed=(vx, vy, wz), teleop=not no_teleop,
                          status=None if quiet or not sys.stderr.isatty() else

@@ -60,6 +60,15 @@ class Battery:
 
 
 class SimWorld:
+    def __new__(cls, config: Config | None = None, *args, **kwargs):
+        # SimWorld(config) is the world ``sim.world`` selects (or ``force_world``): every caller of the
+        # simulator (run, sim-bus, imu --sim, replay sim, benches) gets the physics world when asked
+        if cls is SimWorld and config is not None and world_kind(config) == "physics":
+            check_world(config)
+            from .physics.world import PhysicsWorld
+            return super().__new__(PhysicsWorld)
+        return super().__new__(cls)
+
     def __init__(self, config: Config, clock: Clock | None = None, *, register: bool = True,
                  servo_positions: dict[str, float] | None = None):
         self.config = config
@@ -130,25 +139,35 @@ class SimWorld:
         self._registered.clear()
 
 
+_forced_world: str | None = None
+
+
+def force_world(kind: str | None) -> None:
+    """Override ``sim.world`` for this process (``run --sim --physics``); None: back to the config."""
+    global _forced_world
+    _forced_world = kind
+
+
+def world_kind(config: Config) -> str:
+    return _forced_world or config.sim.world
+
+
 def create_world(config: Config, clock: Clock | None = None, **kwargs) -> SimWorld:
     """The world ``sim.world`` selects: ``kinematic`` (SimWorld, no dependencies) or ``physics``
-    (MuJoCo, the ``physics`` extra)."""
-    if config.sim.world == "physics":
-        check_world(config)
-        from .physics.world import PhysicsWorld
-        return PhysicsWorld(config, clock, **kwargs)
+    (MuJoCo, the ``physics`` extra). Same as ``SimWorld(config, ...)``."""
     return SimWorld(config, clock, **kwargs)
 
 
 def check_world(config: Config) -> None:
-    """Raise the one-line SpiderbotError a world of this config would fail with (before anything starts):
+    """Raise the one-line error a physics world of this config would fail with, before anything starts:
     MuJoCo missing, a model that does not load, a joint map or IMU site that does not fit."""
-    if config.sim.world != "physics":
+    if world_kind(config) != "physics":
         return
+    from .physics.model import PhysicsModelError
     try:
         import mujoco  # noqa: F401
     except ImportError:
-        from ..errors import SpiderbotError
-        raise SpiderbotError("sim.world: physics needs MuJoCo: pip install 'spiderbot-rt[physics]'") from None
+        raise PhysicsModelError(config.path, None, "sim.world",
+                                "physics needs MuJoCo: pip install 'spiderbot-rt[physics]'") from None
     from .physics.model import load
     load(config)

@@ -19,12 +19,14 @@ import numpy as np
 
 from ...errors import SpiderbotError
 from ...robot import geometry as G
+from ...yamlsrc import ConfigError
 
 TIMESTEP_S = 0.005   # the paper's 200 Hz physics
 
 
-class PhysicsModelError(SpiderbotError):
-    """A physics model that cannot be loaded or does not match the config's joints."""
+class PhysicsModelError(ConfigError, SpiderbotError):
+    """A physics model that cannot be loaded or does not match the config's joints (located at the
+    config key that chose it)."""
 
 
 def _f(*xs) -> str:
@@ -121,40 +123,43 @@ def load(config) -> Binding:
     import mujoco
     sim = config.sim
     path = getattr(sim, "physics_model", "") or ""
+    full = config.resolve(path) if path else ""
+    if path and not os.path.exists(full):
+        raise PhysicsModelError(config.path, None, "sim.physics_model", f"{full}: no such file")
     try:
         if path:
-            full = config.resolve(path)
-            if not os.path.exists(full):
-                raise PhysicsModelError(f"physics model {full}: no such file")
             model = mujoco.MjModel.from_xml_path(full)
         else:
             model = mujoco.MjModel.from_xml_string(spiderbot_mjcf())
     except ValueError as e:
-        raise PhysicsModelError(f"physics model {path or '(builtin)'}: {str(e).splitlines()[0]}") from None
+        raise PhysicsModelError(config.path, None, "sim.physics_model",
+                                f"{path or '(builtin)'}: {str(e).splitlines()[0]}") from None
     jmap = dict(getattr(sim, "physics_joint_map", {}) or {})
     names = list(config.joints)
     unknown = sorted(set(jmap) - set(names))
     if unknown:
-        raise PhysicsModelError(f"sim.physics_joint_map: {', '.join(unknown)} not a config joint "
-                                f"(joints: {', '.join(names)})")
+        raise PhysicsModelError(config.path, None, "sim.physics_joint_map",
+                                f"{', '.join(unknown)} not a config joint (joints: {', '.join(names)})")
     mj_names = [jmap.get(n, n) for n in names]
     qadr, dadr = [], []
     for n, mn in zip(names, mj_names):
         jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, mn)
         if jid < 0:
-            raise PhysicsModelError(f"physics model has no joint {mn!r} for config joint {n!r} "
-                                    f"(map it in sim.physics_joint_map)")
+            raise PhysicsModelError(config.path, None, "sim.physics_joint_map",
+                                    f"the physics model has no joint {mn!r} for config joint {n!r}")
         if model.jnt_type[jid] != mujoco.mjtJoint.mjJNT_HINGE:
-            raise PhysicsModelError(f"physics joint {mn!r} is not a hinge")
+            raise PhysicsModelError(config.path, None, "sim.physics_joint_map", f"joint {mn!r} is not a hinge")
         qadr.append(model.jnt_qposadr[jid])
         dadr.append(model.jnt_dofadr[jid])
     site_name = getattr(sim, "physics_imu_site", "") or "imu"
     site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site_name)
     if site < 0:
-        raise PhysicsModelError(f"physics model has no IMU site {site_name!r} (set sim.physics_imu_site)")
+        raise PhysicsModelError(config.path, None, "sim.physics_imu_site",
+                                f"the physics model has no site {site_name!r}")
     free = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
     if not free:
-        raise PhysicsModelError("physics model has no free joint: the base must be a floating body")
+        raise PhysicsModelError(config.path, None, "sim.physics_model",
+                                "the model has no free joint: the base must be a floating body")
     base = int(model.jnt_bodyid[free[0]])
     feet = []
     for leg in G.LEGS:
