@@ -48,6 +48,19 @@ def bench_imu(config_path, as_json):
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
 
 
+@bench.command("walk")
+@config_option
+@click.option("--seconds", type=click.FloatRange(0.5), default=10.0,
+              help="measuring window per commanded speed, s")
+@click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
+def bench_walk(config_path, seconds, as_json):
+    """The paper's flat-terrain protocol on the physics model: speed, tracking, CoT, standing power,
+    real-time factor (needs the physics extra)."""
+    from ..bench import walk as b
+    r = b.run(_load(config_path), seconds)
+    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+
+
 @bench.command("log")
 @config_option
 @click.option("--seconds", type=float, default=20.0)
@@ -55,17 +68,5 @@ def bench_imu(config_path, as_json):
 def bench_log(config_path, seconds, as_json):
     """Logging cost per tick in the loop thread, and bytes per hour."""
     from ..bench import logging as b
-    r = b.run(_load(config_path), seconds)
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
-
-
-@bench.command("walk")
-@config_option
-@click.option("--seconds", type=float, default=10.0, help="measurement window per commanded speed")
-@click.option("--json", "as_json", is_flag=True)
-def bench_walk(config_path, seconds, as_json):
-    """The paper's flat-terrain protocol on the physics model: speed, tracking, CoT, standing power,
-    real-time factor (needs the physics extra)."""
-    from ..bench import walk as b
     r = b.run(_load(config_path), seconds)
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
