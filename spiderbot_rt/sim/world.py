@@ -3,6 +3,10 @@
 The servos, the IMU and the battery share one clock, so a test can script a tilt or a push at a given
 time and see it in the observation. The world registers its buses as ``sim://<bus name>`` and exposes
 the IMU as an smbus2-compatible bus object. Nothing above ``sim/`` knows it exists.
+
+``SimWorld(config)`` gives the world ``sim.world`` selects: this kinematic one (scripted attitude, servos
+that move their own registers), or with ``physics`` a ``sim.physics.world.PhysicsWorld`` (MuJoCo behind
+the same servos and IMU); ``force_world`` overrides the config for a process (``run --sim --physics``).
 """
 
 from __future__ import annotations
