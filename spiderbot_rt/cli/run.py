@@ -43,6 +43,20 @@ class StatusLine:
                                        c.vx, c.vy, c.wz) + "\x1b[K", nl=False, err=True)
 
 
+def _physics_option(ctx, param, value):
+    """``--physics``: the MuJoCo world for this run (sim.world: physics); implies --sim."""
+    if value:
+        from ..sim.world import check_world, force_world
+        force_world("physics")
+        ctx.default_map = {**(ctx.default_map or {}), "sim": True}
+        if "config_path" in ctx.params:   # --config came first: check the model now, before anything starts
+            check_world(_load(ctx.params["config_path"]))
+    return value
+
+
+# above @main.command() so this hunk stays apart from the option list other branches edit
+@click.option("--physics", is_flag=True, expose_value=False, callback=_physics_option,
+              help="with --sim: the MuJoCo physics world (sim.world: physics; extra `physics`)")
 @main.command()
 @config_option
 @sim_option

@@ -1,0 +1,368 @@
+"""The physics world (MuJoCo) behind the byte-level servos and the register-level IMU, on the simulated
+clock: standing, walking, turning, a push that trips the tilt fault, sim2sim parity, a user MJCF."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+
+from spiderbot_rt import runtime  # noqa: E402
+from spiderbot_rt.control.loop import Command, FixedCommand  # noqa: E402
+from spiderbot_rt.control.safety import State  # noqa: E402
+from spiderbot_rt.robot import geometry as G  # noqa: E402
+from spiderbot_rt.robot.config import load_config  # noqa: E402
+from spiderbot_rt.sim.physics.model import PhysicsModelError, spiderbot_mjcf  # noqa: E402
+from spiderbot_rt.sim.physics.parity import ParityCheck  # noqa: E402
+from spiderbot_rt.sim.world import create_world  # noqa: E402
+from spiderbot_rt.timebase import SimClock  # noqa: E402
+
+from conftest import CONFIG  # noqa: E402
+
+
+def physics_config(**sim):
+    c = load_config(CONFIG)
+    return dataclasses.replace(c, sim=dataclasses.replace(c.sim, world="physics", **sim))
+
+
+@pytest.fixture
+def make_rt():
+    built = []
+
+    def make(vx=0.0, vy=0.0, wz=0.0, config=None):
+        cfg = config or physics_config()
+        clock = SimClock()
+        world = create_world(cfg, clock)
+        rt = runtime.build(cfg, clock=clock, world=world,
+                           commands=FixedCommand(Command(vx=vx, vy=vy, wz=wz, source="test")))
+        built.append((rt, world))
+        rt.loop.start()
+        return rt, world
+
+    yield make
+    for rt, world in built:
+        rt.close()
+        world.close()
+
+
+def run_for(rt, seconds, each=None):
+    loop = rt.loop
+    end = rt.clock.now_ns() + int(seconds * 1e9)
+    nxt = rt.clock.now_ns()
+    while rt.clock.now_ns() < end:
+        nxt = loop._wait(nxt)
+        loop.step()
+        if each:
+            each()
+
+
+def yaw_of(quat):
+    w, x, y, z = quat
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def torque_registers(world):
+    return [s.get("torque_enable") for s in world.servos.values()]
+
+
+def test_geometry_fk_matches_the_generated_mjcf():
+    """robot/geometry.py's forward kinematics and the MJCF built from it put every foot at the same place."""
+    m = mujoco.MjModel.from_xml_string(spiderbot_mjcf())
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(3)
+    for leg in G.LEGS:
+        coxa, femur = rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.8)
+        d.qpos[:] = m.qpos0
+        for name, v in ((f"{leg}_coxa", coxa), (f"{leg}_femur", femur), (f"{leg}_tibia", -femur)):
+            d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]] = v
+        mujoco.mj_kinematics(m, d)
+        base = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "base")]
+        foot = d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{leg}_foot")]
+        np.testing.assert_allclose(foot - base, G.leg_frames(leg, coxa, femur)["foot"][:3, 3], atol=1e-6)
+    assert sum(m.body_mass) == pytest.approx(G.robot_mass())
+
+
+def test_standing_with_torque_holds_the_body_height(make_rt):
+    rt, world = make_rt()
+    run_for(rt, rt.config.safety.standup_s + 5.0)
+    assert rt.loop.state == State.RUNNING
+    assert torque_registers(world) == [1] * 12
+    pos, _ = world.base_pose()
+    assert pos[2] == pytest.approx(G.stance_height(G.DEFAULT_FEMUR), abs=0.006)
+    gt = world.ground_truth()
+    assert all(gt.foot_contact) and len(gt.foot_contact) == 6
+    # the spring carries the weight: the femur servos' load registers stay low
+    loads = [abs(world.servos[f"{leg}_femur"].get("present_load")) / 1000 for leg in G.LEGS]
+    assert max(loads) < 0.15
+
+
+def test_walk_forward_and_sim2sim_parity(make_rt):
+    """vx = 0.3 for 10 s: >= 1 m forward, upright; over a 20 s walk the observation built through bytes
+    and registers matches the one computed from the physics state within the quantisation bounds."""
+    rt, world = make_rt(vx=0.3)
+    run_for(rt, rt.config.safety.standup_s + 0.5)
+    loop = rt.loop
+    parity = ParityCheck(world, loop.policy.contract, rt.config)
+    prev = {"a": loop.last_action.copy()}
+    tilt = []
+    volts = []
+
+    def each():
+        volts.append(world.servos["FL_femur"].get("present_voltage"))
+        if loop.state == State.RUNNING:
+            parity.compare(loop.builder.out, prev["a"], loop._command_vector)
+        prev["a"] = loop.last_action.copy()
+        tilt.append(world.ground_truth().base_quat)
+
+    p0, q0 = world.base_pose()
+    run_for(rt, 10.0, each)
+    p1, _ = world.base_pose()
+    run_for(rt, 10.0, each)
+    c, s = math.cos(yaw_of(q0)), math.sin(yaw_of(q0))
+    forward = c * (p1 - p0)[0] + s * (p1 - p0)[1]
+    assert forward >= 1.0
+    assert loop.state == State.RUNNING and torque_registers(world) == [1] * 12
+    up = [1 - 2 * (q[1] ** 2 + q[2] ** 2) for q in tilt]   # z of the body's up axis in the world
+    assert min(up) > math.cos(math.radians(20))
+    assert parity.count >= 990
+    assert parity.violations() == []
+    # the battery sags with the servos' current: the servos' own voltage registers see it
+    assert min(volts) <= max(volts) - 3 and world.battery_current_a > 1.0
+    rep = parity.report()
+    assert rep["joint_pos"]["max"] > 0   # quantisation is visible: the check compares real bytes
+
+
+def test_turn_in_place(make_rt):
+    rt, world = make_rt(wz=0.4)
+    run_for(rt, rt.config.safety.standup_s + 0.5)
+    turned = 0.0
+    last = [yaw_of(world.base_pose()[1])]
+
+    def each():
+        y = yaw_of(world.base_pose()[1])
+        nonlocal turned
+        turned += (y - last[0] + math.pi) % (2 * math.pi) - math.pi
+        last[0] = y
+
+    run_for(rt, 10.0, each)
+    assert math.degrees(turned) >= 45
+    assert rt.loop.state == State.RUNNING
+
+
+def test_push_over_trips_the_tilt_fault_and_the_servos_unload(make_rt):
+    rt, world = make_rt()
+    run_for(rt, rt.config.safety.standup_s + 1.0)
+    assert rt.loop.state == State.RUNNING and torque_registers(world) == [1] * 12
+    world.at(rt.clock.now_ns() / 1e9 + 0.1, lambda w: w.push((0, 0, 0), 0.3, torque_nm=(25, 0, 0)))
+    run_for(rt, 1.5)
+    assert rt.loop.state == State.FAULT
+    assert any("tilt" in f for f in rt.loop.faults)
+    assert torque_registers(world) == [0] * 12          # the firmware's own torque_enable registers
+    assert all(world.servos[n].motor_torque() == 0.0 for n in world.servos)
+
+
+def test_user_mjcf_through_a_joint_map(tmp_path, make_rt):
+    """A user's MJCF with its own joint and site names plugs in by config; the servos drive its joints."""
+    xml = spiderbot_mjcf()
+    jmap = {}
+    for leg in G.LEGS:
+        for j in ("coxa", "femur"):
+            xml = xml.replace(f'name="{leg}_{j}"', f'name="{leg.lower()}_{j}_joint"')
+            xml = xml.replace(f'joint="{leg}_{j}"', f'joint="{leg.lower()}_{j}_joint"')
+            xml = xml.replace(f'joint2="{leg}_{j}"', f'joint2="{leg.lower()}_{j}_joint"')
+            jmap[f"{leg}_{j}"] = f"{leg.lower()}_{j}_joint"
+    xml = xml.replace('site name="imu"', 'site name="imu_link"').replace('site="imu"', 'site="imu_link"')
+    path = tmp_path / "user.xml"
+    path.write_text(xml)
+    cfg = physics_config(physics_model=str(path), physics_joint_map=jmap, physics_imu_site="imu_link")
+    rt, world = make_rt(config=cfg)
+    assert not world.binding.builtin
+    run_for(rt, rt.config.safety.standup_s + 1.0)
+    assert rt.loop.state == State.RUNNING
+    q = world.joint_positions()
+    femurs = [i for i, n in enumerate(cfg.joints) if n.endswith("femur")]
+    np.testing.assert_allclose(q[femurs], G.DEFAULT_FEMUR, atol=0.02)
+    assert world.base_pose()[0][2] == pytest.approx(G.stance_height(), abs=0.01)
+    bad = physics_config(physics_model=str(path), physics_joint_map={}, physics_imu_site="imu_link")
+    with pytest.raises(PhysicsModelError, match="no joint 'FL_coxa'"):
+        create_world(bad, SimClock(), register=False)
+
+
+def test_ground_truth_tap_marks_its_channel_simulation_only(make_rt):
+    import json
+    from types import SimpleNamespace
+
+    from spiderbot_rt.sim.physics import truth
+    rt, world = make_rt()
+    run_for(rt, 0.5)
+    tap = truth.GroundTruthTap(world)
+    tap.on_start(None)
+    tap.on_tick(SimpleNamespace(tick=rt.loop.tick))
+    tick, gt = tap.snapshots[-1]
+    msg = json.loads(json.dumps(truth.message(gt, list(rt.config.joints))))
+    assert msg["simulation_only"] and "SIMULATION ONLY" in truth.SCHEMA["description"]
+    assert len(msg["joint_power"]) == 12 and len(msg["foot_contact"]) == 6
+    assert set(msg) <= set(truth.SCHEMA["properties"])
+
+
+@pytest.fixture
+def unforced_world():
+    from spiderbot_rt.sim.world import force_world
+    yield
+    force_world(None)   # `run --physics` in-process forces the world for the rest of the process
+
+
+def test_cli_bad_physics_model_is_one_line(tmp_path, unforced_world):
+    from click.testing import CliRunner
+
+    from spiderbot_rt.cli import main
+    text = open(CONFIG).read().replace("  # physics_model: my_robot.xml", "  physics_model: missing.xml")
+    cfg = tmp_path / "spiderbot.yaml"
+    cfg.write_text(text)
+    for args in (["run", "--config", str(cfg), "--physics", "--duration", "1", "--no-log", "--no-teleop",
+                  "--quiet"], ["bench", "walk", "--config", str(cfg)]):
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 2, r.output
+        assert "sim.physics_model: " in r.output and "missing.xml: no such file" in r.output
+        assert "Traceback" not in r.output
+
+
+def test_bench_walk_reports_the_paper_table(config):
+    from spiderbot_rt.bench import walk
+    r = walk.run(config, seconds=0.5, settle_s=0.2, speeds=(0.2,))
+    text = walk.report(r)
+    assert "0.192" in text and "1.936" in text and "real-time factor" in text
+    assert r["rows"][0]["speed"] > 0 and r["standing"]["power_w"] < 0.5
+
+
+class _Horn:
+    """A joint held at a given position/velocity (counts, counts/s): isolates the firmware's torque law."""
+
+    def __init__(self, position, velocity=0.0):
+        self.position, self.velocity = position, velocity
+        self.torque, self.current_a = 0.0, 0.0
+
+    def state(self):
+        return self.position, self.velocity
+
+    def sample(self):
+        pass
+
+
+def test_servo_torque_law_follows_its_registers():
+    """Torque from the firmware's registers: torque_enable, torque_limit, goal_speed, supply voltage,
+    the torque-speed line; the load register reports it."""
+    from spiderbot_rt.feetech.tables import ST3215
+    from spiderbot_rt.sim.servo import SimServo
+    s = SimServo(ST3215, 1, position=2048)
+    horn = _Horn(2048.0)
+    s.drive = horn
+    s.advance(1)
+    stall = s.motor.stall_nm
+    assert s.motor_torque() == 0.0                          # torque off
+    s.set("torque_enable", 1)
+    s._write_memory(42, (2548).to_bytes(2, "little"))       # goal 500 counts (0.77 rad) ahead
+    s.physics.supply_voltage = 7.4
+    assert s.motor_torque() == pytest.approx(stall)          # saturated at stall
+    s._write_memory(48, (300).to_bytes(2, "little"))        # torque_limit 30 %
+    assert s.motor_torque() == pytest.approx(0.3 * stall)
+    s._write_memory(48, (1000).to_bytes(2, "little"))
+    s.physics.supply_voltage = 6.0
+    assert s.motor_torque() == pytest.approx(stall * 6.0 / 7.4)
+    s.physics.supply_voltage = 7.4
+    horn.velocity = 0.5 * s.motor.no_load_rad_s * ST3215.counts_per_rad   # half no-load speed, driving
+    s.advance(2)
+    assert s.motor_torque() == pytest.approx(0.5 * stall, rel=1e-6)      # the torque-speed line
+    s._write_memory(46, (200).to_bytes(2, "little"))        # goal_speed 200 counts/s: already faster -> brake
+    assert s.motor_torque() < 0
+    horn.torque = s.motor_torque()                          # what the physics world applies
+    s.refresh(10**9)
+    assert s.get("present_load") == round(1000 * horn.torque / stall) < 0 and s.get("present_speed") == round(horn.velocity)
+    assert s.get("present_position") == 2048
+
+
+def test_parity_catches_a_zero_error_the_runtime_cannot_see():
+    """The world is mounted per the true config; the runtime runs with a coxa zero 60 counts off (a bad
+    calibration). Everything the runtime checks itself looks fine; the parity check does not."""
+    true_cfg = physics_config()
+    j = true_cfg.joints["FL_coxa"]
+    bad_cfg = dataclasses.replace(true_cfg, joints={**true_cfg.joints,
+                                                    "FL_coxa": dataclasses.replace(j, zero=j.zero + 60)})
+    clock = SimClock()
+    world = create_world(true_cfg, clock)
+    rt = runtime.build(bad_cfg, clock=clock, world=world, commands=FixedCommand(Command(source="test")))
+    try:
+        rt.loop.start()
+        run_for(rt, rt.config.safety.standup_s + 0.3)
+        assert rt.loop.state == State.RUNNING
+        parity = ParityCheck(world, rt.loop.policy.contract, bad_cfg)
+        prev = {"a": rt.loop.last_action.copy()}
+
+        def each():
+            parity.compare(rt.loop.builder.out, prev["a"], rt.loop._command_vector)
+            prev["a"] = rt.loop.last_action.copy()
+
+        run_for(rt, 0.2, each)
+        v = parity.violations()
+        assert len(v) == 1 and v[0].startswith("joint_pos")
+        assert parity.report()["joint_pos"]["max"] == pytest.approx(60 / j.counts_per_rad, abs=0.01)
+    finally:
+        rt.close()
+        world.close()
+
+
+def test_load_register_saturates_at_full_scale_on_a_full_battery():
+    from spiderbot_rt.feetech.tables import ST3215
+    from spiderbot_rt.sim.servo import SimServo
+    s = SimServo(ST3215, 1, position=2048)
+    horn = _Horn(2048.0)
+    s.drive = horn
+    s.set("torque_enable", 1)
+    s._write_memory(42, (3000).to_bytes(2, "little"))
+    s.physics.supply_voltage = 8.4
+    horn.torque = s.motor_torque()
+    assert horn.torque > s.motor.stall_nm          # more than rated at 8.4 V
+    s.refresh(10**9)
+    assert s.get("present_load") == 1000
+
+
+def test_scripted_fall_through_world_body_trips_the_tilt_fault(make_rt):
+    """The kinematic world's script hook (``world.body.roll = pi``, what ``--inject 'fall'`` does) works
+    on the physics world too: the base is turned over and the physics takes it from there."""
+    rt, world = make_rt()
+    run_for(rt, rt.config.safety.standup_s + 0.5)
+    world.at(rt.clock.now_ns() / 1e9 + 0.1, lambda w: setattr(w.body, "roll", math.pi))
+    run_for(rt, 1.5)
+    assert abs(world.body.roll) > math.radians(150)
+    assert rt.loop.state == State.FAULT and any("tilt" in f for f in rt.loop.faults)
+    assert torque_registers(world) == [0] * 12
+
+
+def test_jammed_servo_holds_its_joint(make_rt):
+    rt, world = make_rt(vx=0.3)
+    run_for(rt, rt.config.safety.standup_s + 0.5)
+    servo = world.servos["ML_coxa"]
+    i = list(rt.config.joints).index("ML_coxa")
+    servo.faults.jammed = True          # main's servo fault (sim/servo.py InjectedFaults.jammed)
+    run_for(rt, 0.02)
+    q0 = world.joint_positions()[i]
+    run_for(rt, 0.5)
+    assert world.joint_positions()[i] == q0
+    servo.faults.jammed = False
+    run_for(rt, 0.5)
+    assert world.joint_positions()[i] != q0
+
+
+def test_the_config_and_run_physics_choose_the_world(config, unforced_world):
+    from spiderbot_rt.sim.physics.world import PhysicsWorld
+    from spiderbot_rt.sim.world import SimWorld, force_world
+    kinematic = SimWorld(config, SimClock(), register=False)
+    assert type(kinematic) is SimWorld
+    physics = SimWorld(physics_config(), SimClock(), register=False)
+    assert isinstance(physics, PhysicsWorld)
+    force_world("physics")                      # what `run --sim --physics` does
+    assert isinstance(SimWorld(config, SimClock(), register=False), PhysicsWorld)
