@@ -15,7 +15,7 @@ log = logging.getLogger("spiderbot")
 
 def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
         fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None, inject=None,
-        latch_file=None, fleet=True) -> dict:
+        latch_file=None, fleet=True, live=None) -> dict:
     """Run the daemon. ``status`` is a TickObserver for the terminal's status line; ``inject`` a fault
     scenario for the simulator (``sim.scenario``). The summary's ``ended`` says how the run ended
     (clean, fault, estop) and ``control.loop.EXIT_CODES`` maps it to the process exit code."""
@@ -48,11 +48,15 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     if record and config.logging.enabled:
         from .logs.recorder import Recorder
         recorder = Recorder(config, log_dir or config.resolve(config.logging.dir))
+    if live is not None:  # (host, port): the Foxglove WebSocket live view, bound before the robot starts
+        from .live.server import LiveServer
+        live = LiveServer(*live)
+        live.listen()
     rt = None
     crashed = False
     try:
         rt = runtime.build(config, sim=sim, clock=clock, policy_path=policy_path, commands=commands,
-                           recorder=recorder, notifier=notifier, observers=[server, status, link],
+                           recorder=recorder, notifier=notifier, observers=[server, status, link, live],
                            latch_file=latch_file)
         if inject:
             from .sim.scenario import apply as apply_scenario
@@ -79,6 +83,8 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
             link.close()
         if server:
             summary["teleop"] = server.stop()
+        if live:
+            live.close()  # the loop's on_stop closed it already, unless the robot never started
         if rt:
             rt.close()
     return summary

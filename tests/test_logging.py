@@ -41,8 +41,10 @@ def test_message_counts_match_tick_count(config, clock, world, tmp_path):
     meta = replay.metadata(path)
     assert "joint_names" in meta["policy"] and "yaml" in meta["config"]
     js = next(m for _, _, m in replay.iter_json(path, ["/joint_states"]))
-    assert set(js) >= {"timestamp", "name", "position", "velocity", "load", "counts"}
-    assert len(js["name"]) == len(js["position"]) == len(js["load"]) == 12
+    assert set(js) == {"timestamp", "joints"} and len(js["joints"]) == 12
+    assert set(js["joints"][0]) == {"name", "position", "velocity", "effort"}
+    raw = next(m for _, _, m in replay.iter_json(path, ["/joint_raw"]))
+    assert len(raw["name"]) == len(raw["counts"]) == len(raw["responded"]) == 12
 
 
 def test_replay_policy_zero_divergence_and_perturbed_nonzero(config, clock, world, tmp_path):

@@ -85,3 +85,14 @@ def bench_teleop(config_path, seconds, flood_processes, flood_nice, fifo, as_jso
     from ..bench import teleop as b
     r = b.run(_load(config_path), seconds, flood_processes, fifo, flood_nice)
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+
+
+@bench.command("live")
+@config_option
+@click.option("--seconds", type=float, default=40.0, help="measured time, in alternating on/off blocks")
+@click.option("--json", "as_json", is_flag=True)
+def bench_live(config_path, seconds, as_json):
+    """The live view's cost to the loop: lateness and CPU per tick, server fed + client vs not, one run."""
+    from ..bench import live as b
+    r = b.run(_load(config_path), seconds)
+    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))

@@ -75,8 +75,14 @@ def _physics_option(ctx, param, value):
 @click.option("--inject", "inject", multiple=True, metavar="'TIME TARGET FAULT [VALUE]'",
               help="simulator only: script a fault, e.g. --inject '5s FL_coxa no_reply' (repeatable), or "
                    "a YAML scenario file (the README lists the faults)")
+@click.option("--live", is_flag=True, help="serve the live view (Foxglove WebSocket; extra 'live')")
+@click.option("--live-port", type=click.IntRange(0, 65535), default=8765, show_default=True,
+              help="the live view's TCP port (0: any free port)")
+@click.option("--live-host", default="127.0.0.1", show_default=True,
+              help="address the live view binds to (loopback unless you choose otherwise)")
 @json_option
-def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no_teleop, quiet, inject, as_json):
+def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no_teleop, quiet, inject, live,
+        live_port, live_host, as_json):
     """Run the 50 Hz control loop: stand up, walk on commands, shut down on SIGINT/SIGTERM.
 
     Exit code: 0 clean, 3 ended latched in FAULT, 4 ended latched in ESTOP, 2 refused to start,
@@ -95,7 +101,8 @@ def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no
         summary = daemon.run(config, sim=sim, policy_path=policy_path, duration=duration, log_dir=log_dir,
                              record=not no_log, fixed=(vx, vy, wz), teleop=not no_teleop,
                              status=None if quiet or as_json or not sys.stderr.isatty() else
-                             StatusLine(config.control.rate_hz), inject=scenario)
+                             StatusLine(config.control.rate_hz), inject=scenario,
+                             live=(live_host, live_port) if live else None)
     except OSError as e:
         if e.errno == errno.EADDRINUSE:
             t = config.teleop

@@ -1,15 +1,16 @@
-"""The MCAP session recorder. The loop only copies a few arrays into a bounded deque (``tick``): no
-lock, no syscall, no thread wake-up on the hot path. A background thread wakes every 20 ms, encodes
-JSON and writes. A full deque drops the record and counts it: the loop never waits on disk. Chunks are flushed every ``flush_s`` so a SIGKILL loses about that much; files rotate
-by size and duration; a write error (full disk) stops recording, is counted and reported, and the
-robot keeps running."""
+"""The MCAP session recorder, a ``TickObserver``. ``on_tick`` only appends the record's reference (and
+the log time) to a bounded deque: no copy, no encoding, no lock, no syscall, no thread wake-up on the
+loop's thread. A background thread wakes every 20 ms, encodes (``encoding.TickEncoder``: pure functions
+record -> messages) and writes. A full deque drops the record and counts it: the loop never waits on disk.
+Chunks are flushed every ``flush_s`` so a SIGKILL loses about that much; files rotate by size and
+duration; a write error (full disk) stops recording, is counted and reported, and the robot keeps
+running."""
 
 from __future__ import annotations
 
 import collections
 import json
 import logging
-import math
 import os
 import threading
 import time
@@ -17,45 +18,22 @@ import time
 import yaml
 from mcap.writer import CompressionType, Writer
 
+from .encoding import TickEncoder, dumps
 from .provenance import open_unique, write_provenance
-from .schemas import SCHEMAS
+from .schemas import FORMAT_VERSION, ROBOT_DESCRIPTION, SCHEMAS
 
 log = logging.getLogger("spiderbot.logs")
 
-
-def _ts(t_ns: int) -> dict:
-    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
-
-
-def _num(x):
-    """A float for strict JSON: NaN and infinities become null (JSON has no such numbers)."""
-    x = float(x)
-    return round(x, 6) if math.isfinite(x) else None
-
-
-def _strict_json(msg: dict) -> bytes:
-    try:
-        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
-    except ValueError:  # a non-finite float somewhere deeper: null it, the way readers expect
-        return json.dumps(_nulled(msg), separators=(",", ":"), allow_nan=False).encode()
-
-
-def _nulled(v):
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _nulled(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_nulled(x) for x in v]
-    return v
-
-
-def _lst(a) -> list:
-    return [_num(x) for x in a]
+# /tf is the largest message (a transform per link): every 2nd tick (25 Hz at 50 Hz) keeps replays smooth
+# at half the writer's cost. The command arrow only changes with the command (Foxglove keeps showing an
+# entity until it is replaced): written on change and once a second, so a seek finds one.
+TF_EVERY_TICKS = 2
+MARKERS_AT_LEAST_EVERY_TICKS = 50
+EVERY_TICK = frozenset(SCHEMAS) - {"/tf", "/markers"}
 
 
 class Recorder:
-    def __init__(self, config, directory: str, *, clock_ns=time.time_ns):
+    def __init__(self, config, directory: str, *, clock_ns=time.time_ns, model=None):
         self.cfg = config.logging
         self.config = config
         self.dir = directory
@@ -65,6 +43,7 @@ class Recorder:
         self._stopping = threading.Event()
         self.dropped = 0
         self.written = 0
+        self.writer_cpu_ns = 0   # the writer thread's CPU (encoding, compression, writes)
         self.error: str | None = None
         self.files: list[str] = []
         self._writer = None
@@ -72,26 +51,47 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._health_every = 1
-        self._meta: dict = {}
-        self._joint_names: list[str] = []
-        self._term_slices: dict = {}
+        self._session = None
+        self._encoder: TickEncoder | None = None
+        self._model = model
         self._file_start = 0
         self._last_flush = 0
         self._busy = False
+        self._last_arrow = None
 
-    # -- loop side (hot path: copies only) ------------------------------------------------------------
-    def start(self, rt) -> None:
+    # -- observer side (the loop's thread: hand-off only) ---------------------------------------------
+    def on_start(self, session) -> None:
+        self._session = session
+        if self._model is None:
+            from ..robot.model import model_for
+            self._model = model_for(session.joint_names)
+        self._encoder = TickEncoder(session, self._model)
+        self._health_every = max(1, int(round(session.rate_hz / self.cfg.servo_health_hz)))
+        self._begin()
+
+    def on_tick(self, record) -> None:
+        """Hand the record over: its arrays are fresh per tick and read-only, so a reference is enough."""
+        self._put((self.clock_ns(), record))
+
+    def on_stop(self, summary: dict) -> None:
+        """Transitions after the last tick's record (the shutdown's end) still go into the log."""
+        trs = summary.get("unrecorded_transitions", [])
+        if trs:
+            self._put(("state", self.clock_ns(), tuple(trs), tuple(summary.get("faults", ()))))
+
+    def start(self, rt=None) -> None:
+        """Start the writer thread and the log handler (before the loop starts; ``rt`` is unused: the
+        session's facts come in ``on_start``)."""
+        self._begin()
+
+    def _begin(self) -> None:
+        if self._thread.is_alive():
+            return
         try:
             os.makedirs(self.dir, exist_ok=True)
         except OSError as e:  # the robot runs without a log rather than not at all; said loudly
             self.error = f"log directory {self.dir}: {e.strerror or e}; not recording"
             log.error("%s", self.error)
-        self._joint_names = list(rt.robot.names)
-        self._term_slices = {k: list(v) for k, v in rt.policy.contract.offsets().items()}
-        self._health_every = max(1, int(round(self.config.control.rate_hz / self.cfg.servo_health_hz)))
-        self._meta = {"policy": rt.policy.metadata, "policy_file": rt.policy.path,
-                      "simulated": getattr(rt, "simulated", False)}
-        self._robot = rt.robot
         self._thread.start()
         handler = _LogHandler(self)
         logging.getLogger("spiderbot").addHandler(handler)
@@ -105,24 +105,6 @@ class Recorder:
 
     def pending(self) -> int:
         return len(self.queue) + (1 if self._busy else 0)
-
-    # -- TickObserver ------------------------------------------------------------------------------
-    def on_start(self, session) -> None:
-        self._session = session
-
-    def on_tick(self, r) -> None:
-        """Hand the tick's record over: references only (its arrays are fresh per tick and read-only)."""
-        for tr in r.transitions:
-            self._put(("state", self.clock_ns(), tr.tick, tr.old, tr.new, tr.reason, list(r.faults)))
-        self._put(("tick", self.clock_ns(), r))
-        if r.tick % self._health_every == 0:
-            # the bus statistics are formatted by the writer thread, not here
-            health = {n: (h.load, h.voltage, h.temperature, h.error_bits) for n, h in r.joints.health.items()}
-            self._put(("health", self.clock_ns(), health))
-
-    def on_stop(self, summary) -> None:
-        for tr in summary.get("unrecorded_transitions", []):
-            self._put(("state", self.clock_ns(), tr.tick, tr.old, tr.new, tr.reason, list(summary["faults"])))
 
     def log_message(self, level: int, message: str, name: str, file: str, line: int) -> None:
         self._put(("log", self.clock_ns(), level, message, name, file, line))
@@ -143,16 +125,24 @@ class Recorder:
         w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         w.start(profile="", library="spiderbot_rt")
         self._channels = {}
-        for topic, schema in SCHEMAS.items():
+        for topic, schema in {**SCHEMAS, "/robot_description": ROBOT_DESCRIPTION}.items():
             sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             self._channels[topic] = w.register_channel(topic, "json", sid)
+        session = self._session
         cfg_text = yaml.safe_dump(_plain(self.config), sort_keys=False)
         w.add_metadata("config", {"yaml": cfg_text, "path": os.path.abspath(self.config.path)})
-        w.add_metadata("policy", {k: str(v) for k, v in self._meta.get("policy", {}).items()})
-        w.add_metadata("session", {"policy_file": str(self._meta.get("policy_file", "")),
-                                   "joint_names": ",".join(self._joint_names),
-                                   "observation_terms": json.dumps(self._term_slices)})
-        write_provenance(w, t_ns, self._meta.get("policy_file", ""), self._meta.get("simulated", False))
+        w.add_metadata("policy", {k: str(v) for k, v in (session.policy_metadata if session else {}).items()})
+        w.add_metadata("session", {"policy_file": str(session.policy_file if session else ""),
+                                   "joint_names": ",".join(session.joint_names if session else ()),
+                                   "observation_terms": json.dumps(session.observation_terms if session else {})})
+        w.add_metadata("format", {"version": str(FORMAT_VERSION)})
+        write_provenance(w, t_ns, session.policy_file if session else "", session.simulated if session else False)
+        if self._model is not None:  # the robot model, for the 3D panel in replays
+            urdf = self._model.urdf
+            w.add_attachment(log_time=t_ns, create_time=t_ns, name="robot.urdf", media_type="application/xml",
+                             data=urdf.encode())
+            self._writer = w
+            self._write("/robot_description", t_ns, {"data": urdf})
         self._writer = w
         self.files.append(path)
         self._file_start = t_ns
@@ -165,18 +155,21 @@ class Recorder:
             self._writer = None
 
     def _write(self, topic: str, t_ns: int, msg: dict) -> None:
-        msg["timestamp"] = _ts(t_ns)
-        self._writer.add_message(self._channels[topic], log_time=t_ns, publish_time=t_ns,
-                                 data=_strict_json(msg))
+        self._writer.add_message(self._channels[topic], log_time=t_ns, publish_time=t_ns, data=dumps(msg))
         self.written += 1
 
     def _run(self) -> None:
         while True:
             stopping = self._stopping.is_set()
+            if self._encoder is None and not stopping:  # the file opens once the session is known
+                self._stopping.wait(0.02)
+                continue
+            t = time.thread_time_ns()
             while self.queue:
                 self._busy = True
                 self._handle(self.queue.popleft())
             self._busy = False
+            self.writer_cpu_ns += time.thread_time_ns() - t
             if stopping:
                 break
             self._stopping.wait(0.02)
@@ -189,7 +182,7 @@ class Recorder:
         if self.error:
             return  # keep draining so the loop never blocks; nothing more is written
         try:
-            t = item[1]
+            t = item[1] if isinstance(item[0], str) else item[0]
             if self._writer is None:
                 self._open(t)
             self._encode(item)
@@ -200,56 +193,33 @@ class Recorder:
             if (t - self._file_start >= self.cfg.rotate_s * 1e9 or
                     self._fh.tell() >= self.cfg.rotate_mb * 1e6):
                 self._close_file()
-        except OSError as e:
-            self.error = f"log write failed ({e.strerror or e}); recording stopped, robot unaffected"
+        except (OSError, ValueError) as e:
+            self.error = f"log write failed ({getattr(e, 'strerror', None) or e}); recording stopped, robot unaffected"
             log.error("%s", self.error)
 
     def _encode(self, item) -> None:
-        kind, t = item[0], item[1]
-        if kind == "tick":
-            r = item[2]
-            imu, rs, cmd = r.imu, r.joints, r.command
-            tick, state = r.tick, r.state
-            self._write("/imu", t, {"accel": _lst(imu.accel), "gyro": _lst(imu.gyro),
-                                    "temperature": _num(imu.temperature_c),
-                                    "projected_gravity": _lst(imu.projected_gravity), "healthy": imu.healthy,
-                                    "reason": imu.reason, "samples": imu.samples})
-            self._write("/joint_states", t, {"name": self._joint_names, "position": _lst(rs.position),
-                                             "velocity": _lst(rs.velocity),
-                                             "load": _lst([h.load for h in rs.health.values()]),
-                                             "counts": [int(c) for c in rs.counts],
-                                             "responded": [bool(x) for x in rs.responded]})
-            self._write("/command", t, {"vx": _num(cmd.vx), "vy": _num(cmd.vy), "wz": _num(cmd.wz),
-                                        "mode": cmd.mode, "source": cmd.source, "sequence": cmd.sequence,
-                                        "fresh": cmd.fresh, "tick": tick})
-            n_obs = sum(stop - start for start, stop in self._term_slices.values()) if self._term_slices else 0
-            self._write("/policy", t, {"observation": _lst(r.observation) if r.observation is not None
-                                       else [None] * n_obs, "terms": self._term_slices,
-                                       "action": _lst(r.action) if r.action is not None else [],
-                                       "inference_ms": r.inference_ns / 1e6,
-                                       "active": r.action is not None, "tick": tick})
-            if r.targets is not None:
-                self._write("/targets", t, {"name": self._joint_names, "position": _lst(r.targets),
-                                            "counts": [int(c) for c in r.sent_counts]})
-            self._write("/timing", t, {"tick": tick, "scheduled_ns": r.scheduled_ns, "actual_ns": r.t_ns,
-                                       "lateness_ms": (r.t_ns - r.scheduled_ns) / 1e6, "state": state,
-                                       "phases_ms": {k: v / 1e6 for k, v in r.phases_ns.items()},
-                                       "overruns": r.overruns})
-        elif kind == "health":
-            _, t, health = item
-            buses = self._robot.bus_stats()  # plain counters, read from this thread
-            self._write("/servo_health", t, {
-                "joints": {n: {"load": h[0], "voltage": h[1] if h[1] == h[1] else None,
-                               "temperature": h[2] if h[2] == h[2] else None, "error_bits": h[3]}
-                           for n, h in health.items()},
-                "buses": buses})  # json turns the integer servo IDs into keys itself
-        elif kind == "state":
-            _, t, tick, old, new, reason, faults = item
-            self._write("/state", t, {"tick": tick, "from": old, "to": new, "reason": reason, "faults": faults})
-        elif kind == "log":
+        if item[0] == "log":
             _, t, level, message, name, file, line = item
-            self._write("/log", t, {"level": level, "message": message, "name": name, "file": file,
-                                    "line": line})
+            topic, msg = TickEncoder.log(t, level, message, name, file, line)
+            self._write(topic, t, msg)
+            return
+        if item[0] == "state":
+            _, t, transitions, faults = item
+            for topic, msg in TickEncoder.states(t, transitions, faults):
+                self._write(topic, t, msg)
+            return
+        t, record = item
+        health = record.tick % self._health_every == 0
+        topics = EVERY_TICK
+        if record.tick % TF_EVERY_TICKS == 0:
+            topics = topics | {"/tf"}
+        c = record.command
+        arrow = None if c is None else (c.vx, c.vy, c.wz, c.fresh)
+        if arrow != self._last_arrow or record.tick % MARKERS_AT_LEAST_EVERY_TICKS == 0:
+            self._last_arrow = arrow
+            topics = topics | {"/markers"}
+        for topic, msg in self._encoder.encode(record, t, topics, health=health):
+            self._write(topic, t, msg)
 
 
 _LEVELS = {logging.DEBUG: 1, logging.INFO: 2, logging.WARNING: 3, logging.ERROR: 4, logging.CRITICAL: 5}

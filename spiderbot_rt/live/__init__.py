@@ -1,0 +1,1 @@
+"""Live view: the tick records over Foxglove's WebSocket protocol (optional extra ``live``: foxglove-sdk)."""
