@@ -172,7 +172,8 @@ def test_status_ticks_and_events_come_from_the_records(sessions):
     link = FleetLink(sessions(), "b", status_hz=20, tick_hz=20, clock_ns=clock).start()
     view = FleetView(sessions())
     ticks = []
-    view.session.declare_subscriber("spiderbot/b/tick", lambda s: ticks.append(json.loads(s.payload.to_bytes())))
+    # keep the subscriber: a zenoh subscriber is undeclared when it is garbage-collected
+    sub = view.session.declare_subscriber("spiderbot/b/tick", lambda s: ticks.append(json.loads(s.payload.to_bytes())))
     try:
         link.on_start(SessionInfo("b", (), 50.0, {}, {}, "p.onnx", "abc", True, "9.9"))
         link.on_tick(_record(0))
@@ -185,10 +186,13 @@ def test_status_ticks_and_events_come_from_the_records(sessions):
         assert st["faults"] == ["e-stop from udp:op"] and st["battery_v"] == 7.9
         assert st["software_version"] == "9.9" and st["policy_sha256"] == "abc"
         assert st["command"]["source"] == "udp:op" and st["position"] == [0.1] * 12
+        clock.t += 10**9
+        link.on_tick(_record(100, "ESTOP", (), ("e-stop from udp:op",)))  # published after the subscriber is up
         assert view.wait(lambda v: ticks, 3) and ticks[-1]["position"] == [0.1] * 12
         row = view.rows()[0]
         assert row["robot"] == "b" and row["alive"] and row["state"] == "ESTOP"
     finally:
+        sub.undeclare()
         link.close()
     assert view.wait(lambda v: "b" not in v.alive, 3)  # the token goes with the link
     assert view.rows()[0]["alive"] is False
