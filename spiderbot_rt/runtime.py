@@ -64,6 +64,10 @@ def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path:
     if world is not None:
         config = config.with_ports(world.port_urls())
         imu_bus = world.imu
+        if config.imu.transport == "bridge" or getattr(world, "imu_via_bridge", False):
+            from .imu.transports import BridgeI2C  # the real transport over the simulated UNO Q link
+            imu_bus = BridgeI2C(config.imu.bridge_socket, connect=world.router.connect, clock=clock)
+            closers.append(imu_bus.close)
     else:
         from .imu.transports import open_transport
         imu_bus = open_transport(config.imu)

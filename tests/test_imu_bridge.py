@@ -1,117 +1,203 @@
-"""The UNO Q bridge transport against a stand-in for arduino-router + the MCU sketch: a unix-socket
-server speaking the same MessagePack-RPC stream, backed by the register-level simulated MPU-6050."""
+"""The UNO Q bridge transport over the simulated arduino-router + 115200-baud link + sketch
+(spiderbot_rt.sim.bridge), backed by the register-level simulated MPU-6050; and once over a real unix
+socket for the connection errors."""
 
 import errno
 import os
 import socket
 import threading
 
+import msgpack
 import numpy as np
 import pytest
 
-from spiderbot_rt.imu.msgpack_rpc import NeedMore, pack, unpack_one
+from spiderbot_rt.imu import registers as R
+from spiderbot_rt.imu.msgpack_rpc import pack, request, unpacker
 from spiderbot_rt.imu.mpu6050 import MPU6050
 from spiderbot_rt.imu.transports import BridgeI2C
-
-
-class StandInRouter:
-    """Serves mpu_read(addr, reg, n) -> bin and mpu_write(addr, reg, bin) -> true, like the sketch."""
-
-    def __init__(self, path, device):
-        self.path, self.device = path, device
-        self.fail_next = 0
-        self.srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.srv.bind(path)
-        self.srv.listen(1)
-        self.thread = threading.Thread(target=self._serve, daemon=True)
-        self.thread.start()
-
-    def _serve(self):
-        conn, _ = self.srv.accept()
-        buf = bytearray()
-        with conn:
-            while True:
-                data = conn.recv(4096)
-                if not data:
-                    return
-                buf += data
-                while True:
-                    try:
-                        msg, used = unpack_one(buf)
-                    except NeedMore:
-                        break
-                    del buf[:used]
-                    _, msgid, method, params = msg
-                    conn.sendall(pack([2, "heartbeat", []]))  # notifications interleave on the stream
-                    if self.fail_next:
-                        self.fail_next -= 1
-                        conn.sendall(pack([1, msgid, [errno.EIO, "Wire error 4"], None]))
-                        continue
-                    addr, reg = params[0], params[1]
-                    try:
-                        if method == "mpu_read":
-                            result = bytes(self.device.read_i2c_block_data(addr, reg, params[2]) if params[2] <= 32
-                                           else _big_read(self.device, addr, reg, params[2]))
-                        else:
-                            for i, b in enumerate(params[2]):
-                                self.device.write_byte_data(addr, reg + i, b)
-                            result = True
-                        conn.sendall(pack([1, msgid, None, result]))
-                    except OSError as e:
-                        conn.sendall(pack([1, msgid, [e.errno, e.strerror], None]))
-
-    def close(self):
-        self.srv.close()
-
-
-def _big_read(dev, addr, reg, n):
-    from smbus2 import i2c_msg
-    w, r = i2c_msg.write(addr, [reg]), i2c_msg.read(addr, n)
-    dev.i2c_rdwr(w, r)
-    return bytes(r)
+from spiderbot_rt.sim.bridge import SimRouter
 
 
 @pytest.fixture
-def bridge(world, tmp_path):
-    path = os.path.join(str(tmp_path), "router.sock")
-    router = StandInRouter(path, world.imu)
-    client = BridgeI2C(path, timeout_s=2.0)
-    yield router, client
-    client.close()
-    router.close()
+def router(world, clock):
+    return SimRouter(clock, world.imu)
 
 
-def test_msgpack_round_trip():
-    for obj in [None, True, 0, -1, 127, 128, 65535, -40000, 2**40, 1.5, "mpu_read", b"\x00\xff" * 200,
-                [1, [2, 3]], {"a": 1}, list(range(20))]:
-        assert unpack_one(pack(obj))[0] == obj
+@pytest.fixture
+def client(router, clock):
+    c = BridgeI2C("sim", connect=router.connect, clock=clock)
+    yield c
+    c.close()
 
 
-def test_driver_runs_unchanged_over_the_bridge(world, config, clock, bridge):
-    _, client = bridge
+def started(client, config, clock):
     dev = MPU6050(client, config.imu, clock)
     dev.start()
+    return dev
+
+
+def test_streaming_unpacker_takes_split_messages():
+    u = unpacker()
+    data = request(7, "imu_read", [0x68, 0x75, 1]) + pack([2, "imu", [1, 0, 0, 0, 0x68, b"\x01" * 48, b""]])
+    got = []
+    for i in range(0, len(data), 5):  # arrives in pieces, as from a socket
+        u.feed(data[i:i + 5])
+        got += list(u)
+    assert got[0] == [0, 7, "imu_read", [0x68, 0x75, 1]]
+    assert got[1][2][5] == b"\x01" * 48
+
+
+def test_driver_runs_unchanged_over_the_bridge_with_no_exchange_per_tick(client, router, config, clock):
+    dev = started(client, config, clock)
     assert dev.part == "MPU-6050"
-    for _ in range(50):
+    for _ in range(10):
         clock.advance_ns(20_000_000)
+        dev.read()
+    calls, down = client.calls, router.bytes_down
+    for _ in range(100):  # two seconds: includes two once-a-second health checks
+        clock.advance_ns(20_000_000)
+        t0 = clock.now_ns()
         r = dev.read()
-    assert r.healthy and r.samples == 4
+        assert clock.now_ns() == t0  # the tick never waits on the link
+    assert r.healthy and r.samples >= 3
     assert np.allclose(r.projected_gravity, [0, 0, -1], atol=0.02)
+    assert client.calls == calls and router.bytes_down == down  # nothing sent to the MCU on a tick
+    assert client.lost_batches == 0
+    # the link carries one ~90-byte batch per 20 ms at 115200 baud: under half of its capacity
+    assert router.bytes_up / 2.0 * 10 / 115200 < 0.5
 
 
-def test_bridge_errors_become_oserror_with_errno(world, config, clock, bridge):
-    router, client = bridge
-    dev = MPU6050(client, config.imu, clock)
-    dev.start()
-    router.fail_next = 1
+def test_i2c_failure_in_a_batch_is_an_errno_not_zeros(client, world, config, clock):
+    dev = started(client, config, clock)
+    clock.advance_ns(20_000_000)
+    assert dev.read().healthy
+    world.imu.faults.errno, world.imu.faults.count = errno.EIO, 1
     clock.advance_ns(20_000_000)
     r = dev.read()
     assert not r.healthy and "EIO" in r.reason
+    for _ in range(3):
+        clock.advance_ns(20_000_000)
+        r = dev.read()
+    assert r.healthy
+
+
+def test_failed_write_raises_with_its_errno(client, world, config, clock):
+    started(client, config, clock)
+    world.imu.faults.errno, world.imu.faults.count = errno.ENXIO, 1
+    with pytest.raises(OSError) as e:
+        client.write_byte_data(0x68, R.SMPLRT_DIV, 4)
+    assert e.value.errno == errno.ENXIO
+    with pytest.raises(OSError) as e:
+        client.read_byte_data(0x69, R.CONFIG)  # wrong address: a NAK on the MCU's I2C
+    assert e.value.errno == errno.ENXIO
+
+
+def test_rpclite_and_router_errors_map_to_errno(client, router, config, clock):
+    started(client, config, clock)
+    cases = [(("imu_reboot",), errno.ENODEV),            # router: nobody registered it
+             (("imu_read", 0x68, 0x75), errno.EINVAL),     # RPClite 0xFD: missing parameter
+             (("imu_read", 0x68, 0x75, 1, 2), errno.EINVAL),  # RPClite 0xFD: too many
+             (("imu_read", 0x68, 0x75, "one"), errno.ETIMEDOUT)]  # RPClite drops it: no response
+    for args, code in cases:
+        with pytest.raises(OSError) as e:
+            client.call(*args)
+        assert e.value.errno == code, args
+    router.routes["imu_reboot"] = "mcu"  # registered but not bound in the sketch: RPClite 0xFE
+    with pytest.raises(OSError) as e:
+        client.call("imu_reboot")
+    assert e.value.errno == errno.ENOSYS
+
+
+def test_sketch_not_running_is_a_clear_error(router, clock, config):
+    router.mcu_alive = False
+    c = BridgeI2C("sim", connect=router.connect, clock=clock)
+    with pytest.raises(OSError) as e:
+        c.read_byte_data(0x68, R.WHO_AM_I)
+    assert e.value.errno == errno.ETIMEDOUT and "sketch" in e.value.strerror
+
+
+def test_second_client_cannot_steal_the_stream(client, router, config, clock):
+    started(client, config, clock)
+    other = BridgeI2C("sim", connect=router.connect, clock=clock)
+    with pytest.raises(OSError) as e:
+        other.read_byte_data(0x68, R.WHO_AM_I)
+    assert e.value.errno == errno.EBUSY
+
+
+def test_router_restart_reconnects(client, router, config, clock):
+    dev = started(client, config, clock)
     clock.advance_ns(20_000_000)
     assert dev.read().healthy
+    router.restart(downtime_s=0.15)  # Restart=always; the unit comes back after RestartSec
+    bad = 0
+    for _ in range(50):
+        clock.advance_ns(20_000_000)
+        if not dev.read().healthy:
+            bad += 1
+    r = dev.read()
+    assert bad >= 3 and r.healthy, r.reason
+    assert client.reconnects == 2 and dev.health.reinits >= 1
+
+
+def test_malformed_stream_is_oserror_only(client, router, config, clock):
+    started(client, config, clock)
+    conn = router.routes["imu"]
+    conn._deliver(clock.now_ns(), pack([2, "imu", ["not", "a", "batch"]]))
+    with pytest.raises(OSError) as e:
+        client.read_byte_data(0x68, R.INT_STATUS)
+    assert e.value.errno == errno.EPROTO
+    client.close()
+    started(client, config, clock)
+    conn = router.routes["imu"]
+    conn._deliver(clock.now_ns(), b"\xc1" * 4)  # never-used msgpack byte: the decoder raises
+    with pytest.raises(OSError) as e:
+        client.read_byte_data(0x68, R.INT_STATUS)
+    assert e.value.errno == errno.EPROTO
 
 
 def test_absent_router_is_a_clear_error(tmp_path):
     client = BridgeI2C(str(tmp_path / "nothing.sock"))
-    with pytest.raises(OSError, match="arduino-router at"):
+    with pytest.raises(OSError, match="arduino-router at") as e:
         client.read_byte_data(0x68, 0x75)
+    assert e.value.errno in (errno.ENOENT, errno.ECONNREFUSED)
+
+
+def test_real_socket_reconnects_after_the_router_closes(tmp_path):
+    """A minimal router on a real unix socket: it answers $/register, pushes batches, and the first
+    connection is closed under the client (EPIPE/ECONNRESET), as a router restart does."""
+    path = str(tmp_path / "router.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(path)
+    srv.listen(2)
+    served = []
+
+    def serve():
+        for n in range(2):
+            conn, _ = srv.accept()
+            u = msgpack.Unpacker(raw=False)
+            u.feed(conn.recv(4096))
+            msg = next(u)
+            conn.sendall(pack([1, msg[1], None, True]))
+            for s in range(3):
+                conn.sendall(pack([2, "imu", [s, 0, 0, 0x01, 0x68, b"\x00\x01" * 6, b"\x00" * 14]]))
+            served.append(n)
+            if n == 0:
+                conn.close()
+            else:
+                threading.Event().wait(1.0)
+                conn.close()
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    client = BridgeI2C(path, timeout_s=1.0, stale_ms=5000)
+    try:
+        assert client.read_byte_data(0x68, R.WHO_AM_I) == 0x68
+        t_wait = threading.Event()
+        t_wait.wait(0.1)
+        # the first connection is gone: the next read reconnects and registers again
+        assert client.read_byte_data(0x68, R.WHO_AM_I) == 0x68
+        assert client.reconnects == 2
+    finally:
+        client.close()
+        srv.close()
+        t.join(2)

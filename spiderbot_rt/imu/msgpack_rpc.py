@@ -1,130 +1,62 @@
-"""The subset of MessagePack that MessagePack-RPC needs (nil, bool, int, float, str, bin, array, map),
-and RPC framing as arduino-router speaks it: a plain stream of ``[0, id, method, params]`` requests,
-``[1, id, error, result]`` responses and ``[2, method, params]`` notifications, no length prefix.
-Small enough to carry here instead of a dependency."""
+"""MessagePack-RPC framing as arduino-router speaks it, on the ``msgpack`` package: a plain stream of
+``[0, id, method, params]`` requests, ``[1, id, error, result]`` responses and ``[2, method, params]``
+notifications, no length prefix (so a streaming ``Unpacker`` is the parser).
+
+Error values on that stream come from two places, both ``[code, message]`` arrays:
+
+* arduino-router itself (``internal/msgpackrouter/errors.go``): 1 invalid params, 2 method not
+  available (nobody registered it: the sketch is not running), 3 failed to send the request (the
+  MCU link), 4 generic, 5 route already exists, 6 buffer limit exceeded;
+* RPClite on the MCU (``Arduino_RPClite/src/error.h``): 0xFD malformed call (wrong parameter count or
+  types), 0xFE function not found, 0xFF generic (the Bridge's own call timeout).
+
+``errno_for`` maps each to the errno the rest of the program handles (OSError, as smbus2 raises).
+"""
 
 from __future__ import annotations
 
-import struct
+import errno
 
+import msgpack
 
-class MsgpackError(ValueError):
-    pass
+REQUEST, RESPONSE, NOTIFY = 0, 1, 2
 
-
-class NeedMore(Exception):
-    pass
+ROUTER_ERRNO = {
+    1: errno.EINVAL,       # invalid params
+    2: errno.ENODEV,       # method not available: the MCU sketch did not register it
+    3: errno.EPIPE,        # failed to send the request to the MCU
+    4: errno.EIO,          # generic router error
+    5: errno.EEXIST,       # route already exists
+    6: errno.EMSGSIZE,     # buffer limit exceeded
+}
+RPCLITE_ERRNO = {
+    0xFD: errno.EINVAL,    # MALFORMED_CALL_ERR
+    0xFE: errno.ENOSYS,    # FUNCTION_NOT_FOUND_ERR
+    0xFF: errno.ETIMEDOUT,  # GENERIC_ERR (the Bridge uses it for "Timed out")
+}
 
 
 def pack(obj) -> bytes:
-    out = bytearray()
-    _pack(obj, out)
-    return bytes(out)
+    return msgpack.packb(obj, use_bin_type=True)
 
 
-def _pack(o, out: bytearray) -> None:
-    if o is None:
-        out.append(0xC0)
-    elif o is True:
-        out.append(0xC3)
-    elif o is False:
-        out.append(0xC2)
-    elif isinstance(o, int):
-        if 0 <= o < 0x80:
-            out.append(o)
-        elif -32 <= o < 0:
-            out.append(o & 0xFF)
-        elif 0 <= o <= 0xFF:
-            out += b"\xcc" + struct.pack(">B", o)
-        elif 0 <= o <= 0xFFFF:
-            out += b"\xcd" + struct.pack(">H", o)
-        elif 0 <= o <= 0xFFFFFFFF:
-            out += b"\xce" + struct.pack(">I", o)
-        elif o >= 0:
-            out += b"\xcf" + struct.pack(">Q", o)
-        elif o >= -0x80:
-            out += b"\xd0" + struct.pack(">b", o)
-        elif o >= -0x8000:
-            out += b"\xd1" + struct.pack(">h", o)
-        elif o >= -0x80000000:
-            out += b"\xd2" + struct.pack(">i", o)
-        else:
-            out += b"\xd3" + struct.pack(">q", o)
-    elif isinstance(o, float):
-        out += b"\xcb" + struct.pack(">d", o)
-    elif isinstance(o, str):
-        b = o.encode()
-        n = len(b)
-        if n < 32:
-            out.append(0xA0 | n)
-        elif n <= 0xFF:
-            out += b"\xd9" + bytes((n,))
-        else:
-            out += b"\xda" + struct.pack(">H", n)
-        out += b
-    elif isinstance(o, (bytes, bytearray)):
-        n = len(o)
-        out += (b"\xc4" + bytes((n,))) if n <= 0xFF else (b"\xc5" + struct.pack(">H", n))
-        out += o
-    elif isinstance(o, (list, tuple)):
-        n = len(o)
-        out += bytes((0x90 | n,)) if n < 16 else (b"\xdc" + struct.pack(">H", n))
-        for x in o:
-            _pack(x, out)
-    elif isinstance(o, dict):
-        n = len(o)
-        out += bytes((0x80 | n,)) if n < 16 else (b"\xde" + struct.pack(">H", n))
-        for k, v in o.items():
-            _pack(k, out)
-            _pack(v, out)
-    else:
-        raise MsgpackError(f"cannot pack {type(o).__name__}")
+def unpacker() -> msgpack.Unpacker:
+    """A streaming decoder: ``feed(bytes)`` then iterate for every complete message."""
+    return msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=1 << 20)
 
 
-def unpack_one(buf: bytes | bytearray, pos: int = 0):
-    """Decode one object at ``pos``; returns (object, new position). Raises NeedMore if incomplete."""
-    def need(n):
-        if pos_ref[0] + n > len(buf):
-            raise NeedMore
-        s = bytes(buf[pos_ref[0]:pos_ref[0] + n])
-        pos_ref[0] += n
-        return s
+def request(msgid: int, method: str, params) -> bytes:
+    return pack([REQUEST, msgid, method, list(params)])
 
-    def obj():
-        b = need(1)[0]
-        if b < 0x80:
-            return b
-        if b >= 0xE0:
-            return b - 0x100
-        if 0x80 <= b <= 0x8F:
-            return {obj(): obj() for _ in range(b & 0x0F)}
-        if 0x90 <= b <= 0x9F:
-            return [obj() for _ in range(b & 0x0F)]
-        if 0xA0 <= b <= 0xBF:
-            return need(b & 0x1F).decode()
-        simple = {0xC0: None, 0xC2: False, 0xC3: True}
-        if b in simple:
-            return simple[b]
-        fixed = {0xCC: ">B", 0xCD: ">H", 0xCE: ">I", 0xCF: ">Q", 0xD0: ">b", 0xD1: ">h", 0xD2: ">i",
-                 0xD3: ">q", 0xCA: ">f", 0xCB: ">d"}
-        if b in fixed:
-            fmt = fixed[b]
-            return struct.unpack(fmt, need(struct.calcsize(fmt)))[0]
-        if b in (0xC4, 0xD9):
-            n = need(1)[0]
-            data = need(n)
-            return data if b == 0xC4 else data.decode()
-        if b in (0xC5, 0xDA):
-            n = struct.unpack(">H", need(2))[0]
-            data = need(n)
-            return data if b == 0xC5 else data.decode()
-        if b == 0xDC:
-            return [obj() for _ in range(struct.unpack(">H", need(2))[0])]
-        if b == 0xDE:
-            n = struct.unpack(">H", need(2))[0]
-            return {obj(): obj() for _ in range(n)}
-        raise MsgpackError(f"unsupported msgpack type byte 0x{b:02X}")
 
-    pos_ref = [pos]
-    value = obj()
-    return value, pos_ref[0]
+def errno_for(err) -> tuple[int, str]:
+    """(errno, text) for an error value from the router or RPClite; anything unexpected is EPROTO."""
+    if isinstance(err, (list, tuple)) and len(err) >= 1 and isinstance(err[0], int):
+        code = err[0]
+        text = str(err[1]) if len(err) > 1 else ""
+        if code in ROUTER_ERRNO:
+            return ROUTER_ERRNO[code], f"arduino-router error {code}: {text}"
+        if code in RPCLITE_ERRNO:
+            return RPCLITE_ERRNO[code], f"RPClite error 0x{code:02X}: {text}"
+        return errno.EPROTO, f"unknown bridge error {code}: {text}"
+    return errno.EPROTO, f"unexpected bridge error value {err!r}"

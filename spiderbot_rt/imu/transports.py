@@ -1,20 +1,35 @@
 """Register-access transports for the MPU-6050 driver, all shaped like ``smbus2.SMBus``:
 
 * ``open_smbus(n)``: a Linux ``/dev/i2c-N`` through smbus2 (a USB-I2C adapter on the UNO Q).
-* ``BridgeI2C``: the UNO Q's STM32 reads the sensor on its own I2C and serves ``mpu_read`` /
-  ``mpu_write`` over the Bridge (MessagePack-RPC through arduino-router's unix socket). The sketch is
-  in firmware_notes/uno-q-imu-bridge.md.
-* the simulator (``spiderbot_rt.sim.mpu6050.SimMPU6050``), chosen by the CLI and tests only.
+* ``BridgeI2C``: the UNO Q's STM32 owns the sensor (firmware_notes/uno-q-imu-bridge.md). It drains the
+  MPU-6050 FIFO itself every 20 ms and pushes each batch to Linux with ``Bridge.notify("imu", ...)``;
+  this transport reads the pushed batches without waiting and serves the driver's FIFO, INT_STATUS,
+  PWR_MGMT_1, WHO_AM_I and burst reads from them, so a tick costs no exchange on the 115200-baud MCU
+  link. Configuration writes (and reads the stream does not cover) are RPC calls ``imu_write`` /
+  ``imu_read`` answering ``[ok, errno, data]`` in-band.
+* the simulator (``spiderbot_rt.sim.mpu6050.SimMPU6050``, or ``spiderbot_rt.sim.bridge`` for this
+  transport over a simulated router and link), chosen by the CLI and tests only.
+
+Every failure leaves ``BridgeI2C`` as ``OSError`` with an errno (router and RPClite error codes are
+mapped in ``msgpack_rpc``), never as anything else; after an arduino-router restart (its unit has
+``Restart=always``) the next call reconnects and registers the stream again.
 """
 
 from __future__ import annotations
 
 import errno
-import itertools
 import os
 import socket
+import time
+from collections import deque
 
-from .msgpack_rpc import NeedMore, pack, unpack_one
+from . import registers as R
+from .msgpack_rpc import NOTIFY, RESPONSE, errno_for, request, unpacker
+
+STREAM_METHOD = "imu"             # notify pushed by the sketch: [seq, errno, int_status, pwr, who, fifo, burst]
+BATCH_PERIOD_NS = 20_000_000      # the sketch's push period
+_DISCONNECTED = (errno.EPIPE, errno.ECONNRESET, errno.ENOTCONN, errno.ECONNREFUSED, errno.ENOENT,
+                 errno.ECONNABORTED, errno.EBADF)
 
 
 def open_smbus(bus_number: int):
@@ -26,84 +41,296 @@ def open_smbus(bus_number: int):
     return SMBus(bus_number)
 
 
-class BridgeI2C:
-    """smbus2-shaped register access through the UNO Q MCU. Errors come back as OSError with the
-    errno the MCU reports (its Wire endTransmission code mapped to ENXIO/EIO/ETIMEDOUT)."""
+class _MonotonicClock:
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
 
-    def __init__(self, socket_path: str = "/var/run/arduino-router.sock", timeout_s: float = 0.05):
+
+def unix_connector(path: str):
+    def connect():
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            s.connect(path)
+        except OSError as e:
+            s.close()
+            raise OSError(e.errno or errno.ECONNREFUSED,
+                          f"arduino-router at {path}: {e.strerror or e} (is arduino-router.service running?)")
+        return s
+    return connect
+
+
+class BridgeI2C:
+    """smbus2-shaped register access to the MPU-6050 behind the UNO Q MCU (see the module docstring)."""
+
+    def __init__(self, socket_path: str = "/var/run/arduino-router.sock", timeout_s: float = 0.05, *,
+                 connect=None, clock=None, stale_ms: float = 100.0, first_batch_ms: float = 200.0):
         self.path = socket_path
         self.timeout_s = timeout_s
-        self._ids = itertools.count(1)
-        self._buf = bytearray()
-        self._sock: socket.socket | None = None
+        self._connect_fn = connect or unix_connector(socket_path)
+        self.clock = clock or _MonotonicClock()
+        self.stale_ns = int(stale_ms * 1e6)
+        self.first_batch_ns = int(first_batch_ms * 1e6)
+        self._sock = None
+        self._unpacker = unpacker()
+        self._msgid = 0
+        self._responses: dict[int, tuple] = {}
+        # what the stream carries
+        self._fifo = bytearray()
+        self._int_status = 0
+        self._pwr: int | None = None
+        self._who: int | None = None
+        self._burst: bytes | None = None
+        self._status_fresh = False   # False after a write until the next batch (sampled after it)
+        self._batch_errno = 0
+        self._last_batch_ns: int | None = None
+        self._next_seq: int | None = None
+        # statistics
+        self.batches = 0
+        self.lost_batches = 0
+        self.reconnects = 0
+        self.calls = 0
 
-    def _connect(self) -> socket.socket:
-        if self._sock is None:
-            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            s.settimeout(self.timeout_s)
+    # -- connection -----------------------------------------------------------------------------------
+    def _drop(self) -> None:
+        if self._sock is not None:
             try:
-                s.connect(self.path)
-            except OSError as e:
-                s.close()
-                raise OSError(e.errno or errno.ECONNREFUSED, f"arduino-router at {self.path}: {e.strerror}")
-            self._sock = s
+                self._sock.close()
+            except OSError:
+                pass
+        self._sock = None
+        self._unpacker = unpacker()
+        self._responses.clear()
+        self._last_batch_ns = None
+        self._status_fresh = False
+
+    def _ensure(self):
+        if self._sock is None:
+            try:
+                self._sock = self._connect_fn()
+            except OSError:
+                raise
+            except Exception as e:  # a connector must not leak anything but OSError
+                raise OSError(errno.EIO, f"arduino-router at {self.path}: {e}") from None
+            self.reconnects += 1
+            try:
+                self._register_stream()
+            except OSError:
+                self._drop()
+                raise
+            self._connected_ns = self.clock.now_ns()
         return self._sock
 
-    def call(self, method: str, *params):
-        sock = self._connect()
-        msgid = next(self._ids) & 0xFFFFFFFF
+    def _register_stream(self) -> None:
         try:
-            sock.sendall(pack([0, msgid, method, list(params)]))
-            while True:
-                try:
-                    msg, used = unpack_one(self._buf)
-                except NeedMore:
-                    chunk = sock.recv(4096)
-                    if not chunk:
-                        raise OSError(errno.ECONNRESET, "arduino-router closed the connection")
-                    self._buf += chunk
-                    continue
-                del self._buf[:used]
-                if isinstance(msg, list) and len(msg) == 4 and msg[0] == 1 and msg[1] == msgid:
-                    _, _, err, result = msg
-                    if err:
-                        code = err[0] if isinstance(err, list) and err and isinstance(err[0], int) else errno.EIO
-                        raise OSError(code, f"MCU bridge {method}: {err}")
-                    return result
-                # notifications and stale responses are skipped
-        except socket.timeout:
-            self.close()
+            result = self._call_once("$/register", [STREAM_METHOD])
+        except OSError as e:
+            if e.errno == errno.EEXIST:
+                raise OSError(errno.EBUSY, "another process holds the IMU stream on arduino-router "
+                                           "(a second spiderbot-rt?)") from None
+            raise
+        if result is not True:
+            raise OSError(errno.EPROTO, f"arduino-router $/register answered {result!r}")
+
+    # -- the stream -----------------------------------------------------------------------------------
+    def _feed(self, data: bytes) -> None:
+        self._unpacker.feed(data)
+        for msg in self._unpacker:
+            if not isinstance(msg, list) or not msg:
+                continue
+            if msg[0] == RESPONSE and len(msg) == 4:
+                self._responses[msg[1]] = (msg[2], msg[3])
+            elif msg[0] == NOTIFY and len(msg) == 3 and msg[1] == STREAM_METHOD:
+                self._on_batch(msg[2])
+
+    def _on_batch(self, params) -> None:
+        try:
+            seq, err, int_status, pwr, who, frames, burst = params
+            frames, burst = bytes(frames), bytes(burst)
+        except (TypeError, ValueError):
+            self._batch_errno = errno.EPROTO
+            return
+        if self._next_seq is not None and seq != self._next_seq:
+            self.lost_batches += (seq - self._next_seq) & 0xFFFFFFFF
+        self._next_seq = (seq + 1) & 0xFFFFFFFF
+        self.batches += 1
+        self._last_batch_ns = self.clock.now_ns()
+        if err:
+            self._batch_errno = int(err)
+            return
+        self._int_status |= int(int_status)
+        self._pwr, self._who = int(pwr), int(who)
+        if len(burst) == 14:
+            self._burst = burst
+        self._fifo += frames
+        if len(self._fifo) > R.FIFO_SIZE:  # the driver fell behind: keep the newest, flag the loss
+            del self._fifo[:len(self._fifo) - R.FIFO_SIZE]
+            self._int_status |= R.INT_FIFO_OFLOW
+        self._status_fresh = True
+
+    def _recv_available(self) -> None:
+        """Everything already on the socket, without waiting."""
+        sock = self._sock
+        sock.settimeout(0.0)
+        while True:
+            try:
+                data = sock.recv(4096)
+            except (BlockingIOError, socket.timeout):
+                return
+            if not data:
+                raise OSError(errno.ECONNRESET, "arduino-router closed the connection")
+            self._feed(data)
+
+    def poll(self) -> None:
+        """Take in pushed batches. Raises OSError (ETIMEDOUT) when the stream has gone quiet."""
+        self._guard(self._poll)
+
+    def _poll(self) -> None:
+        self._ensure()
+        self._recv_available()
+        now = self.clock.now_ns()
+        if self._last_batch_ns is None:
+            if now - self._connected_ns < self.first_batch_ns:
+                self._wait_for(lambda: self._last_batch_ns is not None, self.first_batch_ns)
+            if self._last_batch_ns is None:
+                raise OSError(errno.ETIMEDOUT, "no IMU batch from the MCU since connecting (sketch not "
+                                               "running? see firmware_notes/uno-q-imu-bridge.md)")
+        elif now - self._last_batch_ns > self.stale_ns:
+            raise OSError(errno.ETIMEDOUT, f"no IMU batch from the MCU for "
+                                           f"{(now - self._last_batch_ns) / 1e6:.0f} ms")
+        if self._batch_errno:
+            e, self._batch_errno = self._batch_errno, 0
+            raise OSError(e, f"MCU I2C error in IMU batch: {os.strerror(e)}")
+
+    def _wait_for(self, done, budget_ns: int) -> None:
+        deadline = self.clock.now_ns() + budget_ns
+        sock = self._sock
+        while not done():
+            left = deadline - self.clock.now_ns()
+            if left <= 0:
+                return
+            sock.settimeout(left / 1e9)
+            try:
+                data = sock.recv(4096)
+            except socket.timeout:
+                return
+            if not data:
+                raise OSError(errno.ECONNRESET, "arduino-router closed the connection")
+            self._feed(data)
+
+    # -- calls ----------------------------------------------------------------------------------------
+    def _call_once(self, method: str, params: list):
+        sock = self._sock
+        self._msgid = (self._msgid + 1) & 0xFFFFFFFF
+        msgid = self._msgid
+        self.calls += 1
+        sock.sendall(request(msgid, method, params))
+        self._wait_for(lambda: msgid in self._responses, int(self.timeout_s * 1e9))
+        if msgid not in self._responses:
             raise OSError(errno.ETIMEDOUT, f"MCU bridge {method}: no response in {self.timeout_s * 1e3:.0f} ms")
+        err, result = self._responses.pop(msgid)
+        if err is not None:
+            code, text = errno_for(err)
+            raise OSError(code, f"MCU bridge {method}: {text}")
+        return result
+
+    def _guard(self, fn, *args):
+        """Run ``fn``; reconnect once if the router went away; only OSError ever leaves."""
+        for attempt in (0, 1):
+            try:
+                return fn(*args)
+            except OSError as e:
+                if e.errno in _DISCONNECTED or isinstance(e, (BrokenPipeError, ConnectionError)):
+                    self._drop()
+                    if attempt == 0:
+                        continue
+                raise OSError(e.errno or errno.EIO, e.strerror or str(e)) from None
+            except Exception as e:  # malformed stream content: never let it escape as something else
+                self._drop()
+                raise OSError(errno.EPROTO, f"MCU bridge: malformed message ({e.__class__.__name__}: {e})") from None
+        raise AssertionError("unreachable")
+
+    def call(self, method: str, *params):
+        """An RPC whose result is the sketch's ``[ok, errno, data]``; returns ``data`` or raises OSError."""
+        def go():
+            self._ensure()
+            result = self._call_once(method, list(params))
+            if not (isinstance(result, (list, tuple)) and len(result) == 3):
+                raise OSError(errno.EPROTO, f"MCU bridge {method}: expected [ok, errno, data], got {result!r}")
+            ok, code, data = result
+            if not ok:
+                code = int(code) if isinstance(code, int) and code > 0 else errno.EIO
+                raise OSError(code, f"MCU bridge {method}: {os.strerror(code)}")
+            return bytes(data) if isinstance(data, (bytes, bytearray)) else b""
+        return self._guard(go)
+
+    # -- the smbus2-shaped surface --------------------------------------------------------------------
+    def _served(self, reg: int, n: int) -> bytes | None:
+        """The bytes the stream answers for this read, or None when it has to be an RPC."""
+        if reg == R.FIFO_R_W:
+            out = bytes(self._fifo[:n])
+            del self._fifo[:n]
+            return out + b"\xff" * (n - len(out))  # an empty FIFO reads 0xFF, as on the chip
+        if reg == R.FIFO_COUNTH and n == 2:
+            c = len(self._fifo)
+            return bytes((c >> 8, c & 0xFF))
+        if reg == R.INT_STATUS and n == 1:
+            v, self._int_status = self._int_status, 0
+            return bytes((v,))
+        if not self._status_fresh:
+            return None
+        if reg == R.PWR_MGMT_1 and n == 1 and self._pwr is not None:
+            return bytes((self._pwr,))
+        if reg == R.WHO_AM_I and n == 1 and self._who is not None:
+            return bytes((self._who,))
+        if reg == R.ACCEL_XOUT_H and n <= 14 and self._burst is not None:
+            return self._burst[:n]
+        return None
+
+    def _read(self, addr: int, reg: int, n: int) -> bytes:
+        self.poll()
+        data = self._served(reg, n)
+        if data is None:
+            data = self.call("imu_read", addr, reg, n)
+            if len(data) != n:
+                raise OSError(errno.EIO, f"MCU bridge imu_read: {len(data)} of {n} bytes")
+        return data
+
+    def _write(self, addr: int, reg: int, data: bytes) -> None:
+        self.call("imu_write", addr, reg, bytes(data))
+        self._status_fresh = False
+        if reg == R.USER_CTRL and data and data[0] & R.USER_FIFO_RESET:
+            self._fifo.clear()
+        if reg == R.PWR_MGMT_1 and data and data[0] & R.PWR_RESET:
+            self._fifo.clear()
+            self._int_status = 0
 
     def read_byte_data(self, addr: int, reg: int) -> int:
-        return bytes(self.call("mpu_read", addr, reg, 1))[0]
+        return self._read(addr, reg, 1)[0]
 
     def write_byte_data(self, addr: int, reg: int, value: int) -> None:
-        self.call("mpu_write", addr, reg, bytes((value & 0xFF,)))
+        self._write(addr, reg, bytes((value & 0xFF,)))
 
     def read_i2c_block_data(self, addr: int, reg: int, length: int) -> list[int]:
-        return list(bytes(self.call("mpu_read", addr, reg, length)))
+        return list(self._read(addr, reg, length))
 
     def write_i2c_block_data(self, addr: int, reg: int, data) -> None:
-        self.call("mpu_write", addr, reg, bytes(data))
+        self._write(addr, reg, bytes(data))
 
     def i2c_rdwr(self, *msgs) -> None:
         reg = 0
         for m in msgs:
-            if m.flags & 0x0001:
-                data = bytes(self.call("mpu_read", m.addr, reg, m.len))
+            if m.flags & 0x0001:  # I2C_M_RD
+                data = self._read(m.addr, reg, m.len)
                 for i, b in enumerate(data[:m.len]):
                     m.buf[i] = bytes((b,))
             else:
                 data = bytes(m)
                 reg = data[0] if data else 0
                 if len(data) > 1:
-                    self.call("mpu_write", m.addr, reg, data[1:])
+                    self._write(m.addr, reg, data[1:])
 
     def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        self._drop()
 
 
 def open_transport(imu_config):

@@ -15,6 +15,7 @@ import numpy as np
 from ..robot.config import Config
 from ..timebase import Clock, SimClock
 from .port import register_bus, unregister_bus
+from .bridge import SimRouter
 from .mpu6050 import SimMPU6050
 from .servo import ServoPhysics, SimServo
 from .wire import BusTiming, SimWire
@@ -89,6 +90,8 @@ class SimWorld:
                               gyro_noise_dps=config.sim.imu_gyro_noise_dps,
                               accel_noise_g=config.sim.imu_accel_noise_g, seed=config.sim.seed,
                               accel_bias_g=config.sim.imu_accel_bias_g, accel_scale=config.sim.imu_accel_scale)
+        # the UNO Q's arduino-router + MCU link + sketch, for imu.transport: bridge
+        self.router = SimRouter(self.clock, self.imu)
         if register:
             for name, wire in self.wires.items():
                 register_bus(name, wire, self.clock)
