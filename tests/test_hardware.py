@@ -92,3 +92,15 @@ def test_activate_refuses_without_every_position(world, robot):
     with pytest.raises(RobotError, match="cannot enable torque: no position from FR_coxa"):
         robot.activate()
     assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+
+def test_sc15_variant_model_number_is_a_warning_not_a_refusal(world, config, clock):
+    world.servos["FL_coxa"].mem[3:5] = bytes((9, 15))      # SCS15-2
+    world.servos["ML_coxa"].mem[3:5] = bytes((5, 77))      # unknown SCS number: protocol still matches
+    r = Robot(config.with_ports(world.port_urls()), clock)
+    try:
+        r.configure()
+        assert any("FL_coxa" in w and "SCS15-2" in w for w in r.identity_warnings)
+        assert any("ML_coxa" in w and "protocol matches" in w for w in r.identity_warnings)
+    finally:
+        r.close()

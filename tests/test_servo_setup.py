@@ -264,3 +264,32 @@ def test_cli_calibrate_range_and_direction(tmp_path):
     r = CliRunner().invoke(main, ["calibrate", "direction", "--sim", "--yes", "--config", str(cfg)])
     assert r.exit_code == 0, r.output  # every simulated joint moves the configured way: nothing to flip
     assert "nothing to change" in r.output
+
+
+# -- identity by protocol behaviour (issue 14, item 2) -----------------------------------------------
+
+def test_scan_probes_byte_order_by_protocol_not_register_2(bench_wire):
+    """An SCS15 whose END register reads 0 (undefined on some SCS15 manuals) and a variant model number
+    is still identified as big-endian SCS; the variant is a warning, not a refusal."""
+    from spiderbot_rt.feetech.scan import identify
+    wire, bus = bench_wire
+    s = wire.add(SimServo(SC15, 3))
+    s.mem[2] = 0                              # END register says little-endian
+    s.mem[3:5] = bytes((9, 15))               # SCS15-2: bytes 09 0F
+    f = identify(bus, 3, 1_000_000)
+    assert f.family == "scs" and f.byte_order.startswith("big-endian")
+    assert f.model_number == 2319 and f.model == "sc15" and not f.problems
+    assert any("variant" in w for w in f.warnings) and any("END register" in w for w in f.warnings)
+    st = wire.add(SimServo(ST3215, 4))
+    st.mem[2] = 1                             # and an STS whose END byte lies the other way
+    f = identify(bus, 4, 1_000_000)
+    assert f.family == "sts" and f.model_number == 777 and f.model == "st3215"
+
+
+def test_unknown_model_number_of_the_right_protocol_is_set_up_with_a_warning(config, bench_wire):
+    from spiderbot_rt.robot.setup import setup_joint
+    wire, bus = bench_wire
+    s = wire.add(SimServo(SC15, 1))
+    s.mem[3:5] = bytes((5, 99))
+    r = setup_joint(bus, config.joints["FL_coxa"], 1_000_000, bauds=[1_000_000])
+    assert r.new_id == config.joints["FL_coxa"].id

@@ -150,7 +150,7 @@ def servo_scan(port, bus_name, baud_opt, ids, as_json, config_path):
     click.echo(f"{'ID':>3}  {'baud':>7}  {'model':7s} {'fw':5s} {'byte order':20s} {'pos':>5} {'V':>5} {'C':>3}  errors / problems")
     for f in found:
         from ..feetech.tables import decode_error_bits
-        errs = ", ".join(decode_error_bits(f.error_bits) + f.problems) or "-"
+        errs = ", ".join(decode_error_bits(f.error_bits) + f.problems + f.warnings) or "-"
         v = f"{f.voltage:.1f}" if f.voltage is not None else "-"
         click.echo(f"{f.id:3d}  {f.baud:7d}  {f.model:7s} {f.firmware:5s} {f.byte_order:20s} "
                    f"{f.position if f.position is not None else '-':>5} {v:>5} "

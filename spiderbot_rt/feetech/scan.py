@@ -1,7 +1,10 @@
 """Finding servos on a bus: every baud in Feetech's table, broadcast PING where the family answers it
-(STS) and an ID sweep otherwise (SCS has no broadcast PING). Each servo found is identified from its own
-registers (model number, END byte = byte order, firmware) and read for position, voltage, temperature
-and error bits. Two servos on one ID garble each other's replies: that is flagged as a duplicate."""
+(STS) and an ID sweep otherwise (SCS has no broadcast PING). Each servo found is identified by protocol
+behaviour: a servo that answers a SYNC_READ speaks STS (little-endian), one that answers only READ
+speaks SCS (big-endian). Register 2 ("END") is only cross-checked: some SCS15 manuals list it as
+undefined. The model number is then read in that byte order and named from the per-family table
+(``tables.KNOWN_MODEL_NUMBERS``); an unknown number is reported, not guessed. Two servos on one ID
+garble each other's replies: that is flagged as a duplicate."""
 
 from __future__ import annotations
 
@@ -10,7 +13,7 @@ from dataclasses import dataclass, field
 from . import protocol
 from .bus import FeetechBus
 from .errors import FeetechError
-from .tables import BAUD_CODES, MAX_ID, MODELS_BY_NUMBER, Model, decode_error_bits
+from .tables import BAUD_CODES, MAX_ID, SC15, SCS, ST3215, STS, Family, decode_error_bits, identify_model
 
 
 @dataclass
@@ -21,11 +24,14 @@ class Found:
     model: str = "unknown"
     firmware: str = ""
     byte_order: str = ""
+    family: str = ""
+    description: str = ""
     position: int | None = None
     voltage: float | None = None
     temperature: int | None = None
     error_bits: int = 0
-    problems: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)   # the servo cannot be used as found
+    warnings: list[str] = field(default_factory=list)   # usable, but look (variant, unknown number)
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -42,38 +48,57 @@ def _probe(bus: FeetechBus, sid: int) -> str:
     return "garbled" if corrupt or bus.bus_stats.garbage_bytes > garbage else "none"
 
 
+def probe_family(bus: FeetechBus, sid: int, tries: int = 2) -> Family:
+    """STS if the servo answers a SYNC_READ of its model number (SCS firmware ignores SYNC_READ)."""
+    for _ in range(tries):
+        frames, _ = bus._exchange(protocol.sync_read(3, 2, [sid]), {sid: 2})
+        if sid in frames and len(frames[sid].params) == 2:
+            return STS
+    return SCS
+
+
 def identify(bus: FeetechBus, sid: int, baud: int) -> Found:
     f = Found(sid, baud)
     try:
-        end = bus.read_raw(sid, 2, 1)[0]
         raw = bus.read_raw(sid, 3, 2)
+        end = bus.read_raw(sid, 2, 1)[0]
         major, minor = bus.read_raw(sid, 0, 2)
     except FeetechError:
         f.problems.append("garbled replies: two servos share this ID (duplicate)")
         return f
-    big = end == 1
+    family = probe_family(bus, sid)
+    big = family.big_endian
+    f.family = family.name
     f.byte_order = "big-endian (SCS)" if big else "little-endian (STS)"
+    if end != int(big):
+        f.warnings.append(f"END register reads {end}, but the servo {'ignores' if big else 'answers'} "
+                          f"SYNC_READ ({f.byte_order}): trusting the protocol")
     f.model_number = int.from_bytes(raw, "big" if big else "little")
-    model: Model | None = MODELS_BY_NUMBER.get(f.model_number)
+    model, f.description = identify_model(family, f.model_number)
     f.model = model.name if model else "unknown"
+    if model is not None and f.model_number != model.model_number:
+        f.warnings.append(f"model number {f.model_number} is the {f.description} variant of the "
+                          f"{model.name}: check its degrees per count (calibrate scale)")
+    elif model is None:
+        f.warnings.append(f"{f.description}: not a model this robot uses")
     f.firmware = f"{major}.{minor}"
-    if model is not None:
-        bus.servos[sid] = model
-        try:
-            g = bus.read_group(["present_position", "present_speed", "present_load", "present_voltage",
-                                "present_temperature"], [sid])
-            if sid not in g.values:
-                raise FeetechError("no reply")
-            v = g.values[sid]
-            f.position, f.voltage, f.temperature = v["present_position"], v["present_voltage"] / 10, \
-                v["present_temperature"]
-            f.error_bits = g.error_bits[sid]
-            # a second read must agree with the first: colliding servos rarely answer identically twice
-            again = bus.read(sid, "present_position")
-            if abs(again - f.position) > 20:
-                f.problems.append("position jumps between reads: duplicate ID?")
-        except FeetechError:
-            f.problems.append("garbled replies: two servos share this ID (duplicate)")
+    # an unknown number is read with the control table of this robot's model of the same family
+    bus.servos[sid] = model or (ST3215 if family is STS else SC15)
+    try:
+        g = bus.read_group(["present_position", "present_speed", "present_load", "present_voltage",
+                            "present_temperature"], [sid])
+        if sid not in g.values:
+            raise FeetechError("no reply")
+        v = g.values[sid]
+        f.position, f.voltage, f.temperature = v["present_position"], v["present_voltage"] / 10, \
+            v["present_temperature"]
+        f.error_bits = g.error_bits[sid]
+        # a second read must agree with the first: colliding servos rarely answer identically twice
+        again = bus.read(sid, "present_position")
+        if abs(again - f.position) > 20:
+            f.problems.append("position jumps between reads: duplicate ID?")
+    except FeetechError:
+        f.problems.append("garbled replies: two servos share this ID (duplicate)")
     return f
 
 

@@ -169,6 +169,11 @@ class Model:
     position_max: int         # highest raw position count
     max_speed_counts_s: float  # no-load speed at nominal voltage, for the simulator and sanity checks
     defaults: dict[str, int] = field(default_factory=dict, repr=False)
+    # every model number this model is known to report (variants), with where the number comes from
+    variants: dict[int, str] = field(default_factory=dict, repr=False)
+    # counts per revolution: the range the sources give (min, max); counts_per_rev is the value used
+    # until ``calibrate scale`` measures it on the robot
+    counts_per_rev_range: tuple[float, float] = (0.0, 0.0)
 
     def __repr__(self) -> str:
         return f"Model({self.name})"
@@ -195,6 +200,8 @@ ST3215 = Model(
         "speed_i_coefficient": 10, "torque_enable": 0, "acceleration": 0, "goal_position": 0,
         "goal_time": 0, "goal_speed": 0, "torque_limit": 1000, "lock": 1, "max_acceleration": 254,
     },
+    variants={777: "ST3215 / STS3215 (LeRobot, Feetech memory table)"},
+    counts_per_rev_range=(4096.0, 4096.0),  # 4096 steps per 360 degrees: magnetic encoder, all sources agree
 )
 
 # SC15 / SCS15: the model number 1295 (bytes 5, 15 read big-endian) is inferred, not verified on hardware;
@@ -211,10 +218,30 @@ SC15 = Model(
         "protection_time": 200, "overload_torque": 80, "torque_enable": 0, "acceleration": 0,
         "goal_position": 512, "goal_time": 0, "goal_speed": 0, "lock": 1,
     },
+    variants={1295: "SC15 / SCS15 (bytes 05 0F; inferred)", 2319: "SCS15-2 (bytes 09 0F; Feetech FD lists)"},
+    # 215 deg/1024 (Feetech SCS15 datasheet) .. 180 deg/1024 (Waveshare/Spotpear SC15 pages): 16 % apart
+    counts_per_rev_range=(1024 * 360 / 215, 1024 * 360 / 180),
 )
 
 MODELS: dict[str, Model] = {m.name: m for m in (ST3215, SC15)}
-MODELS_BY_NUMBER: dict[int, Model] = {m.model_number: m for m in MODELS.values()}
+MODELS_BY_NUMBER: dict[int, Model] = {n: m for m in MODELS.values() for n in (m.model_number, *m.variants)}
+
+# Model numbers known per protocol family, including models this robot does not use: a number seen on
+# the bus is named (and warned about) rather than refused; only the wrong protocol is refused.
+KNOWN_MODEL_NUMBERS: dict[str, dict[int, str]] = {
+    "sts": {777: "st3215", 2825: "sts3250 (LeRobot)"},
+    "scs": {1295: "sc15", 2319: "sc15 (SCS15-2 variant)", 1284: "scs0009 (LeRobot)"},
+}
+
+
+def identify_model(family: Family, number: int) -> tuple[Model | None, str]:
+    """(the model this robot knows for ``number`` in ``family``, a description). The model is None for a
+    number that is unknown or belongs to a model the robot does not use."""
+    desc = KNOWN_MODEL_NUMBERS.get(family.name, {}).get(number)
+    model = MODELS_BY_NUMBER.get(number)
+    if model is not None and model.family is family:
+        return model, model.variants.get(number, desc or model.name)
+    return None, desc or f"unknown {family.name.upper()} model number {number}"
 
 
 def model_by_name(name: str) -> Model:

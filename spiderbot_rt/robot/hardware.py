@@ -7,18 +7,21 @@ two buses are driven in parallel (``clock.parallel``), so a tick's I/O costs the
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..feetech.bus import FeetechBus, GroupRead
 from ..feetech.errors import BusError, FeetechError
-from ..feetech.tables import BROADCAST_ID, MODELS_BY_NUMBER, STS
+from ..feetech.scan import probe_family
+from ..feetech.tables import BROADCAST_ID, STS, identify_model
 from ..timebase import Clock, RealClock
 from .config import Config, JointConfig
 
 POSITION_SPEED = ("present_position", "present_speed")
 HEALTH = ("present_load", "present_voltage", "present_temperature")
+log = logging.getLogger("spiderbot.robot")
 HEALTH_EVERY = 5  # ticks between separate health READs on a bus without single-READ servos
 
 
@@ -80,8 +83,11 @@ class Robot:
                 raise RobotError("; ".join(problems))
 
     def verify(self) -> list[str]:
-        """Each configured servo answers with its configured model. Returns the problems found."""
+        """Each configured servo answers and speaks its model's protocol. Returns the problems found
+        (refusals); a known variant or an unknown model number of the right protocol is a warning
+        (``identity_warnings``, logged), since real SCS15 variants report other numbers."""
         problems = []
+        self.identity_warnings = []
         for j in self.joints:
             bus = self.buses[j.bus]
             try:
@@ -89,14 +95,24 @@ class Robot:
             except FeetechError as e:
                 problems.append(f"{j.name} (bus {j.bus}, ID {j.id}, {j.model.name}): no answer ({e})")
                 continue
-            number = int.from_bytes(raw, "big" if j.model.family.big_endian else "little")
-            if number != j.model.model_number:
-                # read in either byte order, so an SC15/ST3215 swap is named as such
-                other = MODELS_BY_NUMBER.get(int.from_bytes(raw, "little")) or \
-                    MODELS_BY_NUMBER.get(int.from_bytes(raw, "big"))
-                seen = f"a {other.name}" if other else f"model number {number}"
-                problems.append(f"{j.name} (bus {j.bus}, ID {j.id}): found {seen}, "
-                                f"expected {j.model.name} ({j.model.model_number})")
+            family = j.model.family
+            number = int.from_bytes(raw, "big" if family.big_endian else "little")
+            model, desc = identify_model(family, number)
+            if model is j.model:
+                if number != j.model.model_number:
+                    self.identity_warnings.append(f"{j.name} (bus {j.bus}, ID {j.id}): {desc}")
+                continue
+            seen = probe_family(bus, j.id)
+            if seen is not family:
+                other, other_desc = identify_model(seen, int.from_bytes(raw, "big" if seen.big_endian else "little"))
+                problems.append(f"{j.name} (bus {j.bus}, ID {j.id}): found a {other.name if other else other_desc}, "
+                                f"expected {j.model.name} ({seen.name.upper()} protocol, not "
+                                f"{family.name.upper()})")
+                continue
+            self.identity_warnings.append(f"{j.name} (bus {j.bus}, ID {j.id}): {desc}, expected "
+                                          f"{j.model.name}: the protocol matches, running it as one")
+        for w in self.identity_warnings:
+            log.warning("servo identity: %s", w)
         return problems
 
     def activate(self, torque_limit: float = 1.0) -> None:

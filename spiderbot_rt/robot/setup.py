@@ -4,11 +4,15 @@ dump to YAML and restore from it."""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 from ..feetech.bus import FeetechBus
 from ..feetech.scan import Found, scan
 from ..feetech.tables import BAUD_CODES, BAUD_TO_CODE, Model
+
+
+log = logging.getLogger("spiderbot.setup")
 
 
 class SetupError(Exception):
@@ -66,8 +70,12 @@ class SetupResult:
 def setup_joint(bus: FeetechBus, joint, baud: int, bauds: list[int] | None = None, progress=None) -> SetupResult:
     """One freshly connected servo becomes ``joint``: right model, its ID, the bus baud."""
     f = only_one(bus, bauds, progress, first_baud=True)
+    if f.family != joint.model.family.name:  # the protocol is what must match; a variant number is a warning
+        seen = f.model if f.model != "unknown" else f.description
+        raise SetupError(f"{joint.name} needs a {joint.model.name}; the connected servo is a {seen} "
+                         f"({f.family.upper()} protocol, not {joint.model.family.name.upper()})")
     if f.model != joint.model.name:
-        raise SetupError(f"{joint.name} needs a {joint.model.name}; the connected servo is a {f.model}")
+        log.warning("%s: %s, configuring it as a %s", joint.name, f.description, joint.model.name)
     set_id(bus, f, joint.id, joint.model)
     set_baud(bus, joint.id, joint.model, baud)
     return SetupResult(joint.name, f.id, f.baud, joint.id, baud)
