@@ -1,9 +1,11 @@
 """The Robot over both simulated buses: lifecycle, units, and parallel bus I/O on the simulated clock."""
 
+import math
+
 import numpy as np
 import pytest
 
-from spiderbot_rt.robot.hardware import Robot, RobotError
+from spiderbot_rt.robot.hardware import HEALTH_EVERY, Robot, RobotError
 
 
 def test_read_reports_radians_in_policy_convention(world, robot):
@@ -104,3 +106,43 @@ def test_sc15_variant_model_number_is_a_warning_not_a_refusal(world, config, clo
         assert any("ML_coxa" in w and "protocol matches" in w for w in r.identity_warnings)
     finally:
         r.close()
+
+
+def test_rotating_health_read_covers_every_servo_with_current_and_torque_enable(world, robot, config):
+    """Issue 14 item 5: on buses that mix both models, the femurs (ST3215) report too."""
+    world.servos["FL_femur"].mem[40] = 1          # torque on, set behind the daemon's back
+    per_bus = max(len(config.joints_on(b)) for b in config.buses)
+    ticks = max(HEALTH_EVERY, per_bus) + 1
+    for _ in range(ticks):
+        state = robot.read()
+    for name, servo in world.servos.items():
+        h = state.health[name]
+        assert h.tick >= 1, name
+        assert h.voltage == pytest.approx(servo.get("present_voltage") / 10, abs=0.2), name
+        assert h.torque_enable == servo.mem[40], name
+        if servo.family.name == "sts":
+            assert math.isfinite(h.current_a) and h.current_a >= 0, name
+        else:
+            assert math.isnan(h.current_a), name
+    i = robot.index["FL_femur"]
+    assert state.torque_enabled[i] and state.torque_enabled.sum() == 1
+    # a joint not read this tick carries its last value forward
+    world.servos["FL_femur"].mem[40] = 0
+    state = robot.read()
+    if state.health["FL_femur"].tick != state.tick:
+        assert state.torque_enabled[i]
+    for _ in range(ticks):
+        state = robot.read()
+    assert not state.torque_enabled[i]
+
+
+def test_health_read_adds_no_exchange_on_the_sc15s(world, robot):
+    """The SCS health rides on the READ the servo needs anyway: a tick costs the same number of packets."""
+    wire = world.wires["left"]
+    robot.read()  # tick 0 of the rotation widens the STS SYNC_READ too
+    before = wire.bytes_from_host
+    robot.read()
+    one = wire.bytes_from_host - before
+    before = wire.bytes_from_host
+    robot.read()
+    assert wire.bytes_from_host - before == one  # same requests, only the reply lengths differ

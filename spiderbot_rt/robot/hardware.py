@@ -20,9 +20,14 @@ from ..timebase import Clock, RealClock
 from .config import Config, JointConfig
 
 POSITION_SPEED = ("present_position", "present_speed")
-HEALTH = ("present_load", "present_voltage", "present_temperature")
+# The health block per family. One READ/SYNC_READ from torque_enable (40) up to the last of these: STS
+# 40..70 (31 bytes, through present_current), SCS 40..63 (24 bytes; the SC15 has no current register).
+HEALTH_STS = ("torque_enable", "present_load", "present_voltage", "present_temperature", "present_current")
+HEALTH_SCS = ("torque_enable", "present_load", "present_voltage", "present_temperature")
+HEALTH = HEALTH_SCS
+STS_CURRENT_A = 0.0065  # present_current unit: 6.5 mA (Feetech STS memory table)
 log = logging.getLogger("spiderbot.robot")
-HEALTH_EVERY = 5  # ticks between separate health READs on a bus without single-READ servos
+HEALTH_EVERY = 5  # every 5th tick the STS servos' SYNC_READ carries their whole health block
 
 
 class RobotError(Exception):
@@ -35,6 +40,9 @@ class JointHealth:
     voltage: float = float("nan")
     temperature: float = float("nan")
     error_bits: int = 0
+    current_a: float = float("nan")   # STS present_current; NaN on the SC15 (no such register)
+    torque_enable: int = -1           # last read-back of register 40 (-1: never read)
+    tick: int = -1                    # Robot.read() count when these values were last refreshed
 
 
 @dataclass
@@ -47,6 +55,9 @@ class RobotState:
     error_bits: np.ndarray        # status byte per joint (last reply)
     health: dict[str, JointHealth] = field(default_factory=dict)
     io_ns: int = 0
+    # per joint: torque_enable as last read back from the servo (carried forward between health reads)
+    torque_enabled: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    tick: int = 0                 # Robot.read() count
 
 
 class Robot:
@@ -64,6 +75,8 @@ class Robot:
         self._velocity = np.zeros(n)
         self._health_cursor: dict[str, int] = {}
         self.health = {name: JointHealth() for name in self.names}
+        self._torque_enabled = np.zeros(n, dtype=bool)
+        self._tick = 0
         self._by_bus = {b: [(self.index[j.name], j) for j in self.joints if j.bus == b] for b in config.buses}
 
     # -- lifecycle -------------------------------------------------------------------------------
@@ -170,6 +183,7 @@ class Robot:
         error_bits = np.zeros(n, dtype=np.int64)
         speeds = np.zeros(n)
         results = self.clock.parallel([lambda b=b: self._read_bus(b) for b in self.buses])
+        self._tick += 1
         for bus_name, (group, health) in zip(self.buses, results):
             for i, j in self._by_bus[bus_name]:
                 vals = group.values.get(j.id)
@@ -179,12 +193,16 @@ class Robot:
                 counts[i] = vals["present_position"]
                 speeds[i] = vals["present_speed"]
                 error_bits[i] = group.error_bits.get(j.id, 0)
-            if health is not None:
-                i, vals = health
+            for i, vals in health:
                 h = self.health[self.names[i]]
                 h.load = vals["present_load"] / 1000.0
                 h.voltage = vals["present_voltage"] / 10.0
                 h.temperature = float(vals["present_temperature"])
+                if "present_current" in vals:
+                    h.current_a = vals["present_current"] * STS_CURRENT_A
+                h.torque_enable = int(vals["torque_enable"])
+                h.tick = self._tick
+                self._torque_enabled[i] = h.torque_enable != 0
         for i, j in enumerate(self.joints):
             if responded[i]:
                 self._position[i] = j.to_rad(counts[i])
@@ -194,37 +212,33 @@ class Robot:
         self._last_counts = counts
         t1 = self.clock.now_ns()
         return RobotState(t1, self._position.copy(), self._velocity.copy(), counts, responded, error_bits,
-                          self.health, io_ns=t1 - t0)
+                          self.health, io_ns=t1 - t0, torque_enabled=self._torque_enabled.copy(),
+                          tick=self._tick)
 
     def _read_bus(self, bus_name: str):
-        """Position and speed of every servo, plus load/voltage/temperature of one servo per tick in
-        turn. A servo read on its own (SCS) carries the health registers in the same READ; on a bus
-        with only SYNC_READ servos the health READ is a separate exchange every HEALTH_EVERY ticks."""
+        """Position and speed of every servo, plus a rotating health read that covers every servo of
+        the bus: each tick one SCS servo's READ is widened to its health block (no extra exchange, only
+        bytes), and every HEALTH_EVERY ticks the STS servos' SYNC_READ is widened to theirs (one block,
+        position through current). Returns (group, [(joint index, health values), ...])."""
         bus = self.buses[bus_name]
         members = self._by_bus[bus_name]
         k = self._health_cursor.get(bus_name, 0)
         self._health_cursor[bus_name] = k + 1
-        i, j = members[k % len(members)] if members else (None, None)
-        extra = {}
-        separate = False
-        if j is not None:
-            if not j.model.family.supports_sync_read:
-                extra = {j.id: HEALTH}
-            else:
-                solo = [m for m in members if not m[1].model.family.supports_sync_read]
-                if solo:  # piggyback on a solo READ of this bus instead
-                    i, j = solo[k % len(solo)]
-                    extra = {j.id: HEALTH}
-                else:
-                    separate = k % HEALTH_EVERY == 0
+        solo = [m for m in members if not m[1].model.family.supports_sync_read]
+        synced = [m for m in members if m[1].model.family.supports_sync_read]
+        extra: dict[int, tuple[str, ...]] = {}
+        if solo:
+            _, j = solo[k % len(solo)]
+            extra[j.id] = HEALTH_SCS
+        if synced and k % HEALTH_EVERY == 0:
+            for _, j in synced:
+                extra[j.id] = HEALTH_STS
         try:
             group = bus.read_group(POSITION_SPEED, extra=extra)
-            if separate and j.id in group.values:
-                group.values[j.id].update(bus.read_group(HEALTH, [j.id]).values.get(j.id, {}))
         except BusError:
             group = GroupRead(missing=[m.id for _, m in members])
-        vals = group.values.get(j.id) if j is not None else None
-        health = (i, vals) if vals and "present_voltage" in vals else None
+        health = [(i, group.values[j.id]) for i, j in members
+                  if j.id in extra and j.id in group.values]
         return group, health
 
     def write(self, targets_rad: np.ndarray) -> int:
