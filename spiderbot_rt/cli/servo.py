@@ -224,8 +224,10 @@ def servo_setup(bus_name, sim_fresh, yes, config_path):
                 click.prompt(prompt, default="", show_default=False)
             try:
                 with _bus_session(config, rehearsal.url(j.bus) if rehearsal else None, j.bus, None) as bus:
-                    r = setup_joint(bus, j, config.buses[j.bus].baud)
+                    r = setup_joint(bus, j, config.buses[j.bus].baud, battery_cutoff_v=config.safety.battery_cutoff_v)
                 click.echo(f"  {j.name}: ID {r.old_id} @ {r.old_baud} -> ID {r.new_id} @ {r.baud}, verified")
+                for reg, (old, new) in (r.changes or {}).items():
+                    click.echo(f"    {reg}: {old} -> {new}")
                 done.append(r)
             except SetupError as e:
                 click.echo(f"  {j.name}: {e}", err=True)
@@ -353,3 +355,36 @@ def servo_restore(file, sid, yes, port, bus_name, baud, config_path):
         _confirm([f"  servo {sid} {name}: {cur} -> {new}" for name, cur, new in plan], yes)
         apply_plan(bus, sid, plan)
         click.echo(f"{len(plan)} register(s) restored and read back")
+
+
+@servo.command("prepare")
+@click.option("--sim", is_flag=True, help="on the simulated robot")
+@click.option("--yes", is_flag=True, help="write without asking")
+@config_option
+def servo_prepare(sim, yes, config_path):
+    """Every configured servo gets the settings the robot needs: return delay 0, multi-turn feedback
+    off (STS), voltage limits covering the battery (cut-off to a full 2S pack). Torque goes off."""
+    from ..robot.hardware import Robot, RobotError
+    from ..robot.setup import SetupError, prepare_robot
+    config = _load(config_path)
+    world = None
+    if sim:
+        from ..sim.world import SimWorld
+        world = SimWorld(config)
+        config = config.with_ports(world.port_urls())
+    if not yes and not sim:
+        click.confirm("Torque goes off on every servo and EEPROM settings are written. Continue?", abort=True)
+    robot = Robot(config, world.clock if world else None)
+    try:
+        robot.configure()
+        changes = prepare_robot(robot, config.safety.battery_cutoff_v)
+    except (RobotError, SetupError) as e:
+        click.echo(f"servo prepare: {e}", err=True)
+        sys.exit(2)
+    finally:
+        robot.close()
+        if world:
+            world.close()
+    for joint, regs in changes.items():
+        click.echo(f"{joint}: " + ", ".join(f"{r} {a} -> {b}" for r, (a, b) in regs.items()))
+    click.echo(f"{len(changes)} servo(s) changed, {len(config.joints) - len(changes)} already right")

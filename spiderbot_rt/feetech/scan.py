@@ -144,3 +144,45 @@ def check_against_config(found: list[Found], config, bus_name: str) -> None:
             f.problems.append(f"config says {j.name} is a {j.model.name}")
         if j and f.baud != config.buses[bus_name].baud:
             f.problems.append(f"at {f.baud} baud, the bus is configured for {config.buses[bus_name].baud}")
+
+
+@dataclass
+class RoundTrip:
+    """Measured request-to-reply overhead of a bus beyond the wire time: USB round trip, adapter,
+    servo turnaround and return delay (ms)."""
+    samples: int
+    lost: int
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+    allowance_ms: float
+
+
+def measure_round_trip(bus: FeetechBus, ids, clock, rounds: int = 5, floor_ms: float = 0.0,
+                       margin: float = 0.25, min_margin_ms: float = 0.5) -> RoundTrip:
+    """PING every servo ``rounds`` times with a wide timeout and time each reply; the reply allowance
+    is p99 + max(``margin`` x p99, ``min_margin_ms``), at least ``floor_ms`` (the configured value)."""
+    saved = bus.reply_allowance_s
+    bus.reply_allowance_s = 0.05
+    overheads: list[float] = []
+    lost = 0
+    try:
+        for _ in range(rounds):
+            for sid in ids:
+                packet = protocol.ping(sid)
+                t0 = clock.now_ns()
+                frames, _ = bus._exchange(packet, {sid: 0})
+                t1 = clock.now_ns()
+                if sid not in frames:
+                    lost += 1
+                    continue
+                overheads.append((t1 - t0) / 1e6 - bus.wire_time_s(len(packet) + 6) * 1e3)
+    finally:
+        bus.reply_allowance_s = saved
+    if not overheads:
+        return RoundTrip(0, lost, float("nan"), float("nan"), float("nan"), floor_ms)
+    overheads.sort()
+    p50 = overheads[len(overheads) // 2]
+    p99 = overheads[min(len(overheads) - 1, int(round(0.99 * (len(overheads) - 1))))]
+    allowance = max(floor_ms, p99 + max(margin * p99, min_margin_ms))
+    return RoundTrip(len(overheads), lost, p50, p99, overheads[-1], allowance)

@@ -158,6 +158,7 @@ class SimConfig:
     battery_v: float = 8.2
     battery_internal_ohm: float = 0.08
     seed: int = 1
+    profile: str = "default"     # default | worst (real-hardware timing and quirks, sim/world.py)
 
 
 @dataclass(frozen=True)
@@ -440,6 +441,7 @@ def _sim(s: Section) -> SimConfig:
         battery_v=s.get("battery_v", float, d.battery_v, _positive),
         battery_internal_ohm=s.get("battery_internal_ohm", float, d.battery_internal_ohm, _non_negative),
         seed=s.get("seed", int, d.seed),
+        profile=s.get("profile", str, d.profile, _one_of("default", "worst")),
     )
     s.finish()
     return cfg

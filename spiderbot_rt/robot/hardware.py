@@ -14,7 +14,7 @@ import numpy as np
 
 from ..feetech.bus import FeetechBus, GroupRead
 from ..feetech.errors import BusError, FeetechError
-from ..feetech.scan import probe_family
+from ..feetech.scan import RoundTrip, measure_round_trip, probe_family
 from ..feetech.tables import BROADCAST_ID, STS, identify_model
 from ..timebase import Clock, RealClock
 from .config import Config, JointConfig
@@ -27,6 +27,7 @@ HEALTH_SCS = ("torque_enable", "present_load", "present_voltage", "present_tempe
 HEALTH = HEALTH_SCS
 STS_CURRENT_A = 0.0065  # present_current unit: 6.5 mA (Feetech STS memory table)
 log = logging.getLogger("spiderbot.robot")
+BOOT_WAIT_S = 1.0  # how long configure() waits for servos still booting after power-up
 HEALTH_EVERY = 5  # every 5th tick the STS servos' SYNC_READ carries their whole health block
 
 
@@ -76,12 +77,16 @@ class Robot:
         self._health_cursor: dict[str, int] = {}
         self.health = {name: JointHealth() for name in self.names}
         self._torque_enabled = np.zeros(n, dtype=bool)
+        self.round_trips: dict[str, RoundTrip] = {}
+        self.identity_warnings: list[str] = []
         self._tick = 0
         self._by_bus = {b: [(self.index[j.name], j) for j in self.joints if j.bus == b] for b in config.buses}
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def configure(self, verify: bool = True) -> None:
-        """Open every bus; with ``verify``, check each configured servo answers with the right model."""
+    def configure(self, verify: bool = True, measure_rtt: bool = True) -> None:
+        """Open every bus; measure its round-trip time and set the reply allowance from it (p99 plus a
+        margin, at least the configured ``reply_allowance_ms``); with ``verify``, check each configured
+        servo answers and speaks its model's protocol."""
         for name, bc in self.config.buses.items():
             servos = {j.id: j.model for j in self.joints if j.bus == name}
             try:
@@ -90,10 +95,26 @@ class Robot:
             except BusError as e:
                 raise RobotError(f"bus {name}: {e}") from None
             self.buses[name] = bus
+            self._wait_for_boot(bus, list(servos))
+            if servos and measure_rtt:
+                rt = measure_round_trip(bus, list(servos), self.clock, floor_ms=bc.reply_allowance_ms)
+                bus.reply_allowance_s = rt.allowance_ms / 1000.0
+                self.round_trips[name] = rt
         if verify:
             problems = self.verify()
             if problems:
                 raise RobotError("; ".join(problems))
+
+    def _wait_for_boot(self, bus: FeetechBus, ids: list[int], boot_s: float = BOOT_WAIT_S) -> None:
+        """Servos powered up with the board answer nothing until they have booted (about 0.8 s after a
+        REBOOT per Feetech): PING the missing ones until all answer or ``boot_s`` has passed."""
+        deadline = self.clock.now_ns() + int(boot_s * 1e9)
+        missing = list(ids)
+        while missing:
+            missing = [sid for sid in missing if bus.ping(sid) is None]
+            if not missing or self.clock.now_ns() >= deadline:
+                return
+            self.clock.sleep_ns(50_000_000)
 
     def verify(self) -> list[str]:
         """Each configured servo answers and speaks its model's protocol. Returns the problems found

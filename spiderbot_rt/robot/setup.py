@@ -65,10 +65,14 @@ class SetupResult:
     old_baud: int
     new_id: int
     baud: int
+    changes: dict = None   # register -> (old, new) written by configure_servo
 
 
-def setup_joint(bus: FeetechBus, joint, baud: int, bauds: list[int] | None = None, progress=None) -> SetupResult:
-    """One freshly connected servo becomes ``joint``: right model, its ID, the bus baud."""
+def setup_joint(bus: FeetechBus, joint, baud: int, bauds: list[int] | None = None, progress=None,
+                battery_cutoff_v: float = 6.6) -> SetupResult:
+    """One freshly connected servo becomes ``joint``: right model, its ID, the bus baud, and the
+    settings this robot needs (``configure_servo``: return delay 0, multi-turn off, voltage limits
+    covering the battery)."""
     f = only_one(bus, bauds, progress, first_baud=True)
     if f.family != joint.model.family.name:  # the protocol is what must match; a variant number is a warning
         seen = f.model if f.model != "unknown" else f.description
@@ -78,7 +82,8 @@ def setup_joint(bus: FeetechBus, joint, baud: int, bauds: list[int] | None = Non
         log.warning("%s: %s, configuring it as a %s", joint.name, f.description, joint.model.name)
     set_id(bus, f, joint.id, joint.model)
     set_baud(bus, joint.id, joint.model, baud)
-    return SetupResult(joint.name, f.id, f.baud, joint.id, baud)
+    changes = configure_servo(bus, joint.id, joint.model, battery_cutoff_v)
+    return SetupResult(joint.name, f.id, f.baud, joint.id, baud, changes)
 
 
 def dump(bus: FeetechBus, sid: int, model: Model) -> dict:
@@ -113,3 +118,70 @@ def apply_plan(bus: FeetechBus, sid: int, plan) -> None:
         if bus.read(sid, name) != wanted:
             raise SetupError(f"servo {sid}: {name} reads back {bus.read(sid, name)}, wrote {wanted}")
 
+
+
+# -- settings every servo of this robot needs (issue 14, item 4) -------------------------------------
+
+BATTERY_FULL_V = 8.4      # a 2S LiPo at full charge (4.2 V per cell)
+VOLTAGE_MARGIN_V = 0.2    # above a full pack / below the cut-off, so a fresh pack does not set bit 0
+MULTI_TURN_BIT = 0x10     # STS phase register bit 4: multi-turn feedback (positions outside 0..4095)
+
+
+def wanted_settings(model: Model, current: dict[str, int], battery_cutoff_v: float,
+                    battery_full_v: float = BATTERY_FULL_V) -> dict[str, int]:
+    """Register -> value for the settings that differ from what this robot needs:
+
+    * return delay 0 (the STS factory 500 us costs a retry at a tight reply allowance; LeRobot writes 0);
+    * phase bit 4 (multi-turn) clear on the STS (LeRobot PR #3373);
+    * voltage limits that cover the battery's whole range, cut-off to full charge, or every reply carries
+      the voltage error bit (the ST3215 7.4 V class's max limit can sit below a full 2S pack).
+    """
+    want: dict[str, int] = {}
+    if current.get("return_delay", 0) != 0:
+        want["return_delay"] = 0
+    if model.family.name == "sts" and current.get("phase", 0) & MULTI_TURN_BIT:
+        want["phase"] = current["phase"] & ~MULTI_TURN_BIT
+    hi = int(round((battery_full_v + VOLTAGE_MARGIN_V) * 10))
+    lo = int(round((battery_cutoff_v - VOLTAGE_MARGIN_V) * 10))
+    if current.get("max_voltage", 255) < hi:
+        want["max_voltage"] = hi
+    if current.get("min_voltage", 0) > lo:
+        want["min_voltage"] = max(0, lo)
+    return want
+
+
+SETTINGS_REGISTERS = ("return_delay", "phase", "max_voltage", "min_voltage", "lock")
+
+
+def read_settings(bus: FeetechBus, sid: int, model: Model) -> dict[str, int]:
+    bus.servos[sid] = model
+    return {name: bus.read(sid, name) for name in SETTINGS_REGISTERS}
+
+
+def configure_servo(bus: FeetechBus, sid: int, model: Model, battery_cutoff_v: float,
+                    battery_full_v: float = BATTERY_FULL_V) -> dict[str, tuple[int, int]]:
+    """Write the settings ``wanted_settings`` names (torque off first: EEPROM writes need it; each write
+    unlocks and re-locks), then read them back. Returns {register: (old, new)}."""
+    current = read_settings(bus, sid, model)
+    want = wanted_settings(model, current, battery_cutoff_v, battery_full_v)
+    if want:
+        bus.write(sid, "torque_enable", 0)
+    for name, value in want.items():
+        bus.write(sid, name, value)
+        got = bus.read(sid, name)
+        if got != value:
+            raise SetupError(f"servo {sid}: {name} reads back {got}, wrote {value}")
+    if bus.read(sid, "lock") != 1:
+        bus.write_raw(sid, model.family.register("lock").address, b"\x01")
+    return {name: (current[name], value) for name, value in want.items()}
+
+
+def prepare_robot(robot, battery_cutoff_v: float, battery_full_v: float = BATTERY_FULL_V) -> dict[str, dict]:
+    """``configure_servo`` on every configured joint of a configured Robot (torque must be off).
+    Returns {joint: {register: (old, new)}} for the joints that changed."""
+    out = {}
+    for j in robot.joints:
+        changes = configure_servo(robot.buses[j.bus], j.id, j.model, battery_cutoff_v, battery_full_v)
+        if changes:
+            out[j.name] = changes
+    return out

@@ -67,6 +67,7 @@ class SimServo:
         self._overload_since: int | None = None
         self.temperature = self.physics.ambient_c
         self.booting_until = 0
+        self.sts_return_delay = False  # honour register 7 on STS too (the worst-case profile)
         self._pending: tuple[int, bytes] | None = None
         self._hold_present()  # the firmware loads goal = present at boot
 
@@ -104,13 +105,19 @@ class SimServo:
     def clear_faults(self) -> None:
         self.faults = InjectedFaults()
 
+    def reboot(self, t_ns: int, boot_ns: int = 60_000_000) -> None:
+        """Fault: a brown-out or watchdog reset. RAM is lost (torque off, goal = present) and the servo
+        answers nothing for ``boot_ns``, then answers again as if nothing happened."""
+        self.power_cycle(t_ns)
+        self.booting_until = t_ns + boot_ns
+
     def wrong_baud(self, baud: int) -> None:
         """The servo was left at another baud (as if set up elsewhere): it hears only that baud."""
         self.mem[6] = _baud_code(baud)
 
     def return_delay_ns(self) -> int:
         # register 7 in 2 us units; documented as not functional on STS, honoured on SCS
-        return 0 if self.family is STS else self.mem[7] * 2000
+        return 0 if self.family is STS and not self.sts_return_delay else self.mem[7] * 2000
 
     # -- motion model ----------------------------------------------------------------------------
     def _offset(self) -> int:

@@ -26,6 +26,7 @@ class BusTiming:
     usb_latency_us: float = 500.0  # one way, host <-> adapter
     inter_reply_gap_us: float = 20.0  # between consecutive SYNC_READ replies
     broadcast_ping_slot_us: float = 100.0  # per ID, staggers replies to a broadcast PING (assumed)
+    usb_jitter_us: float = 0.0     # uniform extra latency, drawn per transaction (same both ways)
 
 
 @dataclass
@@ -47,6 +48,8 @@ class SimWire:
         self._rx = bytearray()  # what the servos' UARTs have received and not yet framed
         self._wire_free_ns = 0
         self.on_transmit = None  # world hook: bring body and battery up to date before servos answer
+        self._jitter_rng = random.Random(4321)
+        self._usb_ns = 0
 
     def add(self, servo: SimServo) -> SimServo:
         self.servos.append(servo)
@@ -76,7 +79,8 @@ class SimWire:
         self.bytes_from_host += len(data)
         if self.on_transmit is not None:
             self.on_transmit(t_ns)
-        usb = int(self.timing.usb_latency_us * 1000)
+        jitter = self._jitter_rng.uniform(0.0, self.timing.usb_jitter_us) if self.timing.usb_jitter_us else 0.0
+        usb = self._usb_ns = int((self.timing.usb_latency_us + jitter) * 1000)
         bt = self.byte_ns(baud)
         start = max(t_ns + usb, self._wire_free_ns)
         end_of_request = start + bt * len(data)
@@ -106,7 +110,7 @@ class SimWire:
     def _execute(self, frame: protocol.Frame, t_ns: int, baud: int, out: list[tuple[int, int]]) -> int:
         """Run one instruction on every servo that hears it; append its reply bytes; return wire-free time."""
         bt = self.byte_ns(baud)
-        usb = int(self.timing.usb_latency_us * 1000)
+        usb = self._usb_ns
         listeners = [s for s in self.servos if s.baud == baud]
         if frame.servo_id == BROADCAST_ID and frame.code == Instruction.SYNC_READ and len(frame.params) > 2:
             order = list(frame.params[2:])

@@ -92,10 +92,49 @@ class SimWorld:
                               accel_bias_g=config.sim.imu_accel_bias_g, accel_scale=config.sim.imu_accel_scale)
         # the UNO Q's arduino-router + MCU link + sketch, for imu.transport: bridge
         self.router = SimRouter(self.clock, self.imu)
+        self.imu_via_bridge = False
+        if config.sim.profile == "worst":
+            self._worst_profile()
         if register:
             for name, wire in self.wires.items():
                 register_bus(name, wire, self.clock)
                 self._registered.append(name)
+
+    def _worst_profile(self) -> None:
+        """``sim.profile: worst``: what the first power-up on real parts is likely to meet.
+
+        * USB round trips of 1-2 ms with jitter (0.5 ms + up to 0.5 ms each way, drawn per transaction);
+        * the ST3215's factory return delay (register 7 = 250: 500 us), honoured;
+        * ST3215s of the 7.4 V class: max voltage limit 8.0 V, below a full 2S pack (8.4 V here), and
+          multi-turn feedback (phase bit 4) set;
+        * SC15s that report the SCS15-2 model number (bytes 09 0F) and an END register of 0;
+        * servos that boot after power-up: each answers nothing for its first 0.3-0.85 s;
+        * the IMU over the UNO Q bridge at 115200 baud with RPClite's error semantics (sim/bridge.py).
+        ``reboot(joint)`` reboots one servo at any time (RAM lost: torque off).
+        """
+        self.profile = "worst"
+        for wire in self.wires.values():
+            wire.timing.usb_latency_us = 500.0
+            wire.timing.usb_jitter_us = 500.0
+        self.battery.open_circuit_v = 8.4
+        for k, servo in enumerate(self.servos.values()):
+            mem = servo.mem
+            if servo.family.name == "sts":
+                servo.sts_return_delay = True
+                mem[7] = 250
+                mem[14] = 80
+                mem[18] |= 0x10
+            else:
+                mem[2] = 0
+                mem[3:5] = bytes((9, 15))
+            servo.persisted[:] = mem
+            servo.booting_until = 300_000_000 + 50_000_000 * k
+            servo.physics.supply_voltage = self.battery.open_circuit_v
+        self.imu_via_bridge = True
+
+    def reboot(self, joint: str, boot_ms: float = 60.0) -> None:
+        """Fault: one servo resets (brown-out, watchdog): torque off, silent for ``boot_ms``."""
+        self.servos[joint].reboot(self.clock.now_ns(), int(boot_ms * 1e6))
 
     def _body_state(self):
         self.update()
