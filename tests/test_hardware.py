@@ -146,3 +146,24 @@ def test_health_read_adds_no_exchange_on_the_sc15s(world, robot):
     before = wire.bytes_from_host
     robot.read()
     assert wire.bytes_from_host - before == one  # same requests, only the reply lengths differ
+
+
+def test_reply_allowance_is_measured_at_start_up(world, config, clock):
+    """At a 3 ms USB round trip the fixed 3 ms allowance times out every READ; the measured one does not."""
+    for wire in world.wires.values():
+        wire.timing.usb_latency_us = 1500.0
+
+    def timeouts_after_reads(measure):
+        r = Robot(config.with_ports(world.port_urls()), clock)
+        r.configure(measure_rtt=measure)
+        try:
+            for _ in range(10):
+                r.read()
+            return r, sum(s.timeouts for b in r.buses.values() for s in b.stats.values())
+        finally:
+            r.close()
+    fixed, lost_fixed = timeouts_after_reads(False)
+    measured, lost_measured = timeouts_after_reads(True)
+    assert lost_fixed > 0 and lost_measured == 0
+    for name, rt in measured.round_trips.items():
+        assert rt.p50_ms == pytest.approx(3.1, abs=0.3) and rt.allowance_ms >= rt.p99_ms + 0.5, name

@@ -146,6 +146,12 @@ def check_against_config(found: list[Found], config, bus_name: str) -> None:
             f.problems.append(f"at {f.baud} baud, the bus is configured for {config.buses[bus_name].baud}")
 
 
+def answers(bus: FeetechBus, sid: int) -> bool:
+    """Does ``sid`` answer a READ (present position)? Not a PING: see ``measure_round_trip``."""
+    frames, _ = bus._exchange(protocol.read(sid, 56, 2), {sid: 2})
+    return sid in frames
+
+
 @dataclass
 class RoundTrip:
     """Measured request-to-reply overhead of a bus beyond the wire time: USB round trip, adapter,
@@ -160,8 +166,10 @@ class RoundTrip:
 
 def measure_round_trip(bus: FeetechBus, ids, clock, rounds: int = 5, floor_ms: float = 0.0,
                        margin: float = 0.25, min_margin_ms: float = 0.5) -> RoundTrip:
-    """PING every servo ``rounds`` times with a wide timeout and time each reply; the reply allowance
-    is p99 + max(``margin`` x p99, ``min_margin_ms``), at least ``floor_ms`` (the configured value)."""
+    """READ every servo's present position ``rounds`` times with a wide timeout and time each reply;
+    the reply allowance is p99 + max(``margin`` x p99, ``min_margin_ms``), at least ``floor_ms`` (the
+    configured value). A READ, not a PING: a PING reply carrying error bit 0 (voltage) is byte for byte
+    the PING request (instruction 0x01 = error 0x01), which the bus discards as an echo."""
     saved = bus.reply_allowance_s
     bus.reply_allowance_s = 0.05
     overheads: list[float] = []
@@ -169,14 +177,14 @@ def measure_round_trip(bus: FeetechBus, ids, clock, rounds: int = 5, floor_ms: f
     try:
         for _ in range(rounds):
             for sid in ids:
-                packet = protocol.ping(sid)
+                packet = protocol.read(sid, 56, 2)
                 t0 = clock.now_ns()
-                frames, _ = bus._exchange(packet, {sid: 0})
+                frames, _ = bus._exchange(packet, {sid: 2})
                 t1 = clock.now_ns()
                 if sid not in frames:
                     lost += 1
                     continue
-                overheads.append((t1 - t0) / 1e6 - bus.wire_time_s(len(packet) + 6) * 1e3)
+                overheads.append((t1 - t0) / 1e6 - bus.wire_time_s(len(packet) + 8) * 1e3)
     finally:
         bus.reply_allowance_s = saved
     if not overheads:

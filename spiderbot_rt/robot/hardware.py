@@ -14,7 +14,7 @@ import numpy as np
 
 from ..feetech.bus import FeetechBus, GroupRead
 from ..feetech.errors import BusError, FeetechError
-from ..feetech.scan import RoundTrip, measure_round_trip, probe_family
+from ..feetech.scan import RoundTrip, answers, measure_round_trip, probe_family
 from ..feetech.tables import BROADCAST_ID, STS, identify_model
 from ..timebase import Clock, RealClock
 from .config import Config, JointConfig
@@ -107,11 +107,11 @@ class Robot:
 
     def _wait_for_boot(self, bus: FeetechBus, ids: list[int], boot_s: float = BOOT_WAIT_S) -> None:
         """Servos powered up with the board answer nothing until they have booted (about 0.8 s after a
-        REBOOT per Feetech): PING the missing ones until all answer or ``boot_s`` has passed."""
+        REBOOT per Feetech): READ the missing ones until all answer or ``boot_s`` has passed."""
         deadline = self.clock.now_ns() + int(boot_s * 1e9)
         missing = list(ids)
         while missing:
-            missing = [sid for sid in missing if bus.ping(sid) is None]
+            missing = [sid for sid in missing if not answers(bus, sid)]
             if not missing or self.clock.now_ns() >= deadline:
                 return
             self.clock.sleep_ns(50_000_000)
