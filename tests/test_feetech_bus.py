@@ -282,3 +282,19 @@ def test_lost_id_change_keeps_the_old_id_locked(mixed):
     with pytest.raises(ServoTimeout, match="keeps ID 4"):
         bus.write(4, "id", 14)
     assert servo.servo_id == 4 and servo.get("lock") == 1 and 4 in bus.servos
+
+
+def test_a_real_port_is_opened_exclusively():
+    """Issue 14 item 6: a second opener of the same device (a CLI tool while the service runs) is refused."""
+    import os
+    from spiderbot_rt.feetech.errors import BusError
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+    first = FeetechBus.open(path, 1_000_000)
+    try:
+        with pytest.raises(BusError, match="cannot open"):
+            FeetechBus.open(path, 1_000_000)
+    finally:
+        first.close()
+        os.close(master)
+        os.close(slave)

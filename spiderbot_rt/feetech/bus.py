@@ -74,7 +74,9 @@ class FeetechBus:
     @classmethod
     def open(cls, url: str, baud: int = 1_000_000, servos: dict[int, Model] | None = None, **kw) -> "FeetechBus":
         try:
-            port = serial.serial_for_url(url, baudrate=baud, timeout=0.01)
+            # a device path (not a pyserial URL) is locked, so a CLI tool cannot fight the service for it
+            extra = {} if "://" in url else {"exclusive": True}
+            port = serial.serial_for_url(url, baudrate=baud, timeout=0.01, **extra)
         except (serial.SerialException, ValueError, OSError) as e:
             raise BusError(f"cannot open {url}: {e}") from None
         return cls(port, servos, name=kw.pop("name", url), **kw)
