@@ -100,3 +100,33 @@ def test_a_servo_reboot_shows_in_its_torque_enable(worst):
         assert state.torque_enabled.sum() == len(world.servos) - 1
     finally:
         robot.close()
+
+
+def test_doctor_names_the_settings_to_fix_then_passes(worst):
+    from spiderbot_rt.service.doctor import FAIL, WARN, run_checks
+    cfg, clock, world = worst
+    sim_cfg = cfg.with_ports(world.port_urls())
+    checks = {c.name: c for c in run_checks(sim_cfg, clock=clock, imu_bus=world.imu, sim=True)}
+    femur = checks["settings FL_femur"]
+    assert femur.status == FAIL and "voltage limits 4.0-8.0 V" in femur.detail
+    assert "return delay 500 us" in femur.detail and "multi-turn" in femur.detail
+    assert "servo prepare" in femur.detail
+    assert checks["servo FL_coxa"].status == WARN and "SCS15-2" in checks["servo FL_coxa"].detail
+    assert "round trip p50" in checks["bus left timing"].detail
+    prepared(cfg, clock, world)
+    checks = run_checks(sim_cfg, clock=clock, imu_bus=world.imu, sim=True)
+    assert not [c for c in checks if c.status == FAIL], [c for c in checks if c.status == FAIL]
+
+
+def test_doctor_lists_serial_devices_with_their_usb_serial(monkeypatch):
+    from types import SimpleNamespace
+    from serial.tools import list_ports
+    from spiderbot_rt.service.doctor import PASS, WARN, _serial_devices
+    fake = [SimpleNamespace(device="/dev/ttyACM0", vid=0x1A86, pid=0x55D3, description="USB Single Serial",
+                            serial_number="5A46083062", location="1-1.2:1.0"),
+            SimpleNamespace(device="/dev/ttyUSB0", vid=0x1A86, pid=0x7523, description="USB2.0-Serial",
+                            serial_number=None, location="1-1.3:1.0")]
+    monkeypatch.setattr(list_ports, "comports", lambda: fake)
+    checks = _serial_devices()
+    assert checks[0].status == PASS and "1a86:55d3" in checks[0].detail and "5A46083062" in checks[0].detail
+    assert checks[1].status == WARN and "ID_PATH" in checks[1].detail and "1-1.3:1.0" in checks[1].detail

@@ -1,8 +1,11 @@
 """``spiderbot-rt doctor``: is this machine ready to drive the robot? A PASS/WARN/FAIL table.
 
-Checks: each configured port exists and is accessible; each servo answers with the right model at its
-ID; the IMU's WHO_AM_I and health; the policy loads and matches the config; the log directory is
-writable and has space; real-time permission; CPU governor. Runs against the simulated robot too.
+Checks: the serial devices present (with their USB serial numbers, for the udev rules); each configured
+port exists and is accessible; each bus's measured round-trip time and the reply allowance set from it;
+each servo answers and speaks its model's protocol; each servo's settings (voltage limits against the
+battery range, return delay, lock, multi-turn), with the fix named; the IMU's WHO_AM_I and health; the
+policy loads and matches the config; the log directory is writable and has space; real-time
+permission; CPU governor. Runs against the simulated robot too.
 """
 
 from __future__ import annotations
@@ -46,6 +49,58 @@ def _ports(config, sim: bool) -> list[Check]:
     return out
 
 
+def _serial_devices() -> list[Check]:
+    """USB serial devices with vendor:product and serial number: what 99-spiderbot.rules matches on."""
+    try:
+        from serial.tools import list_ports
+        ports = [p for p in list_ports.comports() if p.vid is not None]
+    except Exception as e:  # enumeration is best effort: sysfs layouts vary
+        return [Check("serial devices", SKIP, f"cannot list ({e.__class__.__name__}: {e})")]
+    if not ports:
+        return [Check("serial devices", SKIP, "no USB serial devices on this machine")]
+    out = []
+    for p in sorted(ports, key=lambda p: p.device):
+        ident = f"{p.vid:04x}:{p.pid:04x} {p.description or ''}".strip()
+        if p.serial_number:
+            out.append(Check(f"device {p.device}", PASS, f"{ident}, serial {p.serial_number} "
+                                                          f"(udev: ATTRS{{serial}}==\"{p.serial_number}\")"))
+        else:
+            out.append(Check(f"device {p.device}", WARN, f"{ident}, no USB serial number (CH340?): two such "
+                                                          f"boards need ENV{{ID_PATH}}=\"{p.location or '?'}\" "
+                                                          "in the udev rules (a fixed USB port)"))
+    return out
+
+
+def _settings_checks(config, robot) -> list[Check]:
+    from ..feetech.errors import FeetechError
+    from ..robot.setup import BATTERY_FULL_V, MULTI_TURN_BIT, VOLTAGE_MARGIN_V, read_settings
+    fix = "fix: spiderbot-rt servo prepare"
+    cutoff = config.safety.battery_cutoff_v
+    out = []
+    for j in robot.joints:
+        try:
+            st = read_settings(robot.buses[j.bus], j.id, j.model)
+        except FeetechError as e:
+            out.append(Check(f"settings {j.name}", FAIL, f"cannot read: {e}"))
+            continue
+        fails, warns = [], []
+        lo_v, hi_v = st["min_voltage"] / 10, st["max_voltage"] / 10
+        if hi_v < BATTERY_FULL_V + VOLTAGE_MARGIN_V or lo_v > cutoff - VOLTAGE_MARGIN_V:
+            fails.append(f"voltage limits {lo_v:.1f}-{hi_v:.1f} V do not cover the battery "
+                         f"({cutoff:.1f}-{BATTERY_FULL_V:.1f} V): the voltage bit would fault the robot")
+        if st["return_delay"]:
+            warns.append(f"return delay {st['return_delay'] * 2} us (want 0)")
+        if j.model.family.name == "sts" and st["phase"] & MULTI_TURN_BIT:
+            warns.append("multi-turn feedback on (phase bit 4): positions can leave 0..4095")
+        if st["lock"] != 1:
+            warns.append("EEPROM unlocked (lock 0): edits wear the EEPROM; want 1")
+        status = FAIL if fails else WARN if warns else PASS
+        detail = "; ".join(fails + warns) + f" ({fix})" if fails or warns else \
+            f"voltage {lo_v:.1f}-{hi_v:.1f} V, return delay 0, locked"
+        out.append(Check(f"settings {j.name}", status, detail))
+    return out
+
+
 def _servos(config, clock) -> list[Check]:
     from ..robot.hardware import Robot, RobotError
     robot = Robot(config, clock)
@@ -54,13 +109,32 @@ def _servos(config, clock) -> list[Check]:
     except RobotError as e:
         return [Check("servos", FAIL, str(e))]
     try:
+        out = []
+        for name, rt in robot.round_trips.items():
+            bc = config.buses[name]
+            if not rt.samples:
+                out.append(Check(f"bus {name} timing", FAIL, f"no servo answered {rt.lost} timed READs"))
+                continue
+            status = WARN if rt.lost or rt.p99_ms > bc.reply_allowance_ms else PASS
+            out.append(Check(f"bus {name} timing", status,
+                             f"round trip p50 {rt.p50_ms:.2f} ms, p99 {rt.p99_ms:.2f} ms, max {rt.max_ms:.2f} ms "
+                             f"({rt.samples} READs, {rt.lost} lost): reply allowance {rt.allowance_ms:.2f} ms "
+                             f"(configured floor {bc.reply_allowance_ms:.1f} ms)"))
         problems = robot.verify()
         by_joint = {p.split(" ", 1)[0]: p for p in problems}
-        out = []
+        warned = {w.split(" ", 1)[0]: w for w in robot.identity_warnings}
+        bad = set()
         for j in robot.joints:
             p = by_joint.get(j.name)
-            out.append(Check(f"servo {j.name}", FAIL if p else PASS,
-                             p.split(": ", 1)[1] if p else f"bus {j.bus} ID {j.id} {j.model.name}"))
+            if p:
+                bad.add(j.name)
+                out.append(Check(f"servo {j.name}", FAIL, p.split(": ", 1)[1]))
+            elif j.name in warned:
+                out.append(Check(f"servo {j.name}", WARN, warned[j.name].split(": ", 1)[1]))
+            else:
+                out.append(Check(f"servo {j.name}", PASS, f"bus {j.bus} ID {j.id} {j.model.name}"))
+        if not bad:
+            out += _settings_checks(config, robot)
         return out
     finally:
         robot.close()
@@ -142,8 +216,9 @@ def _governor() -> list[Check]:
 def run_checks(config, *, clock=None, imu_bus=None, sim: bool = False) -> list[Check]:
     from ..timebase import RealClock
     clock = clock or RealClock()
-    checks = _ports(config, sim)
-    if all(c.status == PASS for c in checks):
+    ports = _ports(config, sim)
+    checks = ([] if sim else _serial_devices()) + ports
+    if all(c.status == PASS for c in ports):
         checks += _servos(config, clock)
     else:
         checks.append(Check("servos", SKIP, "ports not ready"))
