@@ -293,3 +293,33 @@ def test_unknown_model_number_of_the_right_protocol_is_set_up_with_a_warning(con
     s.mem[3:5] = bytes((5, 99))
     r = setup_joint(bus, config.joints["FL_coxa"], 1_000_000, bauds=[1_000_000])
     assert r.new_id == config.joints["FL_coxa"].id
+
+
+# -- units (issue 14, item 3) -----------------------------------------------------------------------
+
+def test_calibrate_scale_measures_counts_per_rad_and_stores_it(tmp_path):
+    import math
+    import shutil
+    from spiderbot_rt.robot.calibration import load_robot_config
+    cfg = tmp_path / "robot.yaml"
+    shutil.copy(CONFIG, cfg)
+    r = CliRunner().invoke(main, ["calibrate", "scale", "ML_coxa", "--angle-deg", "60", "--sim", "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    # the simulator's SC15 turns 215 degrees per 1024 counts (the nominal): the measurement finds it
+    nominal = 1024 * 360 / 215 / (2 * math.pi)
+    assert "counts/rad" in r.output and "215 deg per 1024" in r.output
+    assert load_robot_config(str(cfg)).joints["ML_coxa"].counts_per_rad == pytest.approx(nominal, rel=0.01)
+    r = CliRunner().invoke(main, ["calibrate", "scale", "ML_coxa", "--angle-deg", "30", "--sim", "--config", str(cfg)])
+    assert r.exit_code == 2 and "outside" in r.output  # marks 60 deg apart called 30: refused, one line
+
+
+def test_scale_range_covers_both_sc15_sources():
+    import math
+    from spiderbot_rt.robot.calibrate import CalibrationError, scale_from_marks
+    from spiderbot_rt.robot.config import load_config
+    j = load_config(CONFIG).joints["FL_coxa"]
+    at_180 = 1024 / math.radians(180)        # the Waveshare/Spotpear figure
+    cpr, text = scale_from_marks(j, 100, 100 + at_180 * math.radians(90), math.radians(90))
+    assert cpr == pytest.approx(at_180) and "180 deg per 1024" in text and "+19.4 %" in text
+    with pytest.raises(CalibrationError):
+        scale_from_marks(j, 100, 100 + 2 * at_180 * math.radians(90), math.radians(90))

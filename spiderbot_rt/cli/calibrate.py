@@ -140,6 +140,51 @@ def calibrate_direction(config_path, sim, step, yes):
         _finish(robot, world)
 
 
+@calibrate.command("scale")
+@config_option
+@click.argument("joint")
+@click.option("--angle-deg", type=float, default=90.0, show_default=True,
+              help="the known angle between the two marks (a jig, a protractor, a printed template)")
+@click.option("--sim", is_flag=True, help="rehearse: the simulated joint is moved between the marks for you")
+@click.option("--yes", is_flag=True)
+def calibrate_scale(config_path, joint, angle_deg, sim, yes):
+    """Measure a joint's counts per radian: torque off, the joint at mark A, then at mark B a known angle
+    away. The SC15's degrees per count is unsettled (215 or 180 per 1024 by the sources: a 16 %
+    difference in angle that the direction check cannot see); the ST3215's 4096/rev is not."""
+    import math as _m
+    from ..robot import calibrate as cal
+    from ..robot.calibration import save_calibration
+    config, robot, world, path, old = _calibration_robot(config_path, sim)
+    try:
+        if joint not in robot.index:
+            raise click.BadParameter(f"no joint {joint!r} (joints: {', '.join(robot.names)})", param_hint="JOINT")
+        i = robot.index[joint]
+        j = robot.joints[i]
+        robot.deactivate()
+
+        def counts_at(mark):
+            if sim:  # the rehearsal moves the simulated horn (at the simulator's true scale)
+                servo = world.servos[joint]
+                servo.actual = servo.actual + (servo.model.counts_per_rev * angle_deg / 360.0 if mark == "B" else 0)
+                robot.clock.sleep_ns(50_000_000)
+            elif not yes:
+                click.prompt(f"move {joint} to mark {mark}, then press Enter", default="", show_default=False)
+            state = robot.read()
+            if not state.responded[i]:
+                raise cal.CalibrationError(f"no reply from {joint}")
+            return float(state.counts[i])
+        a = counts_at("A")
+        b = counts_at("B")
+        cpr, text = cal.scale_from_marks(j, a, b, _m.radians(angle_deg))
+        click.echo(text)
+        new = cal.merge(old, config, counts_per_rad={joint: cpr})
+        _confirm(cal.diff(old, new), yes or sim, header=f"calibration file {path}:")
+        save_calibration(path, new)
+        click.echo(f"wrote {path}")
+    finally:
+        _finish(robot, world)
+
+
 @calibrate.command("verify")
 @config_option
 @click.option("--sim", is_flag=True)

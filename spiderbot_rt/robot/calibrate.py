@@ -136,6 +136,8 @@ def _fmt(c: JointCalibration | None) -> str:
     parts = [f"zero {c.zero}", f"direction {c.direction:+d}"]
     if c.homing_offset is not None:
         parts.append(f"homing offset {c.homing_offset}")
+    if c.counts_per_rad is not None:
+        parts.append(f"{c.counts_per_rad:.1f} counts/rad")
     if c.limits:
         parts.append(f"limits [{c.limits[0]:+.3f}, {c.limits[1]:+.3f}]")
     return ", ".join(parts)
@@ -149,3 +151,27 @@ def merge(old: dict[str, JointCalibration], config: Config, **per_joint) -> dict
         changes = {k: v[name] for k, v in per_joint.items() if name in v}
         out[name] = dataclasses.replace(base, **changes)
     return out
+
+
+SCALE_TOLERANCE = 0.03  # a measured scale this far outside the sources' range means the marks were misread
+
+
+def scale_from_marks(joint, counts_a: float, counts_b: float, angle_rad: float) -> tuple[float, str]:
+    """Counts per radian from two marks ``angle_rad`` apart; refuses a value outside the model's
+    documented range (``Model.counts_per_rev_range``, widened by SCALE_TOLERANCE). Returns (counts per
+    rad, a sentence comparing it with the nominal value and the sources)."""
+    if angle_rad <= 0:
+        raise CalibrationError("the angle between the marks must be positive")
+    moved = abs(counts_b - counts_a)
+    if moved < 20:
+        raise CalibrationError(f"{joint.name} moved only {moved:.0f} counts between the marks")
+    cpr = moved / angle_rad
+    lo, hi = (x / (2 * math.pi) for x in joint.model.counts_per_rev_range)
+    if not lo * (1 - SCALE_TOLERANCE) <= cpr <= hi * (1 + SCALE_TOLERANCE):
+        raise CalibrationError(f"{joint.name}: {cpr:.1f} counts/rad is outside {lo:.1f}..{hi:.1f} for a "
+                               f"{joint.model.name} (marks misplaced, or the angle is not "
+                               f"{math.degrees(angle_rad):.1f} deg?)")
+    nominal = joint.model.counts_per_rad
+    deg_per_1024 = 1024 / cpr * 180 / math.pi
+    return cpr, (f"{joint.name}: {cpr:.1f} counts/rad ({deg_per_1024:.0f} deg per 1024 counts), "
+                 f"{(cpr / nominal - 1) * 100:+.1f} % from the nominal {nominal:.1f}")

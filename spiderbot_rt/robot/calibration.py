@@ -5,6 +5,7 @@
     joints:
       FL_coxa: {zero: 515, direction: 1}
       FL_femur: {zero: 2048, direction: 1, homing_offset: -12}   # ST3215 may keep its zero in EEPROM
+      ML_coxa: {zero: 512, direction: 1, counts_per_rad: 272.9}  # measured by `calibrate scale`
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ class JointCalibration:
     direction: int = 1
     homing_offset: int | None = None   # written to the ST3215 EEPROM instead of a software zero
     limits: tuple[float, float] | None = None
+    counts_per_rad: float | None = None  # measured (calibrate scale); None: the model's nominal value
 
 
 def load_calibration(path: str) -> dict[str, JointCalibration]:
@@ -41,6 +43,7 @@ def load_calibration(path: str) -> dict[str, JointCalibration]:
             direction=j.get("direction", int, 1, lambda v: None if v in (1, -1) else "must be 1 or -1"),
             homing_offset=j.get("homing_offset", int, None),
             limits=(float(lim[0]), float(lim[1])) if lim else None,
+            counts_per_rad=j.get("counts_per_rad", float, None),
         )
         j.finish()
     root.finish()
@@ -56,6 +59,8 @@ def save_calibration(path: str, cal: dict[str, JointCalibration]) -> None:
             entry["homing_offset"] = int(c.homing_offset)
         if c.limits is not None:
             entry["limits"] = [round(float(c.limits[0]), 4), round(float(c.limits[1]), 4)]
+        if c.counts_per_rad is not None:
+            entry["counts_per_rad"] = round(float(c.counts_per_rad), 2)
         data["joints"][name] = entry
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
@@ -85,7 +90,8 @@ def apply_calibration(config: Config, cal: dict[str, JointCalibration]) -> Confi
             raise ConfigError(config.calibration_file or "calibration", None, f"joints.{name}.zero",
                               f"{c.zero} outside 0..{j.model.position_max}")
         joints[name] = dataclasses.replace(j, zero=c.zero, direction=c.direction,
-                                           limits=c.limits or j.limits)
+                                           limits=c.limits or j.limits,
+                                           counts_per_rad=c.counts_per_rad or j.counts_per_rad)
     return dataclasses.replace(config, joints=joints)
 
 
