@@ -309,8 +309,8 @@ def test_calibrate_scale_measures_counts_per_rad_and_stores_it(tmp_path):
     nominal = 1024 * 360 / 215 / (2 * math.pi)
     assert "counts/rad" in r.output and "215 deg per 1024" in r.output
     assert load_robot_config(str(cfg)).joints["ML_coxa"].counts_per_rad == pytest.approx(nominal, rel=0.01)
-    r = CliRunner().invoke(main, ["calibrate", "scale", "ML_coxa", "--angle-deg", "30", "--sim", "--config", str(cfg)])
-    assert r.exit_code == 2 and "outside" in r.output  # marks 60 deg apart called 30: refused, one line
+    r = CliRunner().invoke(main, ["calibrate", "scale", "XX_coxa", "--sim", "--config", str(cfg)])
+    assert r.exit_code == 2 and "no joint 'XX_coxa'" in r.output and "Traceback" not in r.output
 
 
 def test_scale_range_covers_both_sc15_sources():
