@@ -40,11 +40,13 @@ def bench_loop(config_path, seconds, pty, as_json):
 
 @bench.command("imu")
 @config_option
+@click.option("--transport", type=click.Choice(["smbus", "bridge"]), default="smbus", show_default=True,
+              help="bridge: through the UNO Q MCU (simulated router and 115200-baud link)")
 @click.option("--json", "as_json", is_flag=True)
-def bench_imu(config_path, as_json):
+def bench_imu(config_path, transport, as_json):
     """IMU read + filter CPU per control tick (FIFO mode)."""
     from ..bench import imu as b
-    r = b.run(_load(config_path))
+    r = b.run(_load(config_path), transport=transport)
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
 
 

@@ -191,9 +191,14 @@ def calibrate_scale(config_path, joint, angle_deg, sim, yes):
 def calibrate_verify(config_path, sim):
     """Compare the servos' EEPROM settings and the calibration with the files."""
     from ..robot import calibrate as cal
+    from ..robot.setup import read_settings, wanted_settings
     config, robot, world, path, old = _calibration_robot(config_path, sim)
     try:
         problems = cal.verify(robot, config, old)
+        for j in robot.joints:  # the settings `servo prepare` writes (voltage limits, return delay, multi-turn)
+            want = wanted_settings(j.model, read_settings(robot.buses[j.bus], j.id, j.model),
+                                   config.safety.battery_cutoff_v)
+            problems += [f"{j.name}: {reg} should be {v} (fix: spiderbot-rt servo prepare)" for reg, v in want.items()]
     finally:
         _finish(robot, world)
     for p in problems:
