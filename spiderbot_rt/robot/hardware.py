@@ -56,6 +56,7 @@ class RobotState:
     error_bits: np.ndarray        # status byte per joint (last reply)
     health: dict[str, JointHealth] = field(default_factory=dict)
     io_ns: int = 0
+    bus_errors: dict[str, str] = field(default_factory=dict)  # bus name -> why its port failed this tick
     # per joint: torque_enable as last read back from the servo (carried forward between health reads)
     torque_enabled: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     tick: int = 0                 # Robot.read() count
@@ -78,6 +79,7 @@ class Robot:
         self.health = {name: JointHealth() for name in self.names}
         self._torque_enabled = np.zeros(n, dtype=bool)
         self.round_trips: dict[str, RoundTrip] = {}
+        self._bus_errors: dict[str, str] = {}
         self.identity_warnings: list[str] = []
         self._tick = 0
         self._by_bus = {b: [(self.index[j.name], j) for j in self.joints if j.bus == b] for b in config.buses}
@@ -203,6 +205,7 @@ class Robot:
         responded = np.zeros(n, dtype=bool)
         error_bits = np.zeros(n, dtype=np.int64)
         speeds = np.zeros(n)
+        self._bus_errors = {}
         results = self.clock.parallel([lambda b=b: self._read_bus(b) for b in self.buses])
         self._tick += 1
         for bus_name, (group, health) in zip(self.buses, results):
@@ -233,8 +236,8 @@ class Robot:
         self._last_counts = counts
         t1 = self.clock.now_ns()
         return RobotState(t1, self._position.copy(), self._velocity.copy(), counts, responded, error_bits,
-                          self.health, io_ns=t1 - t0, torque_enabled=self._torque_enabled.copy(),
-                          tick=self._tick)
+                          self.health, io_ns=t1 - t0, bus_errors=self._bus_errors,
+                          torque_enabled=self._torque_enabled.copy(), tick=self._tick)
 
     def _read_bus(self, bus_name: str):
         """Position and speed of every servo, plus a rotating health read that covers every servo of
@@ -256,8 +259,9 @@ class Robot:
                 extra[j.id] = HEALTH_STS
         try:
             group = bus.read_group(POSITION_SPEED, extra=extra)
-        except BusError:
+        except BusError as e:
             group = GroupRead(missing=[m.id for _, m in members])
+            self._bus_errors[bus_name] = str(e)
         health = [(i, group.values[j.id]) for i, j in members
                   if j.id in extra and j.id in group.values]
         return group, health
