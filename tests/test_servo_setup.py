@@ -323,3 +323,8 @@ def test_scale_range_covers_both_sc15_sources():
     assert cpr == pytest.approx(at_180) and "180 deg per 1024" in text and "+19.4 %" in text
     with pytest.raises(CalibrationError):
         scale_from_marks(j, 100, 100 + 2 * at_180 * math.radians(90), math.radians(90))
+
+
+def test_cli_servo_prepare_on_sim_ports_without_a_simulator_is_one_line():
+    r = CliRunner().invoke(main, ["servo", "prepare", "--yes", "--config", CONFIG])
+    assert r.exit_code == 2 and "servo prepare:" in r.output and "Traceback" not in r.output

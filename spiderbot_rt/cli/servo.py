@@ -358,23 +358,17 @@ def servo_restore(file, sid, yes, port, bus_name, baud, config_path):
 
 
 @servo.command("prepare")
-@click.option("--sim", is_flag=True, help="on the simulated robot")
 @click.option("--yes", is_flag=True, help="write without asking")
 @config_option
-def servo_prepare(sim, yes, config_path):
+def servo_prepare(yes, config_path):
     """Every configured servo gets the settings the robot needs: return delay 0, multi-turn feedback
     off (STS), voltage limits covering the battery (cut-off to a full 2S pack). Torque goes off."""
     from ..robot.hardware import Robot, RobotError
     from ..robot.setup import SetupError, prepare_robot
     config = _load(config_path)
-    world = None
-    if sim:
-        from ..sim.world import SimWorld
-        world = SimWorld(config)
-        config = config.with_ports(world.port_urls())
-    if not yes and not sim:
+    if not yes:
         click.confirm("Torque goes off on every servo and EEPROM settings are written. Continue?", abort=True)
-    robot = Robot(config, world.clock if world else None)
+    robot = Robot(config)
     try:
         robot.configure()
         changes = prepare_robot(robot, config.safety.battery_cutoff_v)
@@ -383,8 +377,6 @@ def servo_prepare(sim, yes, config_path):
         sys.exit(2)
     finally:
         robot.close()
-        if world:
-            world.close()
     for joint, regs in changes.items():
         click.echo(f"{joint}: " + ", ".join(f"{r} {a} -> {b}" for r, (a, b) in regs.items()))
     click.echo(f"{len(changes)} servo(s) changed, {len(config.joints) - len(changes)} already right")
