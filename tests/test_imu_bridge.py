@@ -3,7 +3,6 @@
 socket for the connection errors."""
 
 import errno
-import os
 import socket
 import threading
 

@@ -21,7 +21,6 @@ import errno
 import os
 import socket
 import time
-from collections import deque
 
 from . import registers as R
 from .msgpack_rpc import NOTIFY, RESPONSE, errno_for, request, unpacker
