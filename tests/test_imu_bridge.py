@@ -173,18 +173,16 @@ def test_real_socket_reconnects_after_the_router_closes(tmp_path):
     def serve():
         for n in range(2):
             conn, _ = srv.accept()
-            u = msgpack.Unpacker(raw=False)
-            u.feed(conn.recv(4096))
-            msg = next(u)
-            conn.sendall(pack([1, msg[1], None, True]))
-            for s in range(3):
-                conn.sendall(pack([2, "imu", [s, 0, 0, 0x01, 0x68, b"\x00\x01" * 6, b"\x00" * 14]]))
-            served.append(n)
-            if n == 0:
-                conn.close()
-            else:
-                threading.Event().wait(1.0)
-                conn.close()
+            with conn:
+                u = msgpack.Unpacker(raw=False)
+                u.feed(conn.recv(4096))
+                msg = next(u)
+                conn.sendall(pack([1, msg[1], None, True]))
+                for s in range(3):
+                    conn.sendall(pack([2, "imu", [s, 0, 0, 0x01, 0x68, b"\x00\x01" * 6, b"\x00" * 14]]))
+                served.append(n)
+                if n == 1:
+                    threading.Event().wait(0.5)
 
     t = threading.Thread(target=serve, daemon=True)
     t.start()
@@ -200,3 +198,19 @@ def test_real_socket_reconnects_after_the_router_closes(tmp_path):
         client.close()
         srv.close()
         t.join(2)
+
+
+def test_simulated_link_runs_at_115200_baud(client, router, config, clock):
+    """A configuration call costs its bytes at 10 bits per byte each way, queued behind a batch the MCU
+    is sending at the time (the MCU->Linux direction is shared)."""
+    started(client, config, clock)
+    clock.advance_ns(20_000_000)
+    client.poll()
+    req = len(request(1, "imu_write", [0x68, R.SMPLRT_DIV, b"\x04"]))
+    resp = len(pack([1, 1, None, [True, 0, b""]]))
+    t0 = clock.now_ns()
+    client.write_byte_data(0x68, R.SMPLRT_DIV, 4)
+    took = clock.now_ns() - t0
+    assert took >= (req + resp) * 10 * 1e9 / 115200
+    assert took < (req + resp + 2 * 100) * 10 * 1e9 / 115200  # at most one batch in the way
+    assert router.bytes_up * 10 / router.baud / (clock.now_ns() / 1e9) < 0.5  # link share so far
