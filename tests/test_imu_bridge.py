@@ -174,15 +174,18 @@ def test_real_socket_reconnects_after_the_router_closes(tmp_path):
         for n in range(2):
             conn, _ = srv.accept()
             with conn:
-                u = msgpack.Unpacker(raw=False)
-                u.feed(conn.recv(4096))
-                msg = next(u)
-                conn.sendall(pack([1, msg[1], None, True]))
-                for s in range(3):
-                    conn.sendall(pack([2, "imu", [s, 0, 0, 0x01, 0x68, b"\x00\x01" * 6, b"\x00" * 14]]))
-                served.append(n)
-                if n == 1:
-                    threading.Event().wait(0.5)
+                try:
+                    u = msgpack.Unpacker(raw=False)
+                    u.feed(conn.recv(4096))
+                    msg = next(u)
+                    conn.sendall(pack([1, msg[1], None, True]))
+                    for s in range(3):
+                        conn.sendall(pack([2, "imu", [s, 0, 0, 0x01, 0x68, b"\x00\x01" * 6, b"\x00" * 14]]))
+                    served.append(n)
+                    if n == 1:
+                        threading.Event().wait(0.5)
+                except OSError:
+                    pass  # the client may be done (and closed) before the last batch is written
 
     t = threading.Thread(target=serve, daemon=True)
     t.start()
