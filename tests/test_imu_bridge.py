@@ -217,3 +217,23 @@ def test_simulated_link_runs_at_115200_baud(client, router, config, clock):
     assert took >= (req + resp) * 10 * 1e9 / 115200
     assert took < (req + resp + 2 * 100) * 10 * 1e9 / 115200  # at most one batch in the way
     assert router.bytes_up * 10 / router.baud / (clock.now_ns() / 1e9) < 0.5  # link share so far
+
+
+def test_transport_survives_the_real_units_three_second_restart(client, router, config, clock):
+    """arduino-router.service has Restart=always, RestartSec=3: every read fails (OSError only) for
+    about 3 s, then the transport is connected and streaming again."""
+    started(client, config, clock)
+    t_restart = clock.now_ns()
+    router.restart(downtime_s=3.0)
+    errors = set()
+    for _ in range(200):  # 4 s of 20 ms ticks
+        clock.advance_ns(20_000_000)
+        try:
+            client.read_byte_data(0x68, R.INT_STATUS)
+            ok_at = clock.now_ns()
+            break
+        except OSError as e:
+            errors.add(e.errno)
+    assert errors and errors <= {errno.ECONNREFUSED, errno.ECONNRESET, errno.EPIPE, errno.ETIMEDOUT}
+    assert 3.0 <= (ok_at - t_restart) / 1e9 < 3.2 and client.reconnects >= 2
+    assert client.read_byte_data(0x68, R.WHO_AM_I) == 0x68
