@@ -203,3 +203,19 @@ def test_log_cli_recover_and_info(config, clock, world, tmp_path):
     assert r.exit_code == 0 and "IMU_CALIBRATION -> STANDUP" in r.output
     r = CliRunner().invoke(main, ["log", "recover", path, "-o", str(tmp_path / "copy.mcap")])
     assert r.exit_code == 0 and "messages" in r.output
+
+
+def test_servo_health_log_carries_every_servo_femurs_included(config, clock, world, tmp_path):
+    """Issue 14 item 5: the ST3215 femurs (on buses shared with SC15s) report voltage and current."""
+    loop, path = record_run(config, clock, world, tmp_path, 5.0)
+    msgs = [m for _, _, m in replay.iter_json(path, ["/servo_health"])]
+    last = msgs[-1]["joints"]
+    for name, h in last.items():
+        assert h["voltage"] is not None and h["read_tick"] > 0, name
+        assert h["torque_enable"] in (0, 1), name
+        if name.endswith("femur"):
+            assert h["current_a"] is not None, name
+        else:
+            assert h["current_a"] is None, name  # the SC15 has no current register
+    femur_voltages = sum(1 for m in msgs for n, h in m["joints"].items() if n.endswith("femur") and h["voltage"])
+    assert femur_voltages >= len(msgs) * 6 // 2

@@ -97,7 +97,8 @@ class Recorder:
         self._put(rec)
         if loop.tick % self._health_every == 0:
             # the bus statistics are formatted by the writer thread, not here
-            health = {n: (h.load, h.voltage, h.temperature, h.error_bits) for n, h in rs.health.items()}
+            health = {n: (h.load, h.voltage, h.temperature, h.error_bits, h.current_a, h.torque_enable, h.tick)
+                      for n, h in rs.health.items()}
             self._put(("health", self.clock_ns(), health))
 
     def state(self, transition, faults) -> None:
@@ -215,7 +216,9 @@ class Recorder:
             buses = self._robot.bus_stats()  # plain counters, read from this thread
             self._write("/servo_health", t, {
                 "joints": {n: {"load": h[0], "voltage": h[1] if h[1] == h[1] else None,
-                               "temperature": h[2] if h[2] == h[2] else None, "error_bits": h[3]}
+                               "temperature": h[2] if h[2] == h[2] else None, "error_bits": h[3],
+                               "current_a": h[4] if h[4] == h[4] else None, "torque_enable": h[5],
+                               "read_tick": h[6]}
                            for n, h in health.items()},
                 "buses": buses})  # json turns the integer servo IDs into keys itself
         elif kind == "state":
