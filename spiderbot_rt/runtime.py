@@ -90,6 +90,12 @@ class RobotIO:
         if self._imu_bus is None:
             if self.world is not None:
                 self._imu_bus = self.world.imu
+                if self.config.imu.transport == "bridge" or getattr(self.world, "imu_via_bridge", False):
+                    # the real transport over the simulated UNO Q router and 115200-baud link
+                    from .imu.transports import BridgeI2C
+                    self._imu_bus = BridgeI2C(self.config.imu.bridge_socket, connect=self.world.router.connect,
+                                              clock=self.clock)
+                    self.closers.append(self._imu_bus.close)
             elif self.config.imu.transport == "sim":
                 # servos on the configured ports (e.g. ``sim-bus`` ptys), the IMU simulated in this process
                 from .sim.world import SimWorld

@@ -1,9 +1,11 @@
 """The Robot over both simulated buses: lifecycle, units, and parallel bus I/O on the simulated clock."""
 
+import math
+
 import numpy as np
 import pytest
 
-from spiderbot_rt.robot.hardware import Robot, RobotError
+from spiderbot_rt.robot.hardware import HEALTH_EVERY, Robot, RobotError
 
 
 def test_read_reports_radians_in_policy_convention(world, robot):
@@ -92,3 +94,76 @@ def test_activate_refuses_without_every_position(world, robot):
     with pytest.raises(RobotError, match="cannot enable torque: no position from FR_coxa"):
         robot.activate()
     assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+
+def test_sc15_variant_model_number_is_a_warning_not_a_refusal(world, config, clock):
+    world.servos["FL_coxa"].mem[3:5] = bytes((9, 15))      # SCS15-2
+    world.servos["ML_coxa"].mem[3:5] = bytes((5, 77))      # unknown SCS number: protocol still matches
+    r = Robot(config.with_ports(world.port_urls()), clock)
+    try:
+        r.configure()
+        assert any("FL_coxa" in w and "SCS15-2" in w for w in r.identity_warnings)
+        assert any("ML_coxa" in w and "protocol matches" in w for w in r.identity_warnings)
+    finally:
+        r.close()
+
+
+def test_rotating_health_read_covers_every_servo_with_current_and_torque_enable(world, robot, config):
+    """Issue 14 item 5: on buses that mix both models, the femurs (ST3215) report too."""
+    world.servos["FL_femur"].mem[40] = 1          # torque on, set behind the daemon's back
+    per_bus = max(len(config.joints_on(b)) for b in config.buses)
+    ticks = max(HEALTH_EVERY, per_bus) + 1
+    for _ in range(ticks):
+        state = robot.read()
+    for name, servo in world.servos.items():
+        h = state.health[name]
+        assert h.tick >= 1, name
+        assert h.voltage == pytest.approx(servo.get("present_voltage") / 10, abs=0.2), name
+        assert h.torque_enable == servo.mem[40], name
+        if servo.family.name == "sts":
+            assert math.isfinite(h.current_a) and h.current_a >= 0, name
+        else:
+            assert math.isnan(h.current_a), name
+    i = robot.index["FL_femur"]
+    assert state.torque_enabled[i] and state.torque_enabled.sum() == 1
+    # a joint not read this tick carries its last value forward
+    world.servos["FL_femur"].mem[40] = 0
+    state = robot.read()
+    if state.health["FL_femur"].tick != state.tick:
+        assert state.torque_enabled[i]
+    for _ in range(ticks):
+        state = robot.read()
+    assert not state.torque_enabled[i]
+
+
+def test_health_read_adds_no_exchange_on_the_sc15s(world, robot):
+    """The SCS health rides on the READ the servo needs anyway: a tick costs the same number of packets."""
+    wire = world.wires["left"]
+    robot.read()  # tick 0 of the rotation widens the STS SYNC_READ too
+    before = wire.bytes_from_host
+    robot.read()
+    one = wire.bytes_from_host - before
+    before = wire.bytes_from_host
+    robot.read()
+    assert wire.bytes_from_host - before == one  # same requests, only the reply lengths differ
+
+
+def test_reply_allowance_is_measured_at_start_up(world, config, clock):
+    """At a 3 ms USB round trip the fixed 3 ms allowance times out every READ; the measured one does not."""
+    for wire in world.wires.values():
+        wire.timing.usb_latency_us = 1500.0
+
+    def timeouts_after_reads(measure):
+        r = Robot(config.with_ports(world.port_urls()), clock)
+        r.configure(measure_rtt=measure)
+        try:
+            for _ in range(10):
+                r.read()
+            return r, sum(s.timeouts for b in r.buses.values() for s in b.stats.values())
+        finally:
+            r.close()
+    fixed, lost_fixed = timeouts_after_reads(False)
+    measured, lost_measured = timeouts_after_reads(True)
+    assert lost_fixed > 0 and lost_measured == 0
+    for name, rt in measured.round_trips.items():
+        assert rt.p50_ms == pytest.approx(3.1, abs=0.3) and rt.allowance_ms >= rt.p99_ms + 0.5, name

@@ -273,3 +273,67 @@ def test_cli_calibrate_range_and_direction(tmp_path):
     r = CliRunner().invoke(main, ["calibrate", "direction", "--sim", "--yes", "--config", str(cfg)])
     assert r.exit_code == 0, r.output  # every simulated joint moves the configured way: nothing to flip
     assert "nothing to change" in r.output
+
+
+# -- identity by protocol behaviour (issue 14, item 2) -----------------------------------------------
+
+def test_scan_probes_byte_order_by_protocol_not_register_2(bench_wire):
+    """An SCS15 whose END register reads 0 (undefined on some SCS15 manuals) and a variant model number
+    is still identified as big-endian SCS; the variant is a warning, not a refusal."""
+    from spiderbot_rt.feetech.scan import identify
+    wire, bus = bench_wire
+    s = wire.add(SimServo(SC15, 3))
+    s.mem[2] = 0                              # END register says little-endian
+    s.mem[3:5] = bytes((9, 15))               # SCS15-2: bytes 09 0F
+    f = identify(bus, 3, 1_000_000)
+    assert f.family == "scs" and f.byte_order.startswith("big-endian")
+    assert f.model_number == 2319 and f.model == "sc15" and not f.problems
+    assert any("variant" in w for w in f.warnings) and any("END register" in w for w in f.warnings)
+    st = wire.add(SimServo(ST3215, 4))
+    st.mem[2] = 1                             # and an STS whose END byte lies the other way
+    f = identify(bus, 4, 1_000_000)
+    assert f.family == "sts" and f.model_number == 777 and f.model == "st3215"
+
+
+def test_unknown_model_number_of_the_right_protocol_is_set_up_with_a_warning(config, bench_wire):
+    from spiderbot_rt.robot.setup import setup_joint
+    wire, bus = bench_wire
+    s = wire.add(SimServo(SC15, 1))
+    s.mem[3:5] = bytes((5, 99))
+    r = setup_joint(bus, config.joints["FL_coxa"], 1_000_000, bauds=[1_000_000])
+    assert r.new_id == config.joints["FL_coxa"].id
+
+
+# -- units (issue 14, item 3) -----------------------------------------------------------------------
+
+def test_calibrate_scale_measures_counts_per_rad_and_stores_it(tmp_path):
+    import math
+    import shutil
+    from spiderbot_rt.robot.calibration import load_robot_config
+    cfg = tmp_path / "robot.yaml"
+    shutil.copy(CONFIG, cfg)
+    r = CliRunner().invoke(main, ["calibrate", "scale", "ML_coxa", "--angle-deg", "60", "--sim", "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    # the simulator's SC15 turns 215 degrees per 1024 counts (the nominal): the measurement finds it
+    nominal = 1024 * 360 / 215 / (2 * math.pi)
+    assert "counts/rad" in r.output and "215 deg per 1024" in r.output
+    assert load_robot_config(str(cfg)).joints["ML_coxa"].counts_per_rad == pytest.approx(nominal, rel=0.01)
+    r = CliRunner().invoke(main, ["calibrate", "scale", "XX_coxa", "--sim", "--config", str(cfg)])
+    assert r.exit_code == 2 and "no joint 'XX_coxa'" in r.output and "Traceback" not in r.output
+
+
+def test_scale_range_covers_both_sc15_sources():
+    import math
+    from spiderbot_rt.robot.calibrate import CalibrationError, scale_from_marks
+    from spiderbot_rt.robot.config import load_config
+    j = load_config(CONFIG).joints["FL_coxa"]
+    at_180 = 1024 / math.radians(180)        # the Waveshare/Spotpear figure
+    cpr, text = scale_from_marks(j, 100, 100 + at_180 * math.radians(90), math.radians(90))
+    assert cpr == pytest.approx(at_180) and "180 deg per 1024" in text and "+19.4 %" in text
+    with pytest.raises(CalibrationError):
+        scale_from_marks(j, 100, 100 + 2 * at_180 * math.radians(90), math.radians(90))
+
+
+def test_cli_servo_prepare_on_sim_ports_without_a_simulator_is_one_line():
+    r = CliRunner().invoke(main, ["servo", "prepare", "--yes", "--config", CONFIG])
+    assert r.exit_code == 2 and "servo prepare:" in r.output and "Traceback" not in r.output

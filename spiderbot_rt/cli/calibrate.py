@@ -153,6 +153,49 @@ def calibrate_direction(config_path, sim, step, yes):
         _save(path, old, cal.merge(old, config, direction=flips), yes)
 
 
+@calibrate.command("scale")
+@config_option
+@click.argument("joint")
+@click.option("--angle-deg", type=float, default=90.0, show_default=True,
+              help="the known angle between the two marks (a jig, a protractor, a printed template)")
+@click.option("--sim", is_flag=True, help="rehearse: the simulated joint is moved between the marks for you")
+@click.option("--yes", is_flag=True, help="do not ask (scripts)")
+def calibrate_scale(config_path, joint, angle_deg, sim, yes):
+    """Measure a joint's counts per radian: torque off, the joint at mark A, then at mark B a known angle
+    away. The SC15's degrees per count is unsettled (215 or 180 per 1024 by the sources: a 16 %
+    difference in angle that the direction check cannot see); the ST3215's 4096/rev is not."""
+    import math as _m
+    from ..robot import calibrate as cal
+    from ..robot.calibration import save_calibration
+    with _calibration_session(config_path, sim) as (io, config, robot, path, old):
+        world = io.world
+        if joint not in robot.index:
+            raise click.BadParameter(f"no joint {joint!r} (joints: {', '.join(robot.names)})", param_hint="JOINT")
+        i = robot.index[joint]
+        j = robot.joints[i]
+        robot.deactivate()
+
+        def counts_at(mark):
+            if sim:  # the rehearsal moves the simulated horn (at the simulator's true scale)
+                servo = world.servos[joint]
+                servo.actual = servo.actual + (servo.model.counts_per_rev * angle_deg / 360.0 if mark == "B" else 0)
+                robot.clock.sleep_ns(50_000_000)
+            elif not yes:
+                click.prompt(f"move {joint} to mark {mark}, then press Enter", default="", show_default=False)
+            state = robot.read()
+            if not state.responded[i]:
+                raise cal.CalibrationError(f"no reply from {joint}")
+            return float(state.counts[i])
+        a = counts_at("A")
+        b = counts_at("B")
+        cpr, text = cal.scale_from_marks(j, a, b, _m.radians(angle_deg))
+        click.echo(text)
+        new = cal.merge(old, config, counts_per_rad={joint: cpr})
+        _confirm(cal.diff(old, new), yes or sim, header=f"calibration file {path}:")
+        save_calibration(path, new)
+        click.echo(f"wrote {path}")
+
+
 @calibrate.command("verify")
 @config_option
 @sim_option
@@ -160,8 +203,13 @@ def calibrate_direction(config_path, sim, step, yes):
 def calibrate_verify(config_path, sim, as_json):
     """Compare the servos' EEPROM settings and the calibration with the files."""
     from ..robot import calibrate as cal
+    from ..robot.setup import read_settings, wanted_settings
     with _calibration_session(config_path, sim) as (io, config, robot, path, old):
         problems = cal.verify(robot, config, old)
+        for j in robot.joints:  # the settings `servo prepare` writes (voltage limits, return delay, multi-turn)
+            want = wanted_settings(j.model, read_settings(robot.buses[j.bus], j.id, j.model),
+                                   config.safety.battery_cutoff_v)
+            problems += [f"{j.name}: {reg} should be {v} (fix: spiderbot-rt servo prepare)" for reg, v in want.items()]
     if as_json:
         click.echo(json.dumps({"calibration_file": path, "mismatches": problems}, indent=2))
     else:

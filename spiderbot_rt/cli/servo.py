@@ -171,7 +171,7 @@ def servo_scan(port, bus_name, baud_opt, ids, as_json, sim, config_path):
     click.echo(f"{'bus':6s} {'ID':>3}  {'joint':9s} {'baud':>7}  {'model':7s} {'fw':5s} {'order':6s} "
                f"{'pos':>5} {'V':>5} {'C':>3}  errors / problems")
     for r in rows:
-        errs = ", ".join(r["errors"] + r["problems"]) or "-"
+        errs = ", ".join(r["errors"] + r["problems"] + r.get("warnings", [])) or "-"
         v = f"{r['voltage']:.1f}" if r["voltage"] is not None else "-"
         order = {"big-endian (SCS)": "SCS BE", "little-endian (STS)": "STS LE"}.get(r["byte_order"], "?")
         click.echo(f"{str(r['bus'])[:6]:6s} {r['id']:3d}  {r['joint'] or '-':9s} {r['baud']:7d}  {r['model']:7s} "
@@ -254,8 +254,11 @@ def servo_setup(bus_name, sim_fresh, yes, config_path):
             try:
                 with _bus_session(config, rehearsal.url(j.bus) if rehearsal else None, j.bus, None,
                                   sim=bool(rehearsal)) as bus:
-                    r = setup_joint(bus, j, config.buses[j.bus].baud)
+                    r = setup_joint(bus, j, config.buses[j.bus].baud,
+                                    battery_cutoff_v=config.safety.battery_cutoff_v)
                 click.echo(f"  {j.name}: ID {r.old_id} @ {r.old_baud} -> ID {r.new_id} @ {r.baud}, verified")
+                for reg, (old, new) in (r.changes or {}).items():
+                    click.echo(f"    {reg}: {old} -> {new}")
                 done.append(r)
             except SetupError as e:
                 click.echo(f"  {j.name}: {e}", err=True)
@@ -357,3 +360,28 @@ def servo_restore(file, sid, yes, port, bus_name, baud, sim, config_path):
         _confirm([f"  servo {sid} {name}: {cur} -> {new}" for name, cur, new in plan], yes)
         apply_plan(bus, sid, plan)
         click.echo(f"{len(plan)} register(s) restored and read back")
+
+
+@servo.command("prepare")
+@click.option("--yes", is_flag=True, help="write without asking")
+@config_option
+def servo_prepare(yes, config_path):
+    """Every configured servo gets the settings the robot needs: return delay 0, multi-turn feedback
+    off (STS), voltage limits covering the battery (cut-off to a full 2S pack). Torque goes off."""
+    from ..robot.hardware import Robot, RobotError
+    from ..robot.setup import SetupError, prepare_robot
+    config = _load(config_path)
+    if not yes:
+        click.confirm("Torque goes off on every servo and EEPROM settings are written. Continue?", abort=True)
+    robot = Robot(config)
+    try:
+        robot.configure()
+        changes = prepare_robot(robot, config.safety.battery_cutoff_v)
+    except (RobotError, SetupError) as e:
+        click.echo(f"servo prepare: {e}", err=True)
+        sys.exit(2)
+    finally:
+        robot.close()
+    for joint, regs in changes.items():
+        click.echo(f"{joint}: " + ", ".join(f"{r} {a} -> {b}" for r, (a, b) in regs.items()))
+    click.echo(f"{len(changes)} servo(s) changed, {len(config.joints) - len(changes)} already right")

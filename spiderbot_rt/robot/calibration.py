@@ -5,6 +5,7 @@
     joints:
       FL_coxa: {zero: 515, direction: 1}
       FL_femur: {zero: 2048, direction: 1, homing_offset: -12}   # ST3215 may keep its zero in EEPROM
+      ML_coxa: {zero: 512, direction: 1, counts_per_rad: 272.9}  # measured by `calibrate scale`
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ class JointCalibration:
     direction: int = 1
     homing_offset: int | None = None   # written to the ST3215 EEPROM instead of a software zero
     limits: tuple[float, float] | None = None
+    counts_per_rad: float | None = None  # measured (calibrate scale); None: the model's nominal value
 
 
 class CalibrationFileError(ConfigError):
@@ -93,9 +95,12 @@ def load_calibration(path: str, config: Config | None = None) -> dict[str, Joint
                 problems.append(j.error("limits", f"{outside[0]} rad is outside {name}'s physical range "
                                                   f"[{reach[0]:+.2f}, {reach[1]:+.2f}] rad from zero {zero}"))
                 limits = None
+        cpr = attempt(lambda: j.get("counts_per_rad", float, None,
+                                    lambda v: None if math.isfinite(v) and v > 0 else "must be a positive number"))
         attempt(j.finish)
         if zero is not None and direction is not None:
-            out[name] = JointCalibration(zero=zero, direction=direction, homing_offset=homing, limits=limits)
+            out[name] = JointCalibration(zero=zero, direction=direction, homing_offset=homing, limits=limits,
+                                         counts_per_rad=cpr)
     attempt(root.finish)
     if problems:
         raise CalibrationFileError(problems)
@@ -111,6 +116,8 @@ def save_calibration(path: str, cal: dict[str, JointCalibration]) -> None:
             entry["homing_offset"] = int(c.homing_offset)
         if c.limits is not None:
             entry["limits"] = [round(float(c.limits[0]), 4), round(float(c.limits[1]), 4)]
+        if c.counts_per_rad is not None:
+            entry["counts_per_rad"] = round(float(c.counts_per_rad), 2)
         data["joints"][name] = entry
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
@@ -140,7 +147,8 @@ def apply_calibration(config: Config, cal: dict[str, JointCalibration]) -> Confi
             raise ConfigError(config.calibration_file or "calibration", None, f"joints.{name}.zero",
                               f"{c.zero} outside 0..{j.model.position_max}")
         joints[name] = dataclasses.replace(j, zero=c.zero, direction=c.direction,
-                                           limits=c.limits or j.limits)
+                                           limits=c.limits or j.limits,
+                                           counts_per_rad=c.counts_per_rad or j.counts_per_rad)
     return dataclasses.replace(config, joints=joints)
 
 

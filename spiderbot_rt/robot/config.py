@@ -190,6 +190,7 @@ class SimConfig:
     physics_model: str = ""          # MJCF path (relative to the config); "": the packaged Spiderbot model
     physics_joint_map: dict = field(default_factory=dict)  # config joint -> MJCF joint (default: same name)
     physics_imu_site: str = "imu"    # the MJCF site the simulated MPU-6050 is mounted at
+    profile: str = "default"     # default | worst (real-hardware timing and quirks, sim/world.py)
 
 
 @dataclass(frozen=True)
@@ -518,6 +519,7 @@ def _sim(s: Section) -> SimConfig:
         physics_model=s.get("physics_model", str, d.physics_model),
         physics_joint_map=_joint_map(s),
         physics_imu_site=s.get("physics_imu_site", str, d.physics_imu_site),
+        profile=s.get("profile", str, d.profile, _one_of("default", "worst")),
     )
     s.finish()
     return cfg

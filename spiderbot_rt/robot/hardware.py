@@ -7,19 +7,28 @@ two buses are driven in parallel (``clock.parallel``), so a tick's I/O costs the
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..feetech.bus import FeetechBus, GroupRead
 from ..feetech.errors import BusError, FeetechError, ServoTimeout
-from ..feetech.tables import BROADCAST_ID, MODELS_BY_NUMBER, STS
+from ..feetech.scan import RoundTrip, answers, measure_round_trip, probe_family
+from ..feetech.tables import BROADCAST_ID, STS, identify_model
 from ..timebase import Clock, RealClock
 from .config import Config, JointConfig
 
 POSITION_SPEED = ("present_position", "present_speed")
-HEALTH = ("present_load", "present_voltage", "present_temperature")
-HEALTH_EVERY = 5  # ticks between separate health READs on a bus without single-READ servos
+# The health block per family. One READ/SYNC_READ from torque_enable (40) up to the last of these: STS
+# 40..70 (31 bytes, through present_current), SCS 40..63 (24 bytes; the SC15 has no current register).
+HEALTH_STS = ("torque_enable", "present_load", "present_voltage", "present_temperature", "present_current")
+HEALTH_SCS = ("torque_enable", "present_load", "present_voltage", "present_temperature")
+HEALTH = HEALTH_SCS
+STS_CURRENT_A = 0.0065  # present_current unit: 6.5 mA (Feetech STS memory table)
+log = logging.getLogger("spiderbot.robot")
+BOOT_WAIT_S = 1.0  # how long configure() waits for servos still booting after power-up
+HEALTH_EVERY = 5  # every 5th tick the STS servos' SYNC_READ carries their whole health block
 
 
 from ..errors import SpiderbotError
@@ -35,6 +44,9 @@ class JointHealth:
     voltage: float = float("nan")
     temperature: float = float("nan")
     error_bits: int = 0
+    current_a: float = float("nan")   # STS present_current; NaN on the SC15 (no such register)
+    torque_enable: int = -1           # last read-back of register 40 (-1: never read)
+    tick: int = -1                    # Robot.read() count when these values were last refreshed
 
 
 @dataclass
@@ -48,6 +60,9 @@ class RobotState:
     health: dict[str, JointHealth] = field(default_factory=dict)
     io_ns: int = 0
     bus_errors: dict[str, str] = field(default_factory=dict)  # bus name -> why its port failed this tick
+    # per joint: torque_enable as last read back from the servo (carried forward between health reads)
+    torque_enabled: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    tick: int = 0                 # Robot.read() count
 
 
 class Robot:
@@ -67,11 +82,18 @@ class Robot:
         self._velocity = np.zeros(n)
         self._health_cursor: dict[str, int] = {}
         self.health = {name: JointHealth() for name in self.names}
+        self._torque_enabled = np.zeros(n, dtype=bool)
+        self.round_trips: dict[str, RoundTrip] = {}
+        self._bus_errors: dict[str, str] = {}
+        self.identity_warnings: list[str] = []
+        self._tick = 0
         self._by_bus = {b: [(self.index[j.name], j) for j in self.joints if j.bus == b] for b in config.buses}
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def configure(self, verify: bool = True) -> None:
-        """Open every bus; with ``verify``, check each configured servo answers with the right model."""
+    def configure(self, verify: bool = True, measure_rtt: bool = True) -> None:
+        """Open every bus; measure its round-trip time and set the reply allowance from it (p99 plus a
+        margin, at least the configured ``reply_allowance_ms``); with ``verify``, check each configured
+        servo answers and speaks its model's protocol."""
         for name, bc in self.config.buses.items():
             servos = {j.id: j.model for j in self.joints if j.bus == name}
             try:
@@ -80,14 +102,33 @@ class Robot:
             except BusError as e:
                 raise RobotError(f"bus {name}: {e}") from None
             self.buses[name] = bus
+            self._wait_for_boot(bus, list(servos))
+            if servos and measure_rtt:
+                rt = measure_round_trip(bus, list(servos), self.clock, floor_ms=bc.reply_allowance_ms)
+                bus.reply_allowance_s = rt.allowance_ms / 1000.0
+                self.round_trips[name] = rt
         if verify:
             problems = self.verify()
             if problems:
                 raise RobotError("; ".join(problems))
 
+    def _wait_for_boot(self, bus: FeetechBus, ids: list[int], boot_s: float = BOOT_WAIT_S) -> None:
+        """Servos powered up with the board answer nothing until they have booted (about 0.8 s after a
+        REBOOT per Feetech): READ the missing ones until all answer or ``boot_s`` has passed."""
+        deadline = self.clock.now_ns() + int(boot_s * 1e9)
+        missing = list(ids)
+        while missing:
+            missing = [sid for sid in missing if not answers(bus, sid)]
+            if not missing or self.clock.now_ns() >= deadline:
+                return
+            self.clock.sleep_ns(50_000_000)
+
     def verify(self) -> list[str]:
-        """Each configured servo answers with its configured model. Returns the problems found."""
+        """Each configured servo answers and speaks its model's protocol. Returns the problems found
+        (refusals); a known variant or an unknown model number of the right protocol is a warning
+        (``identity_warnings``, logged), since real SCS15 variants report other numbers."""
         problems = []
+        self.identity_warnings = []
         for j in self.joints:
             bus = self.buses[j.bus]
             try:
@@ -95,14 +136,24 @@ class Robot:
             except FeetechError as e:
                 problems.append(f"{j.name} (bus {j.bus}, ID {j.id}, {j.model.name}): no answer ({e})")
                 continue
-            number = int.from_bytes(raw, "big" if j.model.family.big_endian else "little")
-            if number != j.model.model_number:
-                # read in either byte order, so an SC15/ST3215 swap is named as such
-                other = MODELS_BY_NUMBER.get(int.from_bytes(raw, "little")) or \
-                    MODELS_BY_NUMBER.get(int.from_bytes(raw, "big"))
-                seen = f"a {other.name}" if other else f"model number {number}"
-                problems.append(f"{j.name} (bus {j.bus}, ID {j.id}): found {seen}, "
-                                f"expected {j.model.name} ({j.model.model_number})")
+            family = j.model.family
+            number = int.from_bytes(raw, "big" if family.big_endian else "little")
+            model, desc = identify_model(family, number)
+            if model is j.model:
+                if number != j.model.model_number:
+                    self.identity_warnings.append(f"{j.name} (bus {j.bus}, ID {j.id}): {desc}")
+                continue
+            seen = probe_family(bus, j.id)
+            if seen is not family:
+                other, other_desc = identify_model(seen, int.from_bytes(raw, "big" if seen.big_endian else "little"))
+                problems.append(f"{j.name} (bus {j.bus}, ID {j.id}): found a {other.name if other else other_desc}, "
+                                f"expected {j.model.name} ({seen.name.upper()} protocol, not "
+                                f"{family.name.upper()})")
+                continue
+            self.identity_warnings.append(f"{j.name} (bus {j.bus}, ID {j.id}): {desc}, expected "
+                                          f"{j.model.name}: the protocol matches, running it as one")
+        for w in self.identity_warnings:
+            log.warning("servo identity: %s", w)
         return problems
 
     def activate(self, torque_limit: float = 1.0, speed_limit_rad_s: float | None = None,
@@ -225,6 +276,7 @@ class Robot:
         speeds = np.zeros(n)
         self._bus_errors = {}
         results = self.clock.parallel([lambda b=b: self._read_bus(b) for b in self.buses])
+        self._tick += 1
         for bus_name, (group, health) in zip(self.buses, results):
             for i, j in self._by_bus[bus_name]:
                 vals = group.values.get(j.id)
@@ -234,12 +286,16 @@ class Robot:
                 counts[i] = vals["present_position"]
                 speeds[i] = vals["present_speed"]
                 error_bits[i] = group.error_bits.get(j.id, 0)
-            if health is not None:
-                i, vals = health
+            for i, vals in health:
                 h = self.health[self.names[i]]
                 h.load = vals["present_load"] / 1000.0
                 h.voltage = vals["present_voltage"] / 10.0
                 h.temperature = float(vals["present_temperature"])
+                if "present_current" in vals:
+                    h.current_a = vals["present_current"] * STS_CURRENT_A
+                h.torque_enable = int(vals["torque_enable"])
+                h.tick = self._tick
+                self._torque_enabled[i] = h.torque_enable != 0
         for i, j in enumerate(self.joints):
             if responded[i]:
                 self._position[i] = j.to_rad(counts[i])
@@ -249,38 +305,34 @@ class Robot:
         self._last_counts = counts
         t1 = self.clock.now_ns()
         return RobotState(t1, self._position.copy(), self._velocity.copy(), counts, responded, error_bits,
-                          self.health, io_ns=t1 - t0, bus_errors=self._bus_errors)
+                          self.health, io_ns=t1 - t0, bus_errors=self._bus_errors,
+                          torque_enabled=self._torque_enabled.copy(), tick=self._tick)
 
     def _read_bus(self, bus_name: str):
-        """Position and speed of every servo, plus load/voltage/temperature of one servo per tick in
-        turn. A servo read on its own (SCS) carries the health registers in the same READ; on a bus
-        with only SYNC_READ servos the health READ is a separate exchange every HEALTH_EVERY ticks."""
+        """Position and speed of every servo, plus a rotating health read that covers every servo of
+        the bus: each tick one SCS servo's READ is widened to its health block (no extra exchange, only
+        bytes), and every HEALTH_EVERY ticks the STS servos' SYNC_READ is widened to theirs (one block,
+        position through current). Returns (group, [(joint index, health values), ...])."""
         bus = self.buses[bus_name]
         members = self._by_bus[bus_name]
         k = self._health_cursor.get(bus_name, 0)
         self._health_cursor[bus_name] = k + 1
-        i, j = members[k % len(members)] if members else (None, None)
-        extra = {}
-        separate = False
-        if j is not None:
-            if not j.model.family.supports_sync_read:
-                extra = {j.id: HEALTH}
-            else:
-                solo = [m for m in members if not m[1].model.family.supports_sync_read]
-                if solo:  # piggyback on a solo READ of this bus instead
-                    i, j = solo[k % len(solo)]
-                    extra = {j.id: HEALTH}
-                else:
-                    separate = k % HEALTH_EVERY == 0
+        solo = [m for m in members if not m[1].model.family.supports_sync_read]
+        synced = [m for m in members if m[1].model.family.supports_sync_read]
+        extra: dict[int, tuple[str, ...]] = {}
+        if solo:
+            _, j = solo[k % len(solo)]
+            extra[j.id] = HEALTH_SCS
+        if synced and k % HEALTH_EVERY == 0:
+            for _, j in synced:
+                extra[j.id] = HEALTH_STS
         try:
             group = bus.read_group(POSITION_SPEED, extra=extra)
-            if separate and j.id in group.values:
-                group.values[j.id].update(bus.read_group(HEALTH, [j.id]).values.get(j.id, {}))
         except BusError as e:
             group = GroupRead(missing=[m.id for _, m in members])
             self._bus_errors[bus_name] = str(e)
-        vals = group.values.get(j.id) if j is not None else None
-        health = (i, vals) if vals and "present_voltage" in vals else None
+        health = [(i, group.values[j.id]) for i, j in members
+                  if j.id in extra and j.id in group.values]
         return group, health
 
     def counts_for(self, targets_rad: np.ndarray) -> np.ndarray:

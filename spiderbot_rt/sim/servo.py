@@ -70,6 +70,7 @@ class SimServo:
         self.temperature = self.physics.ambient_c
         self.booting_until = 0
         self.torque_on_count = 0   # times torque went from off to on (the world's record, not the host's)
+        self.sts_return_delay = False  # honour register 7 on STS too (the worst-case profile)
         self._pending: tuple[int, bytes] | None = None
         self.drive = None  # physics world: position/velocity come from a joint (see motor_torque)
         self._hold_present()  # the firmware loads goal = present at boot
@@ -120,7 +121,7 @@ class SimServo:
 
     def return_delay_ns(self) -> int:
         # register 7 in 2 us units; documented as not functional on STS, honoured on SCS
-        return 0 if self.family is STS else self.mem[7] * 2000
+        return 0 if self.family is STS and not self.sts_return_delay else self.mem[7] * 2000
 
     # -- motion model ----------------------------------------------------------------------------
     def _offset(self) -> int:
