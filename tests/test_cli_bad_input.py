@@ -98,6 +98,7 @@ CASES = [
     "servo write 1 goal_position xyz", "servo write 1 no_such_register 3 --sim --yes",
     "servo torque maybe", "servo torque off --sim", "servo scan --ids abc", "servo scan --ids 5-999 --sim",
     "servo scan --baud 12345 --sim", "servo set-id 300", "servo set-baud abc", "servo setup --bus nope --yes",
+    "servo prepare --config /nonexistent.yaml --yes",
     "servo monitor --rate 0", "servo dump abc", "servo dump 1 --model sc99 --sim",
     "servo restore {binary} --sim --yes", "servo restore {garbage} --sim --yes", "servo restore {text} --sim --yes",
     "calibrate zero --config {badcal} --sim --yes", "calibrate range --margin -1",

@@ -145,6 +145,7 @@ class ControlLoop:
         self._imu_ns = 0
         self._log_ns = 0
         self._cmd: Command | None = None
+        self._torque_epoch = 0   # Robot.reads when torque last went on or off
         self._last_rs = None   # this tick's robot reading (saves a bus read when torque goes on)
         self._last_refusal: str | None = None
         self._duration_over = False
@@ -191,6 +192,7 @@ class ControlLoop:
 
     def _do(self, action: Action, event: Event, reason: str) -> None:
         if action == Action.TORQUE_OFF:
+            self._torque_epoch = getattr(self.robot, "reads", 0)
             self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
             for p in self.torque_problems:
                 log.error("torque off not verified: %s", p)
@@ -299,6 +301,7 @@ class ControlLoop:
     def _begin_standup(self) -> None:
         s = self.cfg.safety
         state = self._last_rs if self._last_rs is not None else self.robot.read()
+        self._torque_epoch = getattr(self.robot, "reads", 0)
         try:
             self.robot.activate(torque_limit=s.standup_torque_limit, speed_limit_rad_s=s.standup_speed_rad_s,
                                 retries=s.torque_retries, state=state)
@@ -380,13 +383,22 @@ class ControlLoop:
     def _keep_torque_off(self, rs) -> None:
         """Not allowed torque (latched, not yet up): a servo whose read-back says torque is on (it missed
         the broadcast, or something else turned it on) gets torque off again."""
-        on = getattr(rs, "torque_enabled", None)
+        on = self._torque_readback(rs)
         if on is None or not self.robot.buses:
             return
         if np.any(on) and self.state != State.SHUTDOWN:
             names = [n for n, v in zip(self.robot.names, on) if v]
             log.error("torque read back on while %s: %s; torque off again", self.state.value, ", ".join(names))
+            self._torque_epoch = getattr(self.robot, "reads", 0)
             self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+
+    def _torque_readback(self, rs):
+        """The servos' torque_enable as read back, or None when this reading predates the last torque
+        change (a reading from the start of the tick in which torque went on or off says nothing)."""
+        on = getattr(rs, "torque_enabled", None)
+        if on is None or len(on) != len(self.robot.names) or getattr(rs, "tick", 0) <= self._torque_epoch:
+            return None
+        return on
 
     def _handle_command(self, cmd: Command, imu, rs) -> None:
         st = self.state
@@ -489,7 +501,7 @@ class ControlLoop:
                 bits = [b for b in decode_error_bits(int(rs.error_bits[i])) if b in s.fault_bits]
                 if bits:
                     return self.fault(f"servo {self.robot.names[i]} reports {', '.join(bits)}")
-        torque = getattr(rs, "torque_enabled", None)
+        torque = self._torque_readback(rs)
         if torque is not None and self.robot.active and st != State.SHUTDOWN:
             limp = [n for n, on, ok in zip(self.robot.names, torque, rs.responded) if ok and not on]
             if limp:

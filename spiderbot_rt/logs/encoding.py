@@ -160,7 +160,9 @@ class TickEncoder:
             out.append(("/servo_health", {"timestamp": t, "battery_v": num(r.battery_v),
                                           "bus_errors": dict(getattr(js, "bus_errors", None) or {}), "joints": {
                 n: {"load": num(h.load), "voltage": num(h.voltage), "temperature": num(h.temperature),
-                    "error_bits": int(h.error_bits)} for n, h in js.health.items()}}))
+                    "error_bits": int(h.error_bits), "current_a": num(getattr(h, "current_a", float("nan"))),
+                    "torque_enable": int(getattr(h, "torque_enable", -1)), "read_tick": int(getattr(h, "tick", 0))}
+                for n, h in js.health.items()}}))
         return out
 
     def transforms(self, r, t: dict) -> dict:

@@ -111,7 +111,9 @@ SCHEMAS = {
         "bus_errors": {"type": "object", "additionalProperties": STR,
                        "description": "bus name -> why its port failed this tick"},
         "joints": {"type": "object", "additionalProperties": _obj("spiderbot.JointHealth", {
-            "load": OPT_NUM, "voltage": OPT_NUM, "temperature": OPT_NUM, "error_bits": INT})}}),
+            "load": OPT_NUM, "voltage": OPT_NUM, "temperature": OPT_NUM, "error_bits": INT,
+            "current_a": OPT_NUM, "torque_enable": {"type": "integer", "description": "-1: never read"},
+            "read_tick": {"type": "integer", "description": "the robot read that last refreshed this joint"}})}}),
     "/log": LOG,
 }
 PER_TICK = ("/joint_states", "/joint_raw", "/imu", "/command", "/policy", "/targets", "/timing")

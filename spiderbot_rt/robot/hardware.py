@@ -83,6 +83,7 @@ class Robot:
         self._health_cursor: dict[str, int] = {}
         self.health = {name: JointHealth() for name in self.names}
         self._torque_enabled = np.zeros(n, dtype=bool)
+        self._index_by_bus = {b: {j.id: self.index[j.name] for j in self.joints if j.bus == b} for b in config.buses}
         self.round_trips: dict[str, RoundTrip] = {}
         self._bus_errors: dict[str, str] = {}
         self.identity_warnings: list[str] = []
@@ -224,6 +225,11 @@ class Robot:
         self.torque_problems = problems
         return problems
 
+    @property
+    def reads(self) -> int:
+        """How many ``read()`` calls so far (``RobotState.tick`` of the latest)."""
+        return self._tick
+
     def _set_torque(self, on: bool, retries: int) -> list[str]:
         value = 1 if on else 0
         pending: dict[str, dict[int, str]] = {b: {j.id: j.name for _, j in self._by_bus[b]} for b in self.buses}
@@ -249,6 +255,10 @@ class Robot:
                     continue
                 for sid in list(todo):
                     got = seen.values.get(sid, {}).get("torque_enable")
+                    if got is not None:  # a fresh read-back: what read() carries forward from now on
+                        i = self._index_by_bus[bus_name][sid]
+                        self._torque_enabled[i] = got != 0
+                        self.health[self.names[i]].torque_enable = int(got)
                     if got is not None and (got != 0) == on:
                         del todo[sid]
                     elif got is None:

@@ -9,10 +9,10 @@ from dataclasses import dataclass
 
 from ..feetech.bus import FeetechBus
 from ..feetech.scan import Found, scan
+from ..errors import SpiderbotError
 from ..feetech.tables import BAUD_CODES, BAUD_TO_CODE, Model
 
-
-from ..errors import SpiderbotError
+log = logging.getLogger("spiderbot.setup")
 
 
 class SetupError(SpiderbotError):
