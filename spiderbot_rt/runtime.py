@@ -64,6 +64,10 @@ def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path:
     if world is not None:
         config = config.with_ports(world.port_urls())
         imu_bus = world.imu
+    elif config.imu.transport == "sim":
+        # servos on the configured ports (e.g. ``sim-bus`` ptys), the IMU simulated in this process
+        from .sim.world import SimWorld
+        imu_bus = SimWorld(config, clock, register=False).imu
     else:
         from .imu.transports import open_transport
         imu_bus = open_transport(config.imu)

@@ -57,3 +57,21 @@ def bench_log(config_path, seconds, as_json):
     from ..bench import logging as b
     r = b.run(_load(config_path), seconds)
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+
+
+@bench.command("daemon")
+@config_option
+@click.option("--seconds", type=float, default=10.0, help="measuring window per run, once walking")
+@click.option("--rate", "rate_hz", type=float, default=50.0)
+@click.option("--repeat", type=int, default=1, help="runs of each case (3 for min/median/max)")
+@click.option("--no-baseline", is_flag=True, help="skip the scservo_sdk baseline")
+@click.option("--a53-ratio", type=float, default=None, help="CPU time ratio of a Cortex-A53 to this machine "
+              "(tools/cpu_ratio.py measures it; default 7)")
+@click.option("--json", "as_json", is_flag=True)
+def bench_daemon(config_path, seconds, rate_hz, repeat, no_baseline, a53_ratio, as_json):
+    """The whole daemon (the real CLI on sim-bus ptys, teleop and logging on, then off) measured from
+    /proc, next to a naive scservo_sdk program doing the bus work."""
+    from ..bench import daemon as b
+    r = b.run(_load(config_path), seconds, rate_hz, max(1, repeat), not no_baseline,
+              a53_ratio or b.DEFAULT_A53_RATIO)
+    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))

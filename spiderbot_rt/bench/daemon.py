@@ -1,0 +1,359 @@
+"""``spiderbot-rt bench daemon``: what the whole daemon costs, measured from outside, as a user runs it.
+
+The servos are served by ``spiderbot-rt sim-bus`` processes on pseudo-terminals (one per bus, so the
+emulated firmware shares neither the daemon's interpreter nor its CPU accounting); the daemon is the real
+CLI (``spiderbot-rt run``) on a copy of the config whose buses point at those ptys and whose IMU is the
+in-process simulator (``imu.transport: sim``), with teleop on (a client sends commands at 20 Hz) and
+logging on, then off. Everything is read from /proc over a window that starts once the robot walks:
+
+* process CPU (% of one core) and CPU per tick: the sum of every thread's ``schedstat`` run time (ns);
+  "p50" is the median over one-second windows;
+* per-thread CPU (by thread name), voluntary / involuntary context switches per second;
+* peak RSS (``VmHWM``), memory locked or not as the config says;
+* lateness p50/p99 and overruns: the daemon's own summary, printed when it exits.
+
+The baseline is a naive program on Feetech's official SDK (``scservo_sdk``) doing less work on the same
+ptys: per tick, per bus, one SYNC_WRITE of the goal positions per family, a SYNC_READ of position and
+speed for the STS servos, a READ for each SCS servo; no IMU, no policy, no logging, no teleop.
+
+The A53 estimate multiplies this machine's figures by a CPU-speed ratio. The default, 7x, is the middle
+of the 5-9x published for CPython between a desktop/server x86 core and a 1.2-1.5 GHz Cortex-A53
+(e.g. Raspberry Pi 3 pyperformance results); measure it instead with ``tools/cpu_ratio.py`` on both
+machines and pass ``--a53-ratio``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+from .common import machine
+
+DEFAULT_A53_RATIO = 7.0
+SDK_RATE_HZ = 50.0
+
+
+# -- /proc ------------------------------------------------------------------------------------------
+def _read(path: str) -> str:
+    with open(path) as f:
+        return f.read()
+
+
+def proc_snapshot(pid: int) -> dict:
+    """Per thread: name, run time (ns), context switches; per process: RSS, peak RSS, threads."""
+    threads = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        base = f"/proc/{pid}/task/{tid}"
+        try:
+            run_ns = int(_read(f"{base}/schedstat").split()[0])
+            name = _read(f"{base}/comm").strip()
+            status = _read(f"{base}/status")
+        except (OSError, ValueError, IndexError):
+            continue  # the thread ended meanwhile
+        vol = int(re.search(r"^voluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
+        invol = int(re.search(r"^nonvoluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
+        threads[int(tid)] = {"name": name, "run_ns": run_ns, "vol": vol, "invol": invol}
+    status = _read(f"/proc/{pid}/status")
+    kb = lambda key: int(re.search(rf"^{key}:\s+(\d+)", status, re.M).group(1))  # noqa: E731
+    return {"t": time.monotonic(), "threads": threads, "rss_kb": kb("VmRSS"), "hwm_kb": kb("VmHWM"),
+            "locked_kb": kb("VmLck")}
+
+
+def _run_ns(snap: dict) -> int:
+    return sum(t["run_ns"] for t in snap["threads"].values())
+
+
+def proc_delta(a: dict, b: dict, rate_hz: float, seconds_samples: list[float]) -> dict:
+    """The window between two snapshots (threads alive at both ends; a thread that started inside
+    the window counts from zero)."""
+    dt = b["t"] - a["t"]
+    per_thread: dict[str, float] = {}
+    vol = invol = 0
+    for tid, t in b["threads"].items():
+        s = a["threads"].get(tid, {"run_ns": 0, "vol": 0, "invol": 0})
+        name = t["name"]
+        per_thread[name] = per_thread.get(name, 0.0) + (t["run_ns"] - s["run_ns"]) / 1e9 / dt * 100
+        vol += t["vol"] - s["vol"]
+        invol += t["invol"] - s["invol"]
+    cpu_s = (_run_ns(b) - _run_ns(a)) / 1e9
+    period_ms = 1e3 / rate_hz
+    return {
+        "window_s": dt, "cpu_pct": cpu_s / dt * 100, "cpu_ms_per_tick": cpu_s / dt * period_ms,
+        # median over one-second windows: robust to a burst (a log flush, a GC pass)
+        "cpu_ms_per_tick_p50": (float(np.median(seconds_samples)) * period_ms / 100
+                                if seconds_samples else float("nan")),
+        "threads": len(b["threads"]), "thread_cpu_pct": dict(sorted(per_thread.items(), key=lambda x: -x[1])),
+        "voluntary_cs_per_s": vol / dt, "involuntary_cs_per_s": invol / dt,
+        "peak_rss_mb": b["hwm_kb"] / 1024, "rss_mb": b["rss_kb"] / 1024, "locked_mb": b["locked_kb"] / 1024,
+    }
+
+
+def watch(pid: int, seconds: float, rate_hz: float) -> dict:
+    """Snapshot now, once a second, and after ``seconds``; the window's figures."""
+    first = prev = proc_snapshot(pid)
+    per_second = []
+    end = first["t"] + seconds
+    while True:
+        time.sleep(max(0.0, min(1.0, end - time.monotonic())))
+        snap = proc_snapshot(pid)
+        per_second.append((_run_ns(snap) - _run_ns(prev)) / 1e9 / (snap["t"] - prev["t"]) * 100)
+        prev = snap
+        if snap["t"] >= end:
+            break
+    return proc_delta(first, prev, rate_hz, per_second)
+
+
+# -- the pieces ---------------------------------------------------------------------------------------
+def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_port: int) -> str:
+    """A copy of the config for the benchmark: buses on the ptys, the IMU simulated, paths absolute, the
+    overrun fault off (overruns are counted, not faulted on), teleop on a free loopback port."""
+    import yaml
+    raw = yaml.safe_load(_read(config.path))
+    for name, port in ports.items():
+        raw["buses"][name]["port"] = port
+    raw["calibration_file"] = config.resolve(config.calibration_file) if config.calibration_file else ""
+    imu = raw.setdefault("imu", {})
+    imu["transport"] = "sim"
+    if config.imu.calibration_file:
+        imu["calibration_file"] = config.resolve(config.imu.calibration_file)
+    raw.setdefault("policy", {})["file"] = config.resolve(config.policy.file)
+    raw.setdefault("control", {})["rate_hz"] = rate_hz
+    raw.setdefault("safety", {})["overrun_limit"] = 10**9
+    raw.setdefault("teleop", {}).update(enabled=True, bind="", port=teleop_port, key_file="")
+    raw.setdefault("logging", {}).update(enabled=True, dir=os.path.join(workdir, "logs"))
+    path = os.path.join(workdir, "bench-daemon.yaml")
+    with open(path, "w") as f:
+        yaml.safe_dump(raw, f, sort_keys=False)
+    return path
+
+
+def _free_udp_port() -> int:
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Teleop(threading.Thread):
+    """A teleop client at 20 Hz: walk forward."""
+
+    def __init__(self, port: int):
+        super().__init__(daemon=True)
+        from ..teleop.client import Sender
+        self.sender = Sender("127.0.0.1", port, sender="bench")
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.wait(0.05):
+            try:
+                self.sender.send(vx=0.3)
+            except OSError:
+                pass
+
+
+def _parse_summary(text: str) -> dict:
+    out = {}
+    m = re.search(r"final state (\S+) after (\d+) ticks \(([\d.]+) s\), overruns (\d+)", text)
+    if m:
+        out.update(final_state=m.group(1), ticks=int(m.group(2)), overruns=int(m.group(4)))
+    m = re.search(r"lateness p50 ([\d.]+) ms, p99 ([\d.]+) ms", text)
+    if m:
+        out.update(lateness_ms_p50=float(m.group(1)), lateness_ms_p99=float(m.group(2)))
+    return out
+
+
+def run_daemon(config_path: str, seconds: float, rate_hz: float, log: bool, workdir: str,
+               startup_timeout_s: float = 60.0) -> dict:
+    """``spiderbot-rt run`` on the bench config; /proc figures over ``seconds`` once it walks."""
+    cmd = [sys.executable, "-m", "spiderbot_rt.cli", "run", "--config", config_path, "--quiet", "--vx", "0.3",
+           "--log-dir", os.path.join(workdir, "logs")] + ([] if log else ["--no-log"])
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    walking = threading.Event()
+    err_lines: list[str] = []
+
+    def pump():
+        for line in proc.stderr:
+            err_lines.append(line)
+            if "-> RUNNING" in line:
+                walking.set()
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + startup_timeout_s
+        while not walking.wait(0.2):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("the daemon did not start walking: " + "".join(err_lines[-5:]).strip())
+        time.sleep(min(1.0, seconds / 4))  # the first RUNNING ticks load the policy's kernels
+        figures = watch(proc.pid, seconds, rate_hz)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=5)
+    figures.update(_parse_summary(out))
+    figures["exit_code"] = proc.returncode
+    return figures
+
+
+def run_sdk_baseline(ports: dict, config_path: str, seconds: float) -> dict:
+    proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.bench.daemon", "sdk-baseline", config_path,
+                             *[f"{b}={p}" for b, p in ports.items()]],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        if proc.stdout.readline().strip() != "ready":
+            raise RuntimeError("the scservo_sdk baseline did not start: " + proc.stderr.read()[-500:])
+        time.sleep(1.0)
+        figures = watch(proc.pid, seconds, SDK_RATE_HZ)
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
+    return figures
+
+
+def sdk_baseline_main(config_path: str, port_args: list[str]) -> None:
+    """The naive baseline: Feetech's SDK as its examples use it, one thread, both buses in turn."""
+    import scservo_sdk as sdk
+    from ..robot.calibration import load_robot_config
+    from ..feetech.tables import STS
+    config = load_robot_config(config_path)
+    ports = dict(a.split("=", 1) for a in port_args)
+    handlers = {}
+    for bus, path in ports.items():
+        ph = sdk.PortHandler(path)
+        if not ph.openPort() or not ph.setBaudRate(config.buses[bus].baud):
+            raise SystemExit(f"cannot open {path}")
+        handlers[bus] = ph
+    print("ready", flush=True)
+    period = 1.0 / SDK_RATE_HZ
+    nxt = time.monotonic()
+    while True:
+        for bus, ph in handlers.items():
+            joints = config.joints_on(bus)
+            sts = [j for j in joints if j.model.family is STS]
+            scs = [j for j in joints if j.model.family is not STS]
+            for fam_joints, end in ((sts, 0), (scs, 1)):  # the SDK's byte order is per packet handler
+                pk = sdk.PacketHandler(end)
+                gw = sdk.GroupSyncWrite(ph, pk, 42, 2)
+                for j in fam_joints:
+                    gw.addParam(j.id, [sdk.SCS_LOBYTE(j.zero), sdk.SCS_HIBYTE(j.zero)])  # end-aware
+                gw.txPacket()
+            pk = sdk.PacketHandler(0)
+            gr = sdk.GroupSyncRead(ph, pk, 56, 4)
+            for j in sts:
+                gr.addParam(j.id)
+            gr.txRxPacket()
+            for j in sts:
+                gr.getData(j.id, 56, 2)
+            pk = sdk.PacketHandler(1)
+            for j in scs:
+                pk.read4ByteTxRx(ph, j.id, 56)
+        nxt += period
+        time.sleep(max(0.0, nxt - time.monotonic()))
+
+
+# -- the benchmark ------------------------------------------------------------------------------------
+def _stats(values: list[float]) -> dict:
+    v = [x for x in values if x == x]
+    if not v:
+        return {"min": float("nan"), "median": float("nan"), "max": float("nan")}
+    return {"min": min(v), "median": float(np.median(v)), "max": max(v)}
+
+
+SUMMARY_KEYS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_cs_per_s", "involuntary_cs_per_s",
+                "peak_rss_mb", "lateness_ms_p50", "lateness_ms_p99", "overruns", "threads")
+
+
+def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, baseline: bool = True,
+        a53_ratio: float = DEFAULT_A53_RATIO) -> dict:
+    from .loop import PtyBuses
+    out = {"machine": machine(), "load_average_before": os.getloadavg(), "rate_hz": rate_hz,
+           "seconds": seconds, "repeat": repeat, "a53_ratio": a53_ratio}
+    runs: dict[str, list[dict]] = {"logging_on": [], "logging_off": [], "sdk_baseline": []}
+    with tempfile.TemporaryDirectory(prefix="spiderbot-bench-") as workdir:
+        buses = PtyBuses(config.path, list(config.buses))
+        try:
+            if len(buses.ports) != len(config.buses):
+                raise RuntimeError("sim-bus did not serve every bus")
+            path = _daemon_config(config, buses.ports, workdir, rate_hz, _free_udp_port())
+            for _ in range(repeat):
+                for key, log in (("logging_on", True), ("logging_off", False)):
+                    teleop = _Teleop(_port_of(path))
+                    teleop.start()
+                    try:
+                        runs[key].append(run_daemon(path, seconds, rate_hz, log, workdir))
+                    finally:
+                        teleop.stop.set()
+                if baseline:
+                    try:
+                        runs["sdk_baseline"].append(run_sdk_baseline(buses.ports, config.path, seconds))
+                    except (ImportError, RuntimeError) as e:
+                        out["sdk_baseline_error"] = str(e)
+                        baseline = False
+        finally:
+            buses.close()
+    out["load_average_after"] = os.getloadavg()
+    out["runs"] = runs
+    out["summary"] = {k: {f: _stats([r.get(f, float("nan")) for r in v]) for f in SUMMARY_KEYS}
+                      for k, v in runs.items() if v}
+    if runs["sdk_baseline"]:
+        ours = [r["cpu_ms_per_tick"] for r in runs["logging_on"]]
+        sdk = [r["cpu_ms_per_tick"] for r in runs["sdk_baseline"]]
+        out["cpu_over_sdk"] = _stats([a / b for a, b in zip(ours, sdk)])
+    on = out["summary"]["logging_on"]
+    out["a53_estimate_pct_of_core"] = {k: v * a53_ratio for k, v in on["cpu_pct"].items()}
+    return out
+
+
+def _port_of(config_path: str) -> int:
+    import yaml
+    return int(yaml.safe_load(_read(config_path))["teleop"]["port"])
+
+
+def report(r: dict) -> str:
+    s = r["summary"]
+    f = lambda d, fmt: "/".join(fmt.format(d[k]) for k in ("min", "median", "max"))  # noqa: E731
+    lines = [f"bench daemon on {r['machine']}",
+             f"  load average before {r['load_average_before'][0]:.2f}, after {r['load_average_after'][0]:.2f} "
+             f"(other work on this machine shares its cores)",
+             f"  {r['rate_hz']:.0f} Hz, {r['seconds']:.0f} s windows once walking, {r['repeat']} run(s); "
+             "figures min/median/max"]
+    for key, title in (("logging_on", "daemon, logging + teleop on"), ("logging_off", "daemon, logging off"),
+                       ("sdk_baseline", "scservo_sdk baseline (bus work only)")):
+        if key not in s:
+            continue
+        d = s[key]
+        lines.append(f"  {title}:")
+        lines.append(f"    CPU {f(d['cpu_pct'], '{:.1f}')} % of a core; per tick {f(d['cpu_ms_per_tick'], '{:.2f}')} ms "
+                     f"(p50 of 1 s windows {f(d['cpu_ms_per_tick_p50'], '{:.2f}')} ms)")
+        lines.append(f"    context switches/s voluntary {f(d['voluntary_cs_per_s'], '{:.0f}')}, involuntary "
+                     f"{f(d['involuntary_cs_per_s'], '{:.0f}')}; threads {f(d['threads'], '{:.0f}')}; "
+                     f"peak RSS {f(d['peak_rss_mb'], '{:.0f}')} MB")
+        if key != "sdk_baseline":
+            lines.append(f"    lateness p50 {f(d['lateness_ms_p50'], '{:.3f}')} ms, p99 {f(d['lateness_ms_p99'], '{:.3f}')} ms;"
+                         f" overruns {f(d['overruns'], '{:.0f}')}")
+            last = r["runs"][key][-1]
+            lines.append("    per thread (last run, % of a core): " + ", ".join(
+                f"{n} {v:.1f}" for n, v in last["thread_cpu_pct"].items()))
+    if "cpu_over_sdk" in r:
+        lines.append(f"  CPU per tick over the SDK baseline's: {f(r['cpu_over_sdk'], '{:.2f}')}x")
+    elif "sdk_baseline_error" in r:
+        lines.append(f"  no SDK baseline: {r['sdk_baseline_error']}")
+    a = r["a53_estimate_pct_of_core"]
+    lines.append(f"  Cortex-A53 estimate (x{r['a53_ratio']:g}, see tools/cpu_ratio.py): {f(a, '{:.0f}')} % of one core")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 3 and sys.argv[1] == "sdk-baseline":
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+        sdk_baseline_main(sys.argv[2], sys.argv[3:])

@@ -1,0 +1,35 @@
+"""``bench daemon`` runs end to end (sim-bus ptys, the real CLI, the SDK baseline) and reports every
+figure. No timing is asserted: the benchmark reports, the test checks that it can."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+from conftest import CONFIG, REPO
+
+FIELDS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_cs_per_s", "involuntary_cs_per_s",
+          "peak_rss_mb", "threads", "thread_cpu_pct")
+
+
+def test_bench_daemon_reports_every_field():
+    env = dict(os.environ, PYTHONPATH=REPO)
+    p = subprocess.run([sys.executable, "-m", "spiderbot_rt.cli", "bench", "daemon", "--config", CONFIG,
+                        "--seconds", "2", "--json"], capture_output=True, text=True, timeout=180, env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    r = json.loads(p.stdout)
+    for case in ("logging_on", "logging_off", "sdk_baseline"):
+        (run,) = r["runs"][case]
+        for f in FIELDS:
+            assert f in run, (case, f)
+        assert run["cpu_pct"] > 0 and run["peak_rss_mb"] > 0 and run["window_s"] >= 2
+        assert sum(run["thread_cpu_pct"].values()) > 0
+    for case in ("logging_on", "logging_off"):
+        run = r["runs"][case][0]
+        assert run["exit_code"] == 0 and run["final_state"] == "SHUTDOWN"
+        assert math.isfinite(run["lateness_ms_p50"]) and math.isfinite(run["lateness_ms_p99"])
+        assert run["overruns"] >= 0
+    assert r["cpu_over_sdk"]["median"] > 0
+    assert r["a53_estimate_pct_of_core"]["median"] > 0
+    assert r["machine"] and len(r["load_average_before"]) == 3
