@@ -9,6 +9,10 @@ unlock and always re-lock; per-servo statistics. Echoes of the host's own reques
 
 from __future__ import annotations
 
+import os
+import select
+import struct
+import time
 from dataclasses import dataclass, field
 from typing import Iterable
 
@@ -70,6 +74,19 @@ class FeetechBus:
         self.silent_writes: set[int] = set()
         self.bus_stats = BusStats()
         self._timeout: float | None = -1.0
+        # A port with a file descriptor (a USB adapter, a pty) is driven with os.read/os.write and one
+        # poll object: no termios change per timeout, no ioctl per write, no select per write. Other
+        # pyserial-compatible ports (sim://) go through their read/write with port.timeout.
+        self._fd: int | None = None
+        self._poll = None
+        self._stale = False  # a reply may still arrive after a timeout: drain before the next request
+        self._decoders: dict = {}
+        self._plans: dict = {}
+        fd = getattr(port, "fd", None)
+        if isinstance(fd, int) and fd >= 0 and type(port).__module__.startswith("serial."):
+            self._fd = fd
+            self._poll = select.poll()
+            self._poll.register(fd, select.POLLIN)
 
     @classmethod
     def open(cls, url: str, baud: int = 1_000_000, servos: dict[int, Model] | None = None, **kw) -> "FeetechBus":
@@ -114,25 +131,69 @@ class FeetechBus:
     def _set_timeout(self, t: float) -> None:
         # a real port reconfigures termios on every change: only touch it when the value changes
         if t != self._timeout:
-            self.port.timeout = t
+            if self._fd is None:
+                self.port.timeout = t
             self._timeout = t
+
+    def _drain(self) -> None:
+        """Late replies from an earlier timeout, read without waiting."""
+        fd = self._fd
+        while self._poll.poll(0):
+            try:
+                stale = os.read(fd, 4096)
+            except BlockingIOError:
+                break
+            if not stale:
+                break
+            self.bus_stats.garbage_bytes += len(stale)
 
     def _send(self, packet: bytes) -> None:
         try:
-            if self.port.in_waiting:
-                stale = self.port.read(self.port.in_waiting)  # late replies from an earlier timeout
-                self.bus_stats.garbage_bytes += len(stale)
-            self.port.write(packet)
+            if self._fd is None:
+                if self.port.in_waiting:
+                    stale = self.port.read(self.port.in_waiting)  # late replies from an earlier timeout
+                    self.bus_stats.garbage_bytes += len(stale)
+                self.port.write(packet)
+            else:
+                if self._stale:
+                    self._drain()
+                    self._stale = False
+                n = os.write(self._fd, packet)
+                if n < len(packet):  # the kernel buffer is full: let pyserial wait for room
+                    self.port.write(packet[n:])
         except (serial.SerialException, OSError) as e:
             raise BusError(f"bus {self.name}: write failed: {e}", sent=packet) from None
         self.bus_stats.bytes_sent += len(packet)
 
     def _read(self, n: int) -> bytes:
+        """Up to ``n`` bytes within the current timeout (fewer on a timeout)."""
         try:
-            data = self.port.read(n)
+            if self._fd is None:
+                data = self.port.read(n)
+            else:
+                data = self._read_fd(n, self._timeout)
         except (serial.SerialException, OSError) as e:
             raise BusError(f"bus {self.name}: read failed: {e}") from None
         self.bus_stats.bytes_received += len(data)
+        if len(data) < n:
+            self._stale = True
+        return data
+
+    def _read_fd(self, n: int, timeout: float) -> bytes:
+        fd, poll = self._fd, self._poll
+        data = b""
+        deadline = time.monotonic() + timeout
+        while len(data) < n:
+            left = deadline - time.monotonic()
+            if left <= 0 or not poll.poll(int(left * 1000.0) + 1):  # ms, rounded up
+                break
+            try:
+                chunk = os.read(fd, n - len(data))
+            except BlockingIOError:
+                continue
+            if not chunk:
+                raise OSError("port closed")
+            data += chunk
         return data
 
     def _exchange(self, packet: bytes, expected: dict[int, int]) -> tuple[dict[int, protocol.Frame], set[int]]:
@@ -333,43 +394,86 @@ class FeetechBus:
         individually (bounded), the good replies kept. ``extra`` widens the read of given IDs by more
         registers (for a servo read on its own this costs only the extra bytes, no extra round trip).
         """
-        names = list(names)
-        ids = list(self.servos) if ids is None else list(ids)
-        extra = extra or {}
+        key = (tuple(names), None if ids is None else tuple(ids),
+               tuple((k, tuple(v)) for k, v in extra.items()) if extra else ())
+        # the configured servos can change (an ID change moves one): part of the key
+        servos = tuple((sid, id(m)) for sid, m in self.servos.items())
+        plans = self._plans.get((key, servos))
+        if plans is None:
+            if len(self._plans) > 64:
+                self._plans.clear()
+            plans = self._plans[(key, servos)] = self._plan(*key)
         result = GroupRead()
-        plans: dict[tuple[bool, int, int], list[int]] = {}
-        layouts: dict[int, list[Register]] = {}
-        for sid in ids:
-            model = self.model(sid)
-            wanted = names + [n for n in extra.get(sid, ()) if n not in names]
-            regs = [model.family.register(n) for n in wanted]
-            start = min(r.address for r in regs)
-            length = max(r.address + r.size for r in regs) - start
-            layouts[sid] = regs
-            plans.setdefault((model.family.supports_sync_read, start, length), []).append(sid)
-        for (sync, start, length), group in plans.items():
+        values, error_bits, missing = result.values, result.error_bits, result.missing
+        for (sync, start, length), group in plans:
             if sync:
-                got = self._sync_read(start, length, group)
+                got = self._sync_read(start, length, [sid for sid, _ in group])
             else:
                 got = {}
-                for sid in group:
+                for sid, _ in group:
                     try:
                         got[sid] = self._transaction(sid, protocol.read(sid, start, length), length)
                     except ServoTimeout:
                         pass
-            for sid in group:
+            for sid, decode in group:
                 frame = got.get(sid)
                 if frame is None:
-                    result.missing.append(sid)
+                    missing.append(sid)
                     continue
-                big = self.servos[sid].family.big_endian
-                vals = {}
-                for reg in layouts[sid]:
-                    off = reg.address - start
-                    vals[reg.name] = decode_register(reg, big, frame.params[off:off + reg.size])
-                result.values[sid] = vals
-                result.error_bits[sid] = frame.code
+                values[sid] = decode(frame.params)
+                error_bits[sid] = frame.code
         return result
+
+    def _plan(self, names: tuple, ids: tuple | None, extra: tuple):
+        """Which exchanges a grouped read needs, and a decoder per servo: [((sync, start, length),
+        [(id, decode)])]. Cached per distinct request: the tick asks the same few things every time."""
+        ids = list(self.servos) if ids is None else list(ids)
+        extra = dict(extra)
+        plans: dict[tuple[bool, int, int], list] = {}
+        for sid in ids:
+            model = self.model(sid)
+            wanted = list(names) + [n for n in extra.get(sid, ()) if n not in names]
+            regs = [model.family.register(n) for n in wanted]
+            start = min(r.address for r in regs)
+            length = max(r.address + r.size for r in regs) - start
+            plans.setdefault((model.family.supports_sync_read, start, length), []).append(
+                (sid, self._decoder(regs, model.family.big_endian, start, length)))
+        return list(plans.items())
+
+    def _decoder(self, regs: list[Register], big_endian: bool, start: int, length: int):
+        """One struct unpack of the reply's data into {register name: value}, sign-magnitude applied."""
+        key = (tuple(r.name for r in regs), big_endian, start, length)
+        fn = self._decoders.get(key)
+        if fn is not None:
+            return fn
+        codes = {1: "B", 2: "H", 4: "I"}
+        if any(r.size not in codes for r in regs) or len({r.address for r in regs}) != len(regs):
+            def fn(params, regs=regs, big=big_endian):  # an unusual layout: the general decoder
+                return {r.name: decode_register(r, big, params[r.address - start:r.address - start + r.size])
+                        for r in regs}
+        else:
+            order = sorted(regs, key=lambda r: r.address)
+            fmt, pos = ">" if big_endian else "<", start
+            for r in order:
+                fmt += "x" * (r.address - pos) + codes[r.size]
+                pos = r.address + r.size
+            fmt += "x" * (start + length - pos)
+            unpack = struct.Struct(fmt).unpack
+            names = tuple(r.name for r in order)
+            signed = [(i, (1 << r.sign_bit) - 1, 1 << r.sign_bit) for i, r in enumerate(order)
+                      if r.sign_bit is not None]
+
+            def fn(params, unpack=unpack, names=names, signed=signed):
+                raw = unpack(params)
+                if not signed:
+                    return dict(zip(names, raw))
+                raw = list(raw)
+                for i, mag, sign in signed:
+                    v = raw[i]
+                    raw[i] = -(v & mag) if v & sign else v & mag
+                return dict(zip(names, raw))
+        self._decoders[key] = fn
+        return fn
 
     def _sync_read(self, start: int, length: int, ids: list[int]) -> dict[int, protocol.Frame]:
         got: dict[int, protocol.Frame] = {}
