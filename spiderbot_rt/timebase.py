@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence, TypeVar
 
 T = TypeVar("T")
@@ -47,11 +46,62 @@ class Clock:
         raise NotImplementedError
 
 
+def name_os_thread(name: str) -> None:
+    """Give the calling thread its name in the kernel too (``/proc/PID/task/TID/comm``, top -H, perf),
+    so per-thread CPU can be told apart from outside. Linux only; a no-op elsewhere."""
+    try:
+        with open(f"/proc/self/task/{threading.get_native_id()}/comm", "w") as f:
+            f.write(name[:15])
+    except OSError:
+        pass
+
+
+class _Branch(threading.Thread):
+    """A persistent worker for ``RealClock.parallel``: one function at a time, handed over through two
+    locks used as semaphores (C-level acquire/release, no Future, no queue, no Condition)."""
+
+    def __init__(self, name: str, idle: list):
+        super().__init__(name=name, daemon=True)
+        self._idle = idle
+        self._go = threading.Lock()
+        self._go.acquire()
+        self._done = threading.Lock()
+        self._done.acquire()
+        self._fn = None
+        self._result = None
+        self._error: BaseException | None = None
+        self.start()
+
+    def run(self) -> None:
+        name_os_thread(self.name)
+        while True:
+            self._go.acquire()
+            try:
+                self._result, self._error = self._fn(), None
+            except BaseException as e:  # re-raised on the calling thread
+                self._result, self._error = None, e
+            self._fn = None
+            self._done.release()
+
+    def submit(self, fn) -> None:
+        self._fn = fn
+        self._go.release()
+
+    def result(self):
+        self._done.acquire()
+        self._idle.append(self)  # list.append/pop are atomic under the GIL
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+        return self._result
+
+
 class RealClock(Clock):
     """CLOCK_MONOTONIC. ``time.sleep`` uses clock_nanosleep with an absolute deadline on Linux."""
 
     def __init__(self) -> None:
-        self._pool: ThreadPoolExecutor | None = None
+        self._idle: list[_Branch] = []
+        self._count = 0
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
@@ -61,15 +111,34 @@ class RealClock(Clock):
         if dt > 0:
             time.sleep(dt / NS_PER_S)
 
+    def _branch(self) -> _Branch:
+        try:
+            return self._idle.pop()
+        except IndexError:
+            self._count += 1
+            return _Branch(f"bus-io-{self._count}", self._idle)
+
     def parallel(self, fns: Sequence[Callable[[], T]]) -> list[T]:
         if len(fns) <= 1:
             return [fn() for fn in fns]
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="bus-io")
-        # The first branch runs on the calling thread: one thread hand-off per tick instead of two.
-        futures = [self._pool.submit(fn) for fn in fns[1:]]
-        first = fns[0]()
-        return [first] + [f.result() for f in futures]
+        # The first branch runs on the calling thread: one hand-off per extra branch. Workers persist
+        # (as many as the deepest nesting needs, three for the loop) and are reused, never re-created.
+        workers = [self._branch() for _ in fns[1:]]
+        for w, fn in zip(workers, fns[1:]):
+            w.submit(fn)
+        try:
+            first = fns[0]()
+        finally:
+            rest = []
+            error = None
+            for w in workers:  # always collect every branch, so none is left running or lost
+                try:
+                    rest.append(w.result())
+                except BaseException as e:
+                    error = error or e
+        if error is not None:
+            raise error
+        return [first] + rest
 
 
 class SimClock(Clock):

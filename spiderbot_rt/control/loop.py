@@ -398,16 +398,43 @@ def setup_realtime(priority: int, cpus: tuple[int, ...], lock_memory: bool) -> l
         except (OSError, AttributeError) as e:
             warnings.append(f"CPU affinity {list(cpus)} not set ({e})")
     if lock_memory:
-        try:
-            import ctypes
-            libc = ctypes.CDLL(None, use_errno=True)
-            if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
-                warnings.append(f"mlockall failed ({os.strerror(ctypes.get_errno())}); raise LimitMEMLOCK")
-        except (OSError, AttributeError) as e:
-            warnings.append(f"mlockall unavailable ({e})")
+        warnings += _lock_memory()
+    for t in threading.enumerate():  # names in the kernel too: per-thread CPU from /proc, top -H
+        if t.native_id is not None and t is not threading.main_thread():
+            try:
+                with open(f"/proc/self/task/{t.native_id}/comm", "w") as f:
+                    f.write(t.name[:15])
+            except OSError:
+                pass
     gc.collect()
     gc.freeze()
     return warnings
+
+
+def _lock_memory() -> list[str]:
+    """mlockall without locking what is only reserved. MCL_ONFAULT (Linux 4.4) locks each page when it
+    is first touched instead of populating every mapping at once: the shared libraries' unused code,
+    8 MB thread stacks and 64 MB malloc arena reservations would otherwise all become resident (about
+    300 MB instead of 80). What the loop touches in its first ticks stays resident from then on. Thread
+    stacks for threads started later are 1 MB, malloc arenas at most two."""
+    import ctypes
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+    except OSError as e:
+        return [f"mlockall unavailable ({e})"]
+    threading.stack_size(1 << 20)
+    try:
+        libc.mallopt(-8, 2)  # M_ARENA_MAX (glibc); elsewhere the symbol is missing: AttributeError
+    except AttributeError:
+        pass
+    try:
+        if libc.mlockall(1 | 2 | 4) == 0:  # MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT
+            return []
+        if ctypes.get_errno() == 22 and libc.mlockall(3) == 0:  # EINVAL: a kernel without MCL_ONFAULT
+            return ["mlockall without MCL_ONFAULT (kernel < 4.4): every mapping is resident"]
+    except AttributeError as e:
+        return [f"mlockall unavailable ({e})"]
+    return [f"mlockall failed ({os.strerror(ctypes.get_errno())}); raise LimitMEMLOCK"]
 
 
 def install_signal_handlers(loop: ControlLoop) -> None:
