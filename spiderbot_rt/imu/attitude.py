@@ -12,52 +12,83 @@ import numpy as np
 
 
 class MahonyFilter:
+    """The state is kept in plain floats: on 3- and 4-element vectors every numpy call costs more than
+    the arithmetic it does (about 1 us each on x86, several on a Cortex-A53), and the filter runs once
+    per IMU sample. ``q`` and ``integral`` read and write as numpy arrays for callers."""
+
     def __init__(self, kp: float = 1.0, ki: float = 0.05):
         self.kp, self.ki = kp, ki
-        self.q = np.array([1.0, 0.0, 0.0, 0.0])
-        self.integral = np.zeros(3)
+        self._q = (1.0, 0.0, 0.0, 0.0)
+        self._i = (0.0, 0.0, 0.0)
         self.initialised = False
 
-    def reset_from_accel(self, accel: np.ndarray) -> None:
+    @property
+    def q(self) -> np.ndarray:
+        return np.array(self._q)
+
+    @q.setter
+    def q(self, value) -> None:
+        w, x, y, z = (float(v) for v in value)
+        self._q = (w, x, y, z)
+
+    @property
+    def integral(self) -> np.ndarray:
+        return np.array(self._i)
+
+    @integral.setter
+    def integral(self, value) -> None:
+        a, b, c = (float(v) for v in value)
+        self._i = (a, b, c)
+
+    def reset_from_accel(self, accel) -> None:
         """Start from the attitude the accelerometer implies (roll and pitch; yaw 0)."""
-        ax, ay, az = accel / (np.linalg.norm(accel) or 1.0)
+        ax, ay, az = (float(v) for v in accel)
+        n = math.sqrt(ax * ax + ay * ay + az * az) or 1.0
+        ax, ay, az = ax / n, ay / n, az / n
         roll = math.atan2(ay, az)
         pitch = math.atan2(-ax, math.hypot(ay, az))
         cr, sr = math.cos(roll / 2), math.sin(roll / 2)
         cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-        self.q = np.array([cr * cp, sr * cp, cr * sp, -sr * sp])
-        self.integral[:] = 0.0
+        self._q = (cr * cp, sr * cp, cr * sp, -sr * sp)
+        self._i = (0.0, 0.0, 0.0)
         self.initialised = True
 
-    def update(self, gyro: np.ndarray, accel: np.ndarray, dt: float) -> None:
-        """One sample: gyro in rad/s, accel (specific force) in any unit, both in the body frame."""
+    def update(self, gyro, accel, dt: float) -> None:
+        """One sample: gyro in rad/s, accel (specific force) in any unit, both in the body frame
+        (any 3-sequence: a tuple of floats is cheapest)."""
         if not self.initialised:
             self.reset_from_accel(accel)
-        w, x, y, z = self.q
-        norm = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
-        omega = gyro
+        w, x, y, z = self._q
+        gx, gy, gz = float(gyro[0]), float(gyro[1]), float(gyro[2])
+        ax, ay, az = float(accel[0]), float(accel[1]), float(accel[2])
+        norm = math.sqrt(ax * ax + ay * ay + az * az)
         if norm > 1e-6:
-            a = accel / norm
+            ax, ay, az = ax / norm, ay / norm, az / norm
             # the "up" direction predicted by the current attitude, in the body frame
             vx = 2 * (x * z - w * y)
             vy = 2 * (w * x + y * z)
             vz = w * w - x * x - y * y + z * z
-            e = np.array([a[1] * vz - a[2] * vy, a[2] * vx - a[0] * vz, a[0] * vy - a[1] * vx])
+            ex, ey, ez = ay * vz - az * vy, az * vx - ax * vz, ax * vy - ay * vx
+            ix, iy, iz = self._i
             if self.ki > 0:
-                self.integral += self.ki * e * dt
-            omega = gyro + self.kp * e + self.integral
-        gx, gy, gz = omega * (0.5 * dt)
-        q = np.array([w - x * gx - y * gy - z * gz,
-                      x + w * gx + y * gz - z * gy,
-                      y + w * gy - x * gz + z * gx,
-                      z + w * gz + x * gy - y * gx])
-        self.q = q / np.linalg.norm(q)
+                k = self.ki * dt
+                ix, iy, iz = ix + k * ex, iy + k * ey, iz + k * ez
+                self._i = (ix, iy, iz)
+            kp = self.kp
+            gx, gy, gz = gx + kp * ex + ix, gy + kp * ey + iy, gz + kp * ez + iz
+        h = 0.5 * dt
+        gx, gy, gz = gx * h, gy * h, gz * h
+        qw = w - x * gx - y * gy - z * gz
+        qx = x + w * gx + y * gz - z * gy
+        qy = y + w * gy - x * gz + z * gx
+        qz = z + w * gz + x * gy - y * gx
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        self._q = (qw / n, qx / n, qy / n, qz / n)
 
     def projected_gravity(self) -> np.ndarray:
-        w, x, y, z = self.q
-        up = np.array([2 * (x * z - w * y), 2 * (w * x + y * z), w * w - x * x - y * y + z * z])
-        return -up
+        w, x, y, z = self._q
+        return np.array([-2 * (x * z - w * y), -2 * (w * x + y * z), -(w * w - x * x - y * y + z * z)])
 
     def tilt_deg(self) -> float:
-        g = self.projected_gravity()
-        return math.degrees(math.acos(max(-1.0, min(1.0, -g[2]))))
+        w, x, y, z = self._q
+        return math.degrees(math.acos(max(-1.0, min(1.0, w * w - x * x - y * y + z * z))))

@@ -25,6 +25,7 @@ FROZEN_FRAMES = 8           # identical consecutive frames before the data count
 MAX_CONSECUTIVE_ERRORS = 3  # I2C errors in a row before the IMU is unhealthy and re-initialised
 MAX_REINITS = 5             # bounded re-initialisation attempts before giving up
 HEALTH_CHECK_NS = 1_000_000_000
+_FRAME = struct.Struct(">6h")  # one FIFO frame: accel x y z, gyro x y z, big-endian
 
 
 class ImuError(Exception):
@@ -149,12 +150,30 @@ class MPU6050:
         self.health.reason = "ok"
 
     # -- samples ------------------------------------------------------------------------------------
-    def _convert(self, words) -> tuple[np.ndarray, np.ndarray]:
+    def _constants(self) -> tuple:
+        """The conversion's constants as plain floats, taken once per read (calibration may change
+        them between reads): per-sample math on floats beats numpy on 3-vectors several times over."""
+        return (tuple(tuple(r) for r in self.mounting.tolist()), self.gyro_scale, self.accel_scale,
+                tuple(np.asarray(self.cal.accel_offset, dtype=float).tolist()),
+                tuple(np.asarray(self.cal.accel_scale, dtype=float).tolist()),
+                tuple(np.asarray(self.cal.gyro_bias, dtype=float).tolist()))
+
+    @staticmethod
+    def _convert_floats(words, c) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Raw words -> (gyro rad/s, accel m/s^2) in the body frame, as float tuples."""
         ax, ay, az, gx, gy, gz = words
-        acc_s = np.array((ax, ay, az), dtype=float) * self.accel_scale
-        acc_s = (acc_s - self.cal.accel_offset) * self.cal.accel_scale
-        gyr_s = np.array((gx, gy, gz), dtype=float) * self.gyro_scale
-        return self.mounting @ gyr_s - self.cal.gyro_bias, self.mounting @ acc_s
+        (m0, m1, m2), gs, as_, (ox, oy, oz), (sx, sy, sz), (bx, by, bz) = c
+        ax, ay, az = (ax * as_ - ox) * sx, (ay * as_ - oy) * sy, (az * as_ - oz) * sz
+        gx, gy, gz = gx * gs, gy * gs, gz * gs
+        gyro = (m0[0] * gx + m0[1] * gy + m0[2] * gz - bx, m1[0] * gx + m1[1] * gy + m1[2] * gz - by,
+                m2[0] * gx + m2[1] * gy + m2[2] * gz - bz)
+        accel = (m0[0] * ax + m0[1] * ay + m0[2] * az, m1[0] * ax + m1[1] * ay + m1[2] * az,
+                 m2[0] * ax + m2[1] * ay + m2[2] * az)
+        return gyro, accel
+
+    def _convert(self, words) -> tuple[np.ndarray, np.ndarray]:
+        gyro, accel = self._convert_floats(words, self._constants())
+        return np.array(gyro), np.array(accel)
 
     def _frame_checks(self, raw: bytes) -> str | None:
         if raw == b"\x00" * len(raw):
@@ -221,12 +240,15 @@ class MPU6050:
             else:
                 raw = self._burst()
                 frames = [raw[:6] + raw[8:14]]
-            for raw in frames:
-                problem = self._frame_checks(raw) or problem
-                gyro, accel = self._convert(struct.unpack(">6h", raw))
-                self.filter.update(gyro, accel, self.dt)
-                self._gyro, self._accel = gyro, accel
-                consumed += 1
+            if frames:
+                c = self._constants()
+                update, convert, unpack, dt = self.filter.update, self._convert_floats, _FRAME.unpack, self.dt
+                for raw in frames:
+                    problem = self._frame_checks(raw) or problem
+                    gyro, accel = convert(unpack(raw), c)
+                    update(gyro, accel, dt)
+                    consumed += 1
+                self._gyro, self._accel = np.array(gyro), np.array(accel)
             h.consecutive_errors = 0
         except OSError as e:
             h.i2c_errors += 1
