@@ -208,6 +208,10 @@ class FeetechBus:
         want = sum(sizes.values())
         self._set_timeout(self.timeout_for(len(packet), want))
         chunk = self._read(want)
+        if len(chunk) == want and not chunk.startswith(packet[:want]):  # an echo shares the checksum rule
+            frames = self._split(chunk, expected)
+            if frames is not None:
+                return frames, set()
         buf = bytearray(chunk)
         frames: dict[int, protocol.Frame] = {}
         corrupt: set[int] = set()
@@ -240,6 +244,22 @@ class FeetechBus:
             chunk = self._read(owed)
             buf += chunk
         return frames, corrupt - set(frames)
+
+    @staticmethod
+    def _split(data: bytes, expected: dict[int, int]) -> dict[int, protocol.Frame] | None:
+        """The usual reply, cut without searching: exactly the expected frames, in request order, each
+        checksum good. None for anything else (an echo, noise, a missing or corrupted frame): the
+        general parser then resynchronises."""
+        frames = {}
+        pos = 0
+        for sid, n in expected.items():
+            end = pos + STATUS_OVERHEAD + n
+            if data[pos] != 0xFF or data[pos + 1] != 0xFF or data[pos + 2] != sid or data[pos + 3] != n + 2 \
+                    or (~sum(data[pos + 2:end - 1])) & 0xFF != data[end - 1]:
+                return None
+            frames[sid] = protocol.Frame(sid, data[pos + 4], data[pos + 5:end - 1], data[pos:end])
+            pos = end
+        return frames
 
     def _account(self, servo_id: int, frame: protocol.Frame | None, corrupt: bool, retry: bool) -> None:
         s = self.stat(servo_id)
