@@ -112,7 +112,7 @@ def watch(pid: int, seconds: float, rate_hz: float) -> dict:
 
 
 # -- the pieces ---------------------------------------------------------------------------------------
-def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_port: int) -> str:
+def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_port: int, fifo: int = 0) -> str:
     """A copy of the config for the benchmark: buses on the ptys, the IMU simulated, paths absolute, the
     overrun fault off (overruns are counted, not faulted on), teleop on a free loopback port."""
     import yaml
@@ -125,7 +125,7 @@ def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_por
     if config.imu.calibration_file:
         imu["calibration_file"] = config.resolve(config.imu.calibration_file)
     raw.setdefault("policy", {})["file"] = config.resolve(config.policy.file)
-    raw.setdefault("control", {})["rate_hz"] = rate_hz
+    raw.setdefault("control", {}).update(rate_hz=rate_hz, realtime_priority=max(0, fifo))
     raw.setdefault("safety", {})["overrun_limit"] = 10**9
     raw.setdefault("teleop", {}).update(enabled=True, bind="", port=teleop_port, key_file="")
     raw.setdefault("logging", {}).update(enabled=True, dir=os.path.join(workdir, "logs"))
@@ -205,10 +205,12 @@ def run_daemon(config_path: str, seconds: float, rate_hz: float, log: bool, work
     return figures
 
 
-def run_sdk_baseline(ports: dict, config_path: str, seconds: float) -> dict:
+def run_sdk_baseline(ports: dict, config_path: str, seconds: float, fifo: int = 0) -> dict:
+    from .loop import set_fifo
     proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.bench.daemon", "sdk-baseline", config_path,
                              *[f"{b}={p}" for b, p in ports.items()]],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=(lambda: set_fifo(fifo)) if fifo > 0 else None)
     try:
         if proc.stdout.readline().strip() != "ready":
             raise RuntimeError("the scservo_sdk baseline did not start: " + proc.stderr.read()[-500:])
@@ -274,28 +276,35 @@ SUMMARY_KEYS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_
 
 
 def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, baseline: bool = True,
-        a53_ratio: float = DEFAULT_A53_RATIO) -> dict:
+        a53_ratio: float = DEFAULT_A53_RATIO, fifo: int = 0) -> dict:
     from .loop import PtyBuses
     out = {"machine": machine(), "load_average_before": os.getloadavg(), "rate_hz": rate_hz,
-           "seconds": seconds, "repeat": repeat, "a53_ratio": a53_ratio}
+           "seconds": seconds, "repeat": repeat, "a53_ratio": a53_ratio, "sched_fifo": max(0, fifo),
+           "failed_starts": []}
     runs: dict[str, list[dict]] = {"logging_on": [], "logging_off": [], "sdk_baseline": []}
     with tempfile.TemporaryDirectory(prefix="spiderbot-bench-") as workdir:
-        buses = PtyBuses(config.path, list(config.buses))
+        buses = PtyBuses(config.path, list(config.buses), fifo + 10 if fifo > 0 else 0)
         try:
             if len(buses.ports) != len(config.buses):
                 raise RuntimeError("sim-bus did not serve every bus")
-            path = _daemon_config(config, buses.ports, workdir, rate_hz, _free_udp_port())
+            path = _daemon_config(config, buses.ports, workdir, rate_hz, _free_udp_port(), fifo)
             for _ in range(repeat):
                 for key, log in (("logging_on", True), ("logging_off", False)):
-                    teleop = _Teleop(_port_of(path))
-                    teleop.start()
-                    try:
-                        runs[key].append(run_daemon(path, seconds, rate_hz, log, workdir))
-                    finally:
-                        teleop.stop.set()
+                    for attempt in range(2):  # a loaded machine can make start-up fail: once more, counted
+                        teleop = _Teleop(_port_of(path))
+                        teleop.start()
+                        try:
+                            runs[key].append(run_daemon(path, seconds, rate_hz, log, workdir))
+                            break
+                        except RuntimeError as e:
+                            out["failed_starts"].append(str(e)[-300:])
+                            if attempt:
+                                raise
+                        finally:
+                            teleop.stop.set()
                 if baseline:
                     try:
-                        runs["sdk_baseline"].append(run_sdk_baseline(buses.ports, config.path, seconds))
+                        runs["sdk_baseline"].append(run_sdk_baseline(buses.ports, config.path, seconds, fifo))
                     except (ImportError, RuntimeError) as e:
                         out["sdk_baseline_error"] = str(e)
                         baseline = False
@@ -326,7 +335,10 @@ def report(r: dict) -> str:
              f"  load average before {r['load_average_before'][0]:.2f}, after {r['load_average_after'][0]:.2f} "
              f"(other work on this machine shares its cores)",
              f"  {r['rate_hz']:.0f} Hz, {r['seconds']:.0f} s windows once walking, {r['repeat']} run(s); "
-             "figures min/median/max"]
+             "figures min/median/max; " + (f"SCHED_FIFO {r['sched_fifo']} (emulators +10)" if r["sched_fifo"]
+                                           else "SCHED_OTHER")]
+    if r["failed_starts"]:
+        lines.append(f"  {len(r['failed_starts'])} start(s) failed and were retried: {r['failed_starts'][-1]}")
     for key, title in (("logging_on", "daemon, logging + teleop on"), ("logging_off", "daemon, logging off"),
                        ("sdk_baseline", "scservo_sdk baseline (bus work only)")):
         if key not in s:

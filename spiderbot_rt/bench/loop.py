@@ -1,15 +1,20 @@
 """``spiderbot-rt bench loop``: the control loop on the simulated robot.
 
 1. CPU per tick by phase on the simulated clock (no waits at all), the emulator's CPU subtracted.
-2. Lateness p50/p99 at 50 Hz in real time with realistic bus timing.
-3. The highest rate the loop sustains in real time, next to the limit the bus timing model allows
-   for the configured wiring (the SCS servos' single READs and the USB round trips set it).
-4. Test time of a 60 s run on the simulated clock.
+2. Lateness p50/p99 at 50 Hz in real time, the servos served by ``sim-bus`` processes on ptys (real
+   file descriptors, real wake-ups; ``--in-process`` for sim:// ports instead).
+3. The highest rate the loop sustains in real time (at most 0.5 % overruns, measured, 50 and 100 Hz
+   always among the rates tried), next to the limit the bus timing model allows for the configured
+   wiring (the SCS servos' single READs and the USB round trips set it).
+4. What the model alone predicts (its I/O time plus the CPU p99): an estimate, reported as one, never
+   as a sustained rate.
+5. Test time of a 60 s run on the simulated clock.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import numpy as np
@@ -109,19 +114,31 @@ def _cpu_by_phase(config, seconds: float) -> dict:
             "phase_cpu_ms_p50": {p: pct(v, 50) / 1e6 for p, v in phases.items()}}
 
 
+def set_fifo(priority: int) -> bool:
+    """SCHED_FIFO for the calling thread (and what it starts later); False where not permitted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 class PtyBuses:
     """The simulated servo buses in separate processes (``spiderbot-rt sim-bus --bus NAME``, one per
     bus) on pseudo-terminals, so that in real time the emulators share neither the daemon's interpreter
     lock nor each other's, as real servos don't. The daemon drives real file descriptors via pyserial."""
 
-    def __init__(self, config_path: str, buses):
+    def __init__(self, config_path: str, buses, fifo_priority: int = 0):
+        """``fifo_priority`` > 0 runs the emulators SCHED_FIFO (where permitted): servos answer in
+        hardware time, not when a loaded machine gets round to scheduling them."""
         import subprocess
         import sys
         self.procs = []
         self.ports = {}
         for bus in buses:
             p = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "sim-bus", "--config", config_path,
-                                  "--bus", bus], stdout=subprocess.PIPE, text=True)
+                                  "--bus", bus], stdout=subprocess.PIPE, text=True,
+                                 preexec_fn=(lambda: set_fifo(fifo_priority)) if fifo_priority > 0 else None)
             self.procs.append(p)
             line = p.stdout.readline().split()
             if len(line) == 2:
@@ -173,13 +190,23 @@ def _realtime(config, rate_hz: float, seconds: float, ports: dict) -> dict:
         world.close()
 
 
-def run(config, seconds: float = 10.0, pty: bool = False) -> dict:
+MAX_OVERRUN_FRACTION = 0.005  # "sustained": at most 0.5 % of the ticks overran
+
+
+def sustains(r: dict) -> bool:
+    return r["state"] == "RUNNING" and r["ticks"] > 0 and r["overruns"] <= MAX_OVERRUN_FRACTION * r["ticks"]
+
+
+def run(config, seconds: float = 10.0, pty: bool = True, sweep_s: float = 5.0, fifo: int = 0) -> dict:
     """``pty``: emulate the servos in separate sim-bus processes over pseudo-terminals (no shared
     interpreter lock, but two process hops per exchange) instead of in-process sim:// ports."""
     from ..timebase import reduce_timer_slack
     reduce_timer_slack()  # as the daemon does; the sim-bus processes do the same
     cfg = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
-    out = {"machine": machine()}
+    out = {"machine": machine(), "load_average_before": os.getloadavg()}
+    # SCHED_FIFO as the systemd unit gives the daemon (and the emulators above it: they stand in for
+    # hardware); the CPU-by-phase pass below runs before it, on the simulated clock
+    out["sched_fifo"] = fifo if fifo > 0 else 0
     out.update(_cpu_by_phase(cfg, seconds))
     limit, per_bus = bus_limit_hz(cfg)
     out["bus_model_limit_hz"] = limit
@@ -188,25 +215,35 @@ def run(config, seconds: float = 10.0, pty: bool = False) -> dict:
     out["imu_i2c_ms_at_limit"] = imu_i2c_s(cfg, limit) * 1e3
     sustained = 0.0
     sweep = []
-    buses = PtyBuses(config.path, list(config.buses)) if pty else None
+    buses = PtyBuses(config.path, list(config.buses), fifo + 10 if fifo > 0 else 0) if pty else None
+    if fifo > 0 and not set_fifo(fifo):
+        out["sched_fifo"] = 0  # not permitted: measured as SCHED_OTHER
     out["emulator"] = "sim-bus processes over ptys" if pty else "in-process sim:// ports"
     try:
         ports = buses.ports if buses else None
         out["realtime_50hz"] = _realtime(cfg, 50.0, seconds, ports)
-        for frac in (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0):
-            rate = round(limit * frac, 1)
-            r = _realtime(cfg, rate, 3.0, ports)
+        rates = sorted({50.0, 100.0} | {round(limit * f, 1) for f in (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)})
+        for rate in rates:
+            r = _realtime(cfg, rate, sweep_s, ports)
+            r["sustained"] = sustains(r)
             sweep.append(r)
-            if r["state"] == "RUNNING" and r["ticks"] and r["overruns"] <= 0.02 * r["ticks"]:
-                sustained = rate
+            if r["sustained"]:
+                sustained = max(sustained, rate)
     finally:
         if buses:
             buses.close()
+    if fifo > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # the test-time run: as CI runs
+        except OSError:
+            pass
+    out["load_average_after"] = os.getloadavg()
     out["rate_sweep"] = sweep
-    out["sustained_rate_hz"] = sustained
+    out["sustained_rate_hz"] = sustained  # measured in real time
     out["sustained_over_limit"] = sustained / limit
-    # What the loop sustains when the servo timing is exactly the model's: the simulated clock charges
-    # every exchange its modelled time, the measured CPU per tick is added on top.
+    out["sustains_100hz"] = any(r["rate_hz"] == 100.0 and r["sustained"] for r in sweep)
+    # An estimate, not a measurement: what would fit if the servo timing were exactly the model's (the
+    # simulated clock charges every exchange its modelled time, the CPU p99 per tick is added on top).
     best, sim_sweep = 0.0, []
     for frac in (0.7, 0.8, 0.85, 0.9, 0.92, 0.94, 0.96, 0.98, 1.0):
         rate = round(limit * frac, 1)
@@ -232,7 +269,9 @@ def run(config, seconds: float = 10.0, pty: bool = False) -> dict:
 
 def report(r: dict) -> str:
     rt = r["realtime_50hz"]
-    lines = [f"bench loop on {r['machine']}",
+    lines = [f"bench loop on {r['machine']}; load average {r['load_average_before'][0]:.2f} before, "
+             f"{r['load_average_after'][0]:.2f} after; real-time parts "
+             + (f"SCHED_FIFO {r['sched_fifo']}" if r["sched_fifo"] else "SCHED_OTHER"),
              f"  tick CPU, waits and the emulator's CPU excluded: p50 {r['tick_cpu_ms_p50']:.3f} ms, "
              f"p99 {r['tick_cpu_ms_p99']:.3f} ms",
              "  by phase (p50 ms): " + ", ".join(f"{k} {v:.3f}" for k, v in r["phase_cpu_ms_p50"].items()),
@@ -241,13 +280,15 @@ def report(r: dict) -> str:
              f"  bus timing model: {', '.join(f'{b} {v:.2f} ms' for b, v in r['bus_model_tick_ms'].items())} per tick"
              f" -> limit {r['bus_model_limit_hz']:.0f} Hz (the IMU's I2C drain, {r['imu_i2c_ms_at_limit']:.2f} ms, "
              "runs in parallel)",
-             "  sweep: " + ", ".join(f"{s['rate_hz']:.0f} Hz: {s['overruns']} overruns/{s['ticks']}"
-                                     for s in r["rate_sweep"]),
-             f"  sustained (<= 2% overruns) {r['sustained_rate_hz']:.0f} Hz = "
-             f"{r['sustained_over_limit'] * 100:.0f}% of the model limit",
-             "  with the model's timing (simulated clock), I/O p99 + CPU p99 per tick: " + ", ".join(
+             f"  real-time sweep ({r['emulator']}): " + ", ".join(
+                 f"{s['rate_hz']:.0f} Hz: {s['overruns']} overruns/{s['ticks']}" for s in r["rate_sweep"]),
+             f"  sustained in real time (<= {MAX_OVERRUN_FRACTION * 100:g}% overruns, measured): "
+             f"{r['sustained_rate_hz']:.0f} Hz = {r['sustained_over_limit'] * 100:.0f}% of the model limit "
+             f"{r['bus_model_limit_hz']:.0f} Hz; 100 Hz {'sustained' if r['sustains_100hz'] else 'NOT sustained'}",
+             "  model estimate, not a measurement (modelled I/O p99 + CPU p99 per tick): " + ", ".join(
                  f"{x['rate_hz']:.0f} Hz {x['io_ms']:.2f}+{r['tick_cpu_ms_p99']:.2f} ms "
                  f"{'fits' if x['fits_with_cpu_p99'] else 'too slow'}" for x in r["simulated_sweep"]),
-             f"  -> sustains {r['estimated_rate_hz']:.0f} Hz = {r['estimated_over_limit'] * 100:.0f}% of the model limit",
+             f"  -> the model would allow {r['estimated_rate_hz']:.0f} Hz = {r['estimated_over_limit'] * 100:.0f}% "
+             "of its limit",
              f"  60 s on the simulated clock: {r['sim_60s_test_time_s']:.2f} s of test time"]
     return "\n".join(lines)

@@ -29,12 +29,16 @@ def bench_bus(config_path, ticks, as_json):
 @bench.command("loop")
 @config_option
 @click.option("--seconds", type=float, default=10.0)
-@click.option("--pty", is_flag=True, help="emulate the servos in sim-bus processes over ptys")
+@click.option("--pty/--in-process", default=True, show_default=True,
+              help="servos in sim-bus processes over ptys, or emulated in this process on sim:// ports")
+@click.option("--sweep-seconds", type=float, default=5.0, help="real-time run per rate of the sweep")
+@click.option("--fifo", type=int, default=0, help="SCHED_FIFO priority for the real-time runs, as the systemd "
+              "unit gives the daemon (the emulators get it + 10); 0: SCHED_OTHER")
 @click.option("--json", "as_json", is_flag=True)
-def bench_loop(config_path, seconds, pty, as_json):
-    """Control-loop CPU by phase, lateness at 50 Hz, and the highest sustained rate vs the bus model."""
+def bench_loop(config_path, seconds, pty, sweep_seconds, fifo, as_json):
+    """Control-loop CPU by phase, lateness at 50 Hz, and the highest rate sustained in real time vs the bus model."""
     from ..bench import loop as b
-    r = b.run(_load(config_path), seconds, pty)
+    r = b.run(_load(config_path), seconds, pty, sweep_seconds, fifo)
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
 
 
@@ -65,13 +69,19 @@ def bench_log(config_path, seconds, as_json):
 @click.option("--rate", "rate_hz", type=float, default=50.0)
 @click.option("--repeat", type=int, default=1, help="runs of each case (3 for min/median/max)")
 @click.option("--no-baseline", is_flag=True, help="skip the scservo_sdk baseline")
+@click.option("--fifo", type=int, default=0, help="the daemon asks for SCHED_FIFO at this priority (as the "
+              "systemd unit sets it), the emulators get it + 10; 0: SCHED_OTHER")
 @click.option("--a53-ratio", type=float, default=None, help="CPU time ratio of a Cortex-A53 to this machine "
               "(tools/cpu_ratio.py measures it; default 7)")
 @click.option("--json", "as_json", is_flag=True)
-def bench_daemon(config_path, seconds, rate_hz, repeat, no_baseline, a53_ratio, as_json):
+def bench_daemon(config_path, seconds, rate_hz, repeat, no_baseline, fifo, a53_ratio, as_json):
     """The whole daemon (the real CLI on sim-bus ptys, teleop and logging on, then off) measured from
     /proc, next to a naive scservo_sdk program doing the bus work."""
     from ..bench import daemon as b
-    r = b.run(_load(config_path), seconds, rate_hz, max(1, repeat), not no_baseline,
-              a53_ratio or b.DEFAULT_A53_RATIO)
+    try:
+        r = b.run(_load(config_path), seconds, rate_hz, max(1, repeat), not no_baseline,
+                  a53_ratio or b.DEFAULT_A53_RATIO, fifo)
+    except RuntimeError as e:  # the daemon or a sim-bus did not come up: one line, exit 2
+        click.echo(f"error: {e}", err=True)
+        raise SystemExit(2) from None
     click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
