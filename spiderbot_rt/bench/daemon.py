@@ -16,10 +16,11 @@ The baseline is a naive program on Feetech's official SDK (``scservo_sdk``) doin
 ptys: per tick, per bus, one SYNC_WRITE of the goal positions per family, a SYNC_READ of position and
 speed for the STS servos, a READ for each SCS servo; no IMU, no policy, no logging, no teleop.
 
-The A53 estimate multiplies this machine's figures by a CPU-speed ratio. The default, 7x, is the middle
-of the 5-9x published for CPython between a desktop/server x86 core and a 1.2-1.5 GHz Cortex-A53
-(e.g. Raspberry Pi 3 pyperformance results); measure it instead with ``tools/cpu_ratio.py`` on both
-machines and pass ``--a53-ratio``.
+The A53 estimate multiplies this machine's figures by a CPU-speed ratio. The default, 7x, is an
+assumption: the middle of the 5-9x range the performance issue (#15) quotes for CPython between an x86
+server core and a 1.2-1.5 GHz Cortex-A53; it has not been measured on an UNO Q. Measure it with
+``tools/cpu_ratio.py`` (the daemon's own tick on the simulated clock) on both machines and pass
+``--a53-ratio``. It scales CPU time only: I/O wake-ups and the kernel's serial path differ too.
 """
 
 from __future__ import annotations

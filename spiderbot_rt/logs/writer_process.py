@@ -1,0 +1,273 @@
+"""An MCAP writer in its own process, so that compression, chunking and file I/O never run on the
+control loop's interpreter (no GIL shared with it) nor, with ``cpus``, on its core.
+
+The parent only appends compact binary records to a buffer: ``put()`` costs a ``struct.pack`` and a
+``bytearray`` extend, no system call. The buffer goes down a pipe in batches (when it holds
+``batch_bytes``, or ``max_delay_s`` after its first record). The child owns the ``mcap`` Writer and
+writes every record as given: the file is exactly what an in-process Writer would produce with the
+same schemas, channels and messages, so independent MCAP readers see no difference.
+
+Wire format on the pipe (parent -> child), all little-endian:
+
+* a header: ``u32`` length + JSON ``{"path", "profile", "library", "compression", "chunk_size",
+  "channels": [{"topic", "message_encoding", "schema_name", "schema_encoding", "schema": base64}],
+  "metadata": {name: {key: value}}}``; channel *i* in the list is channel index *i* below;
+* records: ``u16`` channel index, ``u32`` payload length, ``u64`` log time (ns), payload bytes;
+* a control record: channel index 0xFFFF, its payload JSON ``{"op": "rotate", "path", "metadata"}``
+  (finish this file, start the next with the same channels);
+* end of input: finish the file and exit; the child prints ``{"written", "files"}`` as JSON.
+
+If the child cannot keep up, the pipe fills: the parent keeps up to ``max_buffer_bytes`` pending and
+then drops records (counted in ``dropped``) rather than block the loop.
+
+API: ``w = WriterProcess.open(path, channels, metadata=..., cpus=..., nice=...)``,
+``w.put(topic, log_time_ns, payload_bytes)`` (encoded already) or ``w.put_object(topic, log_time_ns,
+obj)`` (a plain object the channel's ``transform`` encodes in the child), ``w.rotate(path, metadata)``,
+``w.close()``.
+"""
+
+from __future__ import annotations
+
+import base64
+import errno
+import fcntl
+import json
+import marshal
+import os
+import struct
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+from ..errors import SpiderbotError
+
+RECORD = struct.Struct("<HIQ")
+CONTROL = 0xFFFF
+HEADER = struct.Struct("<I")
+
+
+class WriterError(SpiderbotError):
+    """The writer process failed (could not start, died, or reported an error)."""
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One MCAP channel. ``transform`` ("package.module:function"), if set, runs in the child on each
+    object given to ``put_object`` and returns the message bytes: the encoding work (JSON, rounding)
+    leaves the loop's process too, the loop only ``marshal``s plain numbers, lists and dicts."""
+
+    topic: str
+    schema_name: str
+    schema: bytes
+    schema_encoding: str = "jsonschema"
+    message_encoding: str = "json"
+    transform: str = ""
+
+
+class WriterProcess:
+    def __init__(self, proc: subprocess.Popen, topics: list[str], *, batch_bytes: int, max_delay_s: float,
+                 max_buffer_bytes: int):
+        self._proc = proc
+        self._fd = proc.stdin.fileno()
+        self._index = {t: i for i, t in enumerate(topics)}
+        self._buf = bytearray()
+        self._first_ns = 0
+        self._batch = batch_bytes
+        self._delay_ns = int(max_delay_s * 1e9)
+        self._max = max_buffer_bytes
+        self.put_count = 0
+        self.dropped = 0
+        self.result: dict | None = None
+
+    @classmethod
+    def open(cls, path: str, channels: list[Channel], *, metadata: dict[str, dict[str, str]] | None = None,
+             profile: str = "", library: str = "spiderbot_rt", compression: str = "zstd",
+             chunk_size: int = 256 * 1024, cpus: tuple[int, ...] = (), nice: int = 10,
+             batch_bytes: int = 16 * 1024, max_delay_s: float = 0.2,
+             max_buffer_bytes: int = 8 * 1024 * 1024) -> "WriterProcess":
+        """Start the child and hand it the file's header. ``cpus``: the child's CPU affinity (keep it
+        off the loop's core); ``nice``: its niceness; it always runs SCHED_OTHER."""
+        header = {"path": os.path.abspath(path), "profile": profile, "library": library,
+                  "compression": compression, "chunk_size": chunk_size, "metadata": metadata or {},
+                  "channels": [{"topic": c.topic, "schema_name": c.schema_name,
+                                "schema_encoding": c.schema_encoding, "message_encoding": c.message_encoding,
+                                "transform": c.transform,
+                                "schema": base64.b64encode(c.schema).decode()} for c in channels]}
+
+        def child_setup():
+            try:  # the loop may be SCHED_FIFO and pinned: the writer must not be either
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                if cpus:
+                    os.sched_setaffinity(0, set(cpus))
+                os.nice(nice)
+            except (OSError, AttributeError):
+                pass
+        try:
+            proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.logs.writer_process"],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    preexec_fn=child_setup, close_fds=True)
+        except OSError as e:
+            raise WriterError(f"cannot start the MCAP writer process: {e}") from None
+        data = json.dumps(header).encode()
+        try:
+            proc.stdin.write(HEADER.pack(len(data)) + data)
+            proc.stdin.flush()
+        except OSError as e:
+            proc.kill()
+            raise WriterError(f"the MCAP writer process did not take its header: {e}") from None
+        fl = fcntl.fcntl(proc.stdin.fileno(), fcntl.F_GETFL)
+        fcntl.fcntl(proc.stdin.fileno(), fcntl.F_SETFL, fl | os.O_NONBLOCK)  # never block the loop
+        return cls(proc, [c.topic for c in channels], batch_bytes=batch_bytes, max_delay_s=max_delay_s,
+                   max_buffer_bytes=max_buffer_bytes)
+
+    def put(self, topic: str, log_time_ns: int, payload: bytes) -> bool:
+        """Queue one message (an already encoded payload). False if it was dropped (writer behind)."""
+        buf = self._buf
+        if len(buf) >= self._max:
+            self.dropped += 1
+            self._flush()
+            return False
+        if not buf:
+            self._first_ns = time.monotonic_ns()
+        buf += RECORD.pack(self._index[topic], len(payload), log_time_ns)
+        buf += payload
+        self.put_count += 1
+        if len(buf) >= self._batch or time.monotonic_ns() - self._first_ns >= self._delay_ns:
+            self._flush()
+        return True
+
+    def put_object(self, topic: str, log_time_ns: int, obj) -> bool:
+        """Queue a plain object (numbers, strings, lists, tuples, dicts) for the channel's
+        ``transform``, which encodes it in the child. ``marshal`` is C-fast and exact for floats."""
+        return self.put(topic, log_time_ns, marshal.dumps(obj))
+
+    def flush(self) -> None:
+        """Hand over what is buffered now (as much as the pipe takes without blocking)."""
+        self._flush()
+
+    def rotate(self, path: str, metadata: dict[str, dict[str, str]] | None = None) -> None:
+        """Finish the current file; later records go to ``path`` (same channels, new metadata)."""
+        payload = json.dumps({"op": "rotate", "path": os.path.abspath(path), "metadata": metadata or {}}).encode()
+        self._buf += RECORD.pack(CONTROL, len(payload), 0) + payload
+        self._flush()
+
+    def _flush(self) -> None:
+        if not self._buf:
+            return
+        try:
+            n = os.write(self._fd, self._buf)
+        except BlockingIOError:
+            return  # the pipe is full: keep it buffered, try on the next put
+        except OSError as e:
+            if e.errno == errno.EPIPE:
+                raise WriterError(f"the MCAP writer process died: {self._stderr()}") from None
+            raise
+        del self._buf[:n]
+        if self._buf:
+            self._first_ns = time.monotonic_ns()
+
+    def _stderr(self) -> str:
+        try:
+            self._proc.wait(timeout=5)
+            err = self._proc.stderr.read().decode(errors="replace").strip().splitlines()
+        except (OSError, subprocess.TimeoutExpired):
+            err = []
+        return err[-1] if err else f"exit code {self._proc.returncode}"
+
+    def close(self, timeout_s: float = 30.0) -> dict:
+        """Send what is left, end the input, wait for the child to finish the file. Returns
+        ``{"written", "files", "dropped"}``; raises WriterError if the child failed."""
+        if self.result is not None:
+            return self.result
+        fl = fcntl.fcntl(self._fd, fcntl.F_GETFL)
+        try:
+            fcntl.fcntl(self._fd, fcntl.F_SETFL, fl & ~os.O_NONBLOCK)
+            if self._buf:
+                self._proc.stdin.write(bytes(self._buf))
+                self._buf.clear()
+            self._proc.stdin.close()
+        except (OSError, ValueError):
+            pass  # a dead child: its exit code and stderr say why
+        self._proc.stdin = None  # closed: communicate() must not flush it
+        try:
+            out, err = self._proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            out, err = self._proc.communicate()
+        if self._proc.returncode != 0:
+            lines = err.decode(errors="replace").strip().splitlines()
+            raise WriterError(f"the MCAP writer process failed: {lines[-1] if lines else self._proc.returncode}")
+        self.result = dict(json.loads(out.decode().strip().splitlines()[-1]), dropped=self.dropped)
+        return self.result
+
+
+# -- the child ------------------------------------------------------------------------------------------
+def _read_exact(f, n: int) -> bytes | None:
+    data = f.read(n)
+    if not data:
+        return None
+    if len(data) < n:
+        raise EOFError(f"truncated record: {len(data)} of {n} bytes")
+    return data
+
+
+def child_main(inp=None, out=None) -> None:
+    from mcap.writer import CompressionType, Writer
+    inp = inp or sys.stdin.buffer
+    out = out or sys.stdout
+    (n,) = HEADER.unpack(_read_exact(inp, HEADER.size))
+    header = json.loads(_read_exact(inp, n))
+    compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                   "none": CompressionType.NONE}[header["compression"]]
+    files: list[str] = []
+    written = 0
+
+    def start(path: str, metadata: dict):
+        fh = open(path, "wb")
+        w = Writer(fh, compression=compression, chunk_size=header["chunk_size"])
+        w.start(profile=header["profile"], library=header["library"])
+        ids = []
+        for c in header["channels"]:
+            if c.get("transform") and c["topic"] not in transforms:
+                import importlib
+                module, _, name = c["transform"].partition(":")
+                transforms[c["topic"]] = getattr(importlib.import_module(module), name)
+            sid = w.register_schema(c["schema_name"], c["schema_encoding"], base64.b64decode(c["schema"]))
+            ids.append(w.register_channel(c["topic"], c["message_encoding"], sid))
+        for name, data in metadata.items():
+            w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        files.append(path)
+        return fh, w, ids
+
+    transforms: dict = {}
+    fh, w, ids = start(header["path"], header["metadata"])
+    by_index = [transforms.get(c["topic"]) for c in header["channels"]]
+    unpack, size = RECORD.unpack, RECORD.size
+    try:
+        while True:
+            head = _read_exact(inp, size)
+            if head is None:
+                break
+            index, length, t = unpack(head)
+            payload = _read_exact(inp, length) if length else b""
+            if index == CONTROL:
+                op = json.loads(payload)
+                if op.get("op") == "rotate":
+                    w.finish()
+                    fh.close()
+                    fh, w, ids = start(op["path"], op.get("metadata") or {})
+                continue
+            fn = by_index[index]
+            w.add_message(ids[index], log_time=t, publish_time=t,
+                          data=payload if fn is None else fn(marshal.loads(payload)))
+            written += 1
+    finally:
+        w.finish()
+        fh.close()
+    out.write(json.dumps({"written": written, "files": files}) + "\n")
+    out.flush()
+
+
+if __name__ == "__main__":
+    child_main()
