@@ -171,7 +171,8 @@ class FeetechBus:
             if self._fd is None:
                 data = self.port.read(n)
             else:
-                data = self._read_fd(n, self._timeout)
+                t = self._timeout
+                data = self._read_fd(n, t if t is not None and t >= 0 else (self.port.timeout or 0.0))
         except (serial.SerialException, OSError) as e:
             raise BusError(f"bus {self.name}: read failed: {e}") from None
         self.bus_stats.bytes_received += len(data)
@@ -467,12 +468,13 @@ class FeetechBus:
         if fn is not None:
             return fn
         codes = {1: "B", 2: "H", 4: "I"}
-        if any(r.size not in codes for r in regs) or len({r.address for r in regs}) != len(regs):
+        order = sorted(regs, key=lambda r: r.address)
+        overlap = any(b.address < a.address + a.size for a, b in zip(order, order[1:]))
+        if overlap or any(r.size not in codes for r in regs):
             def fn(params, regs=regs, big=big_endian):  # an unusual layout: the general decoder
                 return {r.name: decode_register(r, big, params[r.address - start:r.address - start + r.size])
                         for r in regs}
         else:
-            order = sorted(regs, key=lambda r: r.address)
             fmt, pos = ">" if big_endian else "<", start
             for r in order:
                 fmt += "x" * (r.address - pos) + codes[r.size]
