@@ -68,6 +68,7 @@ class _Branch(threading.Thread):
         self._done = threading.Lock()
         self._done.acquire()
         self._fn = None
+        self.ns = 0  # how long the last function took
         self._result = None
         self._error: BaseException | None = None
         self.start()
@@ -76,11 +77,13 @@ class _Branch(threading.Thread):
         name_os_thread(self.name)
         while True:
             self._go.acquire()
+            t = time.monotonic_ns()
             try:
                 self._result, self._error = self._fn(), None
             except BaseException as e:  # re-raised on the calling thread
                 self._result, self._error = None, e
             self._fn = None
+            self.ns = time.monotonic_ns() - t
             self._done.release()
 
     def submit(self, fn) -> None:
@@ -88,20 +91,28 @@ class _Branch(threading.Thread):
         self._go.release()
 
     def result(self):
+        """(the function's result, how long it ran in ns); re-raises its exception."""
         self._done.acquire()
-        self._idle.append(self)  # list.append/pop are atomic under the GIL
-        if self._error is not None:
-            error, self._error = self._error, None
+        result, error, ns = self._result, self._error, self.ns
+        self._result = self._error = None
+        self._idle.append(self)  # reusable from here on; list.append/pop are atomic under the GIL
+        if error is not None:
             raise error
-        return self._result
+        return result, ns
 
 
 class RealClock(Clock):
     """CLOCK_MONOTONIC. ``time.sleep`` uses clock_nanosleep with an absolute deadline on Linux."""
 
+    # Branches that took less than this last time run one after the other on the calling thread: a
+    # hand-off (two wake-ups, the GIL passed twice) costs more than it could save. Two sync writes
+    # (no reply to wait for) are such a case; reads that wait for servos are not.
+    INLINE_BELOW_NS = 200_000
+
     def __init__(self) -> None:
         self._idle: list[_Branch] = []
         self._count = 0
+        self._longest: dict[tuple, int] = {}  # per call site: the longest branch of its last call, ns
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
@@ -121,24 +132,49 @@ class RealClock(Clock):
     def parallel(self, fns: Sequence[Callable[[], T]]) -> list[T]:
         if len(fns) <= 1:
             return [fn() for fn in fns]
+        site = tuple(getattr(fn, "__code__", fn) for fn in fns)  # lambdas of one call site share code
+        longest = self._longest.get(site)
+        if len(self._longest) > 256:  # call sites that pass fresh callables (partials) every time
+            self._longest.clear()
+        if longest is not None and longest < self.INLINE_BELOW_NS:
+            results, longest, error = [], 0, None
+            for fn in fns:  # like the threaded path: every branch runs, the first error is raised
+                t = time.monotonic_ns()
+                try:
+                    results.append(fn())
+                except BaseException as e:
+                    error = error or e
+                longest = max(longest, time.monotonic_ns() - t)
+            self._longest[site] = longest  # grown slow (a blocked write): threads again next time
+            if error is not None:
+                raise error
+            return results
+        results, self._longest[site] = self._threaded(fns)
+        return results
+
+    def _threaded(self, fns: Sequence[Callable[[], T]]) -> tuple[list[T], int]:
         # The first branch runs on the calling thread: one hand-off per extra branch. Workers persist
-        # (as many as the deepest nesting needs, three for the loop) and are reused, never re-created.
+        # (as many as the deepest nesting needs, two for the loop) and are reused, never re-created.
         workers = [self._branch() for _ in fns[1:]]
         for w, fn in zip(workers, fns[1:]):
             w.submit(fn)
+        t = time.monotonic_ns()
         try:
             first = fns[0]()
         finally:
+            longest = time.monotonic_ns() - t
             rest = []
             error = None
             for w in workers:  # always collect every branch, so none is left running or lost
                 try:
-                    rest.append(w.result())
+                    value, ns = w.result()
+                    rest.append(value)
+                    longest = max(longest, ns)
                 except BaseException as e:
                     error = error or e
         if error is not None:
             raise error
-        return [first] + rest
+        return [first] + rest, longest
 
 
 class SimClock(Clock):

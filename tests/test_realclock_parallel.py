@@ -43,3 +43,18 @@ def test_an_error_in_a_branch_is_raised_after_all_branches_finish():
     with pytest.raises(KeyError):
         clock.parallel([lambda: {}["x"], slow])
     assert clock.parallel([lambda: 4, lambda: 5]) == [4, 5]  # the workers survived
+
+
+def test_short_branches_run_on_the_calling_thread_long_ones_in_parallel():
+    clock = RealClock()
+    me = threading.get_ident()
+
+    def site(fns):  # one call site: the same code objects every call
+        return clock.parallel(fns)
+    cheap = [lambda: threading.get_ident(), lambda: threading.get_ident()]
+    site(cheap)                           # first call: measured on threads
+    assert site(cheap) == [me, me]        # then inline: no hand-off buys anything
+    barrier = threading.Barrier(2, timeout=5)
+    slow = [lambda: (time.sleep(0.005), barrier.wait()), lambda: (time.sleep(0.005), barrier.wait())]
+    for _ in range(3):
+        clock.parallel(slow)              # would deadlock on the barrier if run one after the other
