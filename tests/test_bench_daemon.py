@@ -29,7 +29,7 @@ def test_bench_daemon_reports_every_field():
         run = r["runs"][case][0]
         assert run["exit_code"] == 0 and run["final_state"] == "SHUTDOWN"
         assert math.isfinite(run["lateness_ms_p50"]) and math.isfinite(run["lateness_ms_p99"])
-        assert run["overruns"] >= 0
-    assert r["cpu_over_sdk"]["median"] > 0
+        assert run["overruns"] >= 0 and run["wakeup_floor_ms_per_tick"] > 0
+    assert r["cpu_over_sdk"]["median"] > 0 and r["wakeup_cpu_us"] > 0
     assert r["a53_estimate_pct_of_core"]["median"] > 0
     assert r["machine"] and len(r["load_average_before"]) == 3

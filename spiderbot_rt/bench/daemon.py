@@ -264,6 +264,21 @@ def sdk_baseline_main(config_path: str, port_args: list[str]) -> None:
         time.sleep(max(0.0, nxt - time.monotonic()))
 
 
+def wakeup_cpu_us(seconds: float = 2.0, per_tick: int = 25) -> float:
+    """CPU this machine charges per sleep/wake-up of a thread (short sleeps, as a bus exchange does).
+    On a VM an idle vCPU's wake-up costs exits; the daemon wakes some 20-30 times a tick, so this
+    floor is part of its CPU on such a machine and much smaller on a board."""
+    ticks = max(1, int(seconds * 50))
+    c0 = time.process_time()
+    nxt = time.monotonic()
+    for _ in range(ticks):
+        for _ in range(per_tick):
+            time.sleep(0.0004)
+        nxt += 0.02
+        time.sleep(max(0.0, nxt - time.monotonic()))
+    return (time.process_time() - c0) / (ticks * (per_tick + 1)) * 1e6
+
+
 # -- the benchmark ------------------------------------------------------------------------------------
 def _stats(values: list[float]) -> dict:
     v = [x for x in values if x == x]
@@ -273,7 +288,8 @@ def _stats(values: list[float]) -> dict:
 
 
 SUMMARY_KEYS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_cs_per_s", "involuntary_cs_per_s",
-                "peak_rss_mb", "lateness_ms_p50", "lateness_ms_p99", "overruns", "threads")
+                "peak_rss_mb", "lateness_ms_p50", "lateness_ms_p99", "overruns", "threads",
+                "wakeup_floor_ms_per_tick")
 
 
 def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, baseline: bool = True,
@@ -312,6 +328,10 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
         finally:
             buses.close()
     out["load_average_after"] = os.getloadavg()
+    out["wakeup_cpu_us"] = wakeup_cpu_us()
+    for r in runs["logging_on"] + runs["logging_off"]:
+        # the share of the CPU per tick that is only the machine's price of waking up
+        r["wakeup_floor_ms_per_tick"] = r["voluntary_cs_per_s"] / rate_hz * out["wakeup_cpu_us"] / 1e3
     out["runs"] = runs
     out["summary"] = {k: {f: _stats([r.get(f, float("nan")) for r in v]) for f in SUMMARY_KEYS}
                       for k, v in runs.items() if v}
@@ -352,6 +372,8 @@ def report(r: dict) -> str:
                      f"{f(d['involuntary_cs_per_s'], '{:.0f}')}; threads {f(d['threads'], '{:.0f}')}; "
                      f"peak RSS {f(d['peak_rss_mb'], '{:.0f}')} MB")
         if key != "sdk_baseline":
+            lines.append(f"    of the CPU per tick, wake-ups alone ({d['voluntary_cs_per_s']['median'] / r['rate_hz']:.0f} a tick "
+                         f"at {r['wakeup_cpu_us']:.0f} us each on this machine): {f(d['wakeup_floor_ms_per_tick'], '{:.2f}')} ms")
             lines.append(f"    lateness p50 {f(d['lateness_ms_p50'], '{:.3f}')} ms, p99 {f(d['lateness_ms_p99'], '{:.3f}')} ms;"
                          f" overruns {f(d['overruns'], '{:.0f}')}")
             last = r["runs"][key][-1]
