@@ -101,6 +101,9 @@ def bench_live(config_path, seconds, as_json):
     """The live view's cost to the loop: lateness and CPU per tick, server fed + client vs not, one run."""
     from ..bench import live as b
     r = b.run(_load(config_path), seconds)
+    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+
+
 @bench.command("daemon")
 @config_option
 @click.option("--seconds", type=float, default=10.0, help="measuring window per run, once walking")
