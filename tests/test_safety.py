@@ -447,3 +447,37 @@ def test_reset_needs_the_battery_margin_above_the_cutoff(rt, world):
     world.sag(world.battery.open_circuit_v - 7.0)
     loop.run_for(0.5)
     assert loop.state in (State.STANDUP, State.STAND, State.RUNNING)
+
+
+@pytest.mark.parametrize("joint", ["RR_coxa", "ML_femur"])
+def test_servo_that_resets_is_caught_by_its_torque_read_back(rt, world, clock, joint):
+    """A servo that resets and answers again within 60 ms (fewer ticks than unresponsive_ticks) comes
+    back limp; the rotating health read sees torque_enable = 0 within a bounded number of ticks."""
+    loop = running(rt)
+    t = loop.tick
+    world.servos[joint].reboot(clock.now_ns(), 60_000_000)
+    loop.run_for(1.0)
+    fault = first(loop, "FAULT")
+    assert fault is not None and f"servo {joint} lost torque" in fault.reason
+    assert fault.tick - t <= 3 + 5 + 1   # 60 ms silent, then at most one health rotation
+    assert all_off(world)
+
+
+def test_joint_jammed_while_walking_is_caught(rt, world):
+    """A jam under a gait: the target swings around the jammed angle, so the error never stays large for
+    long, but the joint does not follow its target's sweep."""
+    loop = running(rt)
+    world.servos["ML_femur"].faults.jammed = True
+    t = loop.tick
+    loop.run_for(3.0)
+    fault = first(loop, "FAULT")
+    assert fault is not None and "ML_femur does not follow its target" in fault.reason
+    assert fault.tick - t <= rt.config.safety.stuck_ticks + 25
+    assert all_off(world)
+
+
+def test_walking_normally_is_not_a_jam(rt):
+    loop = running(rt)
+    loop.commands = FixedCommand(Command(vx=0.5, wz=0.4, source="test"))
+    loop.run_for(10.0)
+    assert loop.state == State.RUNNING, loop.supervisor.causes

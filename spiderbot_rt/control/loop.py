@@ -147,6 +147,8 @@ class ControlLoop:
         self._log_ns = 0
         self._cmd: Command | None = None
         self._torque_epoch = 0   # Robot.reads when torque last went on or off
+        self._track_buf = None   # targets and positions of the last tracking_ticks ticks (jam check)
+        self._track_fill = 0
         self._last_rs = None   # this tick's robot reading (saves a bus read when torque goes on)
         self._last_refusal: str | None = None
         self._duration_over = False
@@ -314,6 +316,7 @@ class ControlLoop:
         self.shaper.reset(self._standup_from)
         self.targets = self._standup_from.copy()
         self.monitor = Monitor()
+        self._track_fill = 0
 
     # -- one tick -------------------------------------------------------------------------------------
     def tick_once(self) -> TickRecord:
@@ -523,7 +526,39 @@ class ControlLoop:
                    s.tracking_ticks):
             self.fault(f"servo {self.robot.names[worst]} tracking error {error[worst]:.2f} rad > "
                        f"{s.max_tracking_error_rad:g} for {s.tracking_ticks} ticks (jammed or limp)")
+            return error
+        stuck = self._stuck_joint(rs) if st != State.SHUTDOWN else None
+        if stuck:
+            self.fault(stuck)
         return error
+
+    def _stuck_joint(self, rs) -> str | None:
+        """A joint whose target swept at least ``stuck_sweep_rad`` in the older half of the last
+        ``stuck_ticks`` ticks while the joint moved less than ``stuck_fraction`` of that in the whole
+        window: jammed. (A jam under a gait
+        that swings around the jammed angle never holds a large error for long; this sees it anyway.)"""
+        s = self.cfg.safety
+        n = s.stuck_ticks
+        if self._track_buf is None:
+            self._track_buf = np.zeros((2, n, len(self.robot.names)))
+            self._track_fill = 0
+        k = self._track_fill % n
+        self._track_buf[0, k] = self.targets
+        self._track_buf[1, k] = rs.position
+        self._track_fill += 1
+        if self._track_fill < n or not rs.responded.all():
+            return None
+        # the target's sweep in the older half of the window: the joint had at least half a window to
+        # follow it (a fresh step of the target with the joint still accelerating is lag, not a jam)
+        order = (np.arange(n) + self._track_fill) % n          # oldest first
+        sweep = np.ptp(self._track_buf[0][order[: n // 2]], axis=0)
+        moved = np.ptp(self._track_buf[1], axis=0)
+        bad = (sweep >= s.stuck_sweep_rad) & (moved < s.stuck_fraction * sweep)
+        if not bad.any():
+            return None
+        i = int(np.argmax(np.where(bad, sweep - moved, -1.0)))
+        return (f"servo {self.robot.names[i]} does not follow its target: moved {moved[i]:.2f} rad while the "
+                f"target swept {sweep[i]:.2f} rad over {n} ticks (jammed?)")
 
     def _imu_stale(self, imu) -> bool:
         """No new sample this tick (FIFO mode), or a frame identical to the last one (a frozen chip still

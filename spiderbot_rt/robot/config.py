@@ -117,6 +117,9 @@ class SafetyConfig:
     imu_stale_ticks: int = 5            # ticks without a new IMU sample before the IMU counts as unhealthy
     max_tracking_error_rad: float = 0.35  # |target - measured| while torqued ...
     tracking_ticks: int = 25            # ... for this many consecutive ticks -> FAULT (jammed or limp joint)
+    stuck_ticks: int = 50               # a target that swept stuck_sweep_rad over this many ticks ...
+    stuck_sweep_rad: float = 0.2
+    stuck_fraction: float = 0.25        # ... while the joint moved less than this share of it: jammed
     standup_speed_rad_s: float = 1.0    # goal-speed limit during standup (the SC15 has no RAM torque limit)
     reset_battery_margin_v: float = 0.2  # a reset needs the battery this far above the cutoff
     torque_retries: int = 3             # torque on/off rounds before a servo is reported unverified
@@ -408,6 +411,10 @@ def _safety(s: Section, joints: dict[str, JointConfig]) -> SafetyConfig:
         imu_stale_ticks=s.get("imu_stale_ticks", int, d.imu_stale_ticks, _positive),
         max_tracking_error_rad=s.get("max_tracking_error_rad", float, d.max_tracking_error_rad, _positive),
         tracking_ticks=s.get("tracking_ticks", int, d.tracking_ticks, _positive),
+        stuck_ticks=s.get("stuck_ticks", int, d.stuck_ticks, _positive),
+        stuck_sweep_rad=s.get("stuck_sweep_rad", float, d.stuck_sweep_rad, _positive),
+        stuck_fraction=s.get("stuck_fraction", float, d.stuck_fraction,
+                             lambda v: None if 0 < v < 1 else "must be in (0, 1)"),
         standup_speed_rad_s=s.get("standup_speed_rad_s", float, d.standup_speed_rad_s, _positive),
         reset_battery_margin_v=s.get("reset_battery_margin_v", float, d.reset_battery_margin_v, _non_negative),
         torque_retries=s.get("torque_retries", int, d.torque_retries, _positive),

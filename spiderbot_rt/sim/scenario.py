@@ -22,9 +22,9 @@ registers, body, clock), so the daemon meets them exactly as it would meet the r
     imu              clear                                  I2C errors and freezing cleared
     policy           nan                                    the policy outputs NaN from then on
     loop             stall         [seconds, default 1.5]   the loop's thread is blocked that long
-    body             tilt          [degrees, default 60]    the body rolls over by that angle
-    body             fall                                   the body lies on its back (roll 180)
-    body             level                                  the body is level again
+    body             tilt          [degrees, default 60]    the body rolls to that angle (over 0.4 s)
+    body             fall                                   the body rolls onto its back (180, over 0.4 s)
+    body             level                                  the body rolls back level
 
 A YAML scenario is a list of such lines, or of mappings ``{at: 5s, target: FL_coxa, fault: no_reply}``.
 """
@@ -252,8 +252,22 @@ def _action(f: Fault, world, clock, policy):
         return lambda w: setattr(policy, "nan", True)
     if f.target == "loop":
         return lambda w: clock.sleep_ns(int(v * 1e9))  # runs inside the tick's bus I/O: the tick blocks
-    if f.fault == "fall":
-        return lambda w: setattr(w.body, "roll", math.pi)
     if f.fault == "level":
-        return lambda w: (setattr(w.body, "roll", 0.0), setattr(w.body, "pitch", 0.0))
-    return lambda w: setattr(w.body, "roll", math.radians(v))
+        return _roll_to(world, clock, 0.0)
+    return _roll_to(world, clock, math.pi if f.fault == "fall" else math.radians(v))
+
+
+def _roll_to(world, clock, target: float, seconds: float = 0.4, steps: int = 20):
+    """The body rolls to ``target`` over ``seconds`` with the matching rate, as a real fall does (the gyro
+    sees it; a step of 180 degrees in no time would be invisible to an attitude filter, and impossible)."""
+    def start(w):
+        r0 = w.body.roll
+        rate = (target - r0) / seconds
+        t0 = clock.now_ns()
+        for k in range(1, steps + 1):
+            def step(w, k=k):
+                w.body.roll = r0 + (target - r0) * k / steps
+                w.body.rate = np.array([rate, 0.0, 0.0]) if k < steps else np.zeros(3)
+            w.at((t0 + int(seconds * 1e9 * k / steps)) / 1e9, step)
+        w.body.rate = np.array([rate, 0.0, 0.0])
+    return start
