@@ -154,7 +154,18 @@ def test_coxa_standup_is_speed_limited(config, clock, world, tmp_path):
         rt.close()
 
 
-def test_jammed_joint_faults_on_tracking_error(rt, world):
+@pytest.fixture
+def rt_no_jam_check(config, clock, world, tmp_path, collect):
+    """The tracking-error trigger alone (the jam check would also see a jam; here it is switched off)."""
+    import dataclasses
+    config = dataclasses.replace(config, safety=dataclasses.replace(config.safety, stuck_sweep_rad=100.0))
+    r = build(config, clock, world, tmp_path, collect=collect)
+    yield r
+    r.close()
+
+
+def test_jammed_joint_faults_on_tracking_error(rt_no_jam_check, world):
+    rt = rt_no_jam_check
     loop = running(rt)
     world.servos["ML_femur"].faults.jammed = True
     loop.commands = FixedCommand(Command(mode="sit", source="test"))  # femurs to 0.7 rad: ML cannot follow
@@ -253,7 +264,8 @@ def test_imu_stale_faults_on_exactly_the_limit_tick(rt, world, collect):
     assert f - a == s.imu_stale_ticks - 1
 
 
-def test_tracking_error_faults_on_exactly_the_limit_tick(rt, world, collect):
+def test_tracking_error_faults_on_exactly_the_limit_tick(rt_no_jam_check, world, collect):
+    rt = rt_no_jam_check
     loop = running(rt)
     world.servos["ML_femur"].faults.jammed = True
     loop.commands = FixedCommand(Command(mode="sit", source="test"))
