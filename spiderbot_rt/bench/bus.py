@@ -16,6 +16,7 @@ from ..robot.config import Config
 from ..robot.hardware import POSITION_SPEED, Robot
 from ..sim.world import SimWorld
 from ..timebase import RealClock, reduce_timer_slack
+from .common import sdk_bus_tick
 
 READ_LEN = 4  # present_position + present_speed
 
@@ -90,29 +91,7 @@ def _sdk_ticks(config: Config, world: SimWorld, n: int, meter=None) -> tuple[lis
     for _ in range(n):
         w0, c0, s0 = time.perf_counter(), time.process_time(), meter.ns if meter else 0
         for bus, ph in handlers.items():
-            joints = config.joints_on(bus)
-            sts = [j for j in joints if j.model.family is STS]
-            scs = [j for j in joints if j.model.family is not STS]
-            # The SDK's byte order is a module global: one packet per family, not one per bus.
-            for fam_joints, end in ((sts, 0), (scs, 1)):
-                if not fam_joints:
-                    continue
-                pk = sdk.PacketHandler(end)
-                gw = sdk.GroupSyncWrite(ph, pk, 42, 2)
-                for j in fam_joints:
-                    v = j.zero
-                    gw.addParam(j.id, [sdk.SCS_LOBYTE(v), sdk.SCS_HIBYTE(v)])
-                gw.txPacket()
-            pk = sdk.PacketHandler(0)
-            gr = sdk.GroupSyncRead(ph, pk, 56, READ_LEN)
-            for j in sts:
-                gr.addParam(j.id)
-            gr.txRxPacket()
-            for j in sts:
-                gr.getData(j.id, 56, 2)
-            pk = sdk.PacketHandler(1)
-            for j in scs:
-                pk.read4ByteTxRx(ph, j.id, 56)
+            sdk_bus_tick(sdk, ph, config.joints_on(bus))
         walls.append(time.perf_counter() - w0)
         cpus.append(time.process_time() - c0 - ((meter.ns - s0) / 1e9 if meter else 0))
         time.sleep(0.002)

@@ -46,3 +46,30 @@ def machine() -> str:
     except OSError:
         pass
     return f"{cpu}, {os.cpu_count()} CPUs, Python {platform.python_version()}, {platform.system()} {platform.machine()}"
+
+
+def sdk_bus_tick(sdk, ph, joints) -> None:
+    """One tick of bus work the way Feetech's SDK examples do it (the naive baseline): a goal-position
+    SYNC_WRITE per family, a SYNC_READ of position + speed for the STS servos, a READ per SCS servo.
+    The SDK's byte order is a module global: one packet per family, not one per bus."""
+    from ..feetech.tables import STS
+    sts = [j for j in joints if j.model.family is STS]
+    scs = [j for j in joints if j.model.family is not STS]
+    for fam_joints, end in ((sts, 0), (scs, 1)):
+        if not fam_joints:
+            continue
+        pk = sdk.PacketHandler(end)
+        gw = sdk.GroupSyncWrite(ph, pk, 42, 2)
+        for j in fam_joints:
+            gw.addParam(j.id, [sdk.SCS_LOBYTE(j.zero), sdk.SCS_HIBYTE(j.zero)])  # end-aware
+        gw.txPacket()
+    pk = sdk.PacketHandler(0)
+    gr = sdk.GroupSyncRead(ph, pk, 56, 4)  # present_position + present_speed
+    for j in sts:
+        gr.addParam(j.id)
+    gr.txRxPacket()
+    for j in sts:
+        gr.getData(j.id, 56, 2)
+    pk = sdk.PacketHandler(1)
+    for j in scs:
+        pk.read4ByteTxRx(ph, j.id, 56)

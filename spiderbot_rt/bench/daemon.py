@@ -227,7 +227,7 @@ def sdk_baseline_main(config_path: str, port_args: list[str]) -> None:
     """The naive baseline: Feetech's SDK as its examples use it, one thread, both buses in turn."""
     import scservo_sdk as sdk
     from ..robot.calibration import load_robot_config
-    from ..feetech.tables import STS
+    from .common import sdk_bus_tick
     config = load_robot_config(config_path)
     ports = dict(a.split("=", 1) for a in port_args)
     handlers = {}
@@ -241,25 +241,7 @@ def sdk_baseline_main(config_path: str, port_args: list[str]) -> None:
     nxt = time.monotonic()
     while True:
         for bus, ph in handlers.items():
-            joints = config.joints_on(bus)
-            sts = [j for j in joints if j.model.family is STS]
-            scs = [j for j in joints if j.model.family is not STS]
-            for fam_joints, end in ((sts, 0), (scs, 1)):  # the SDK's byte order is per packet handler
-                pk = sdk.PacketHandler(end)
-                gw = sdk.GroupSyncWrite(ph, pk, 42, 2)
-                for j in fam_joints:
-                    gw.addParam(j.id, [sdk.SCS_LOBYTE(j.zero), sdk.SCS_HIBYTE(j.zero)])  # end-aware
-                gw.txPacket()
-            pk = sdk.PacketHandler(0)
-            gr = sdk.GroupSyncRead(ph, pk, 56, 4)
-            for j in sts:
-                gr.addParam(j.id)
-            gr.txRxPacket()
-            for j in sts:
-                gr.getData(j.id, 56, 2)
-            pk = sdk.PacketHandler(1)
-            for j in scs:
-                pk.read4ByteTxRx(ph, j.id, 56)
+            sdk_bus_tick(sdk, ph, config.joints_on(bus))
         nxt += period
         time.sleep(max(0.0, nxt - time.monotonic()))
 
