@@ -493,3 +493,36 @@ def test_walking_normally_is_not_a_jam(rt):
     loop.commands = FixedCommand(Command(vx=0.5, wz=0.4, source="test"))
     loop.run_for(10.0)
     assert loop.state == State.RUNNING, loop.supervisor.causes
+
+
+def test_crash_in_the_loop_latches_and_the_restart_starts_latched(config, clock, world, tmp_path):
+    rt = build(config, clock, world, tmp_path)
+    boom = [False]
+    original = rt.loop.policy.act
+
+    def act(obs):
+        if boom[0]:
+            raise RuntimeError("simulated bug")
+        return original(obs)
+    rt.loop.policy.act = act
+    world.at(clock.now_ns() / 1e9 + 5.0, lambda w: boom.__setitem__(0, True))
+    try:
+        with pytest.raises(RuntimeError):
+            rt.loop.run(duration_s=10)
+        assert all_off(world)   # the exit path still ends with torque off, verified
+    finally:
+        rt.close()
+    saved = json.loads((tmp_path / "latch.json").read_text())
+    assert saved["state"] == "FAULT" and "internal error" in saved["causes"][-1]
+
+
+def test_unclean_end_of_the_previous_run_starts_latched(config, clock, world, tmp_path):
+    (tmp_path / "latch.running").write_text('{"pid": 12345, "time": 0}')  # a SIGKILLed run's marker
+    rt = build(config, clock, world, tmp_path, command=Command(source="test"))
+    try:
+        summary = rt.loop.run(duration_s=1)
+    finally:
+        rt.close()
+    assert summary["ended"] == "fault" and torque_ons(world) == 0
+    assert any("did not shut down cleanly" in c for c in summary["causes"])
+    assert not (tmp_path / "latch.running").exists()  # this run ended cleanly (latched, by a stop)

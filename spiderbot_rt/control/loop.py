@@ -596,11 +596,25 @@ class ControlLoop:
     # -- running ----------------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, on_tick=None) -> dict:
         """Start up, run until ``duration_s`` or a stop request, shut down. Every exit path ends with
-        torque off, verified by read-back (problems in ``summary()['torque_off_problems']``)."""
+        torque off, verified by read-back (problems in ``summary()['torque_off_problems']``).
+
+        A run that does not end here (a crash, a watchdog SIGKILL, a power cut) leaves its session marker
+        behind, and the next run starts latched: the robot never stands up again unasked after an unclean
+        end. An exception out of the loop latches a FAULT naming it before it propagates."""
+        latch = self.supervisor.latch
+        unclean = latch.begin_session()
+        if unclean and latch.load() is None:
+            latch.save(State.FAULT, [unclean])
         try:
             self.start()
             end_ns = None if duration_s is None else self.clock.now_ns() + int(duration_s * 1e9)
             self._run_ticks(end_ns, on_tick)
+        except BaseException as e:
+            latch.save(State.FAULT, [*self.supervisor.causes,
+                                     f"internal error in the control loop: {type(e).__name__}: {e}"])
+            raise
+        else:
+            latch.end_session()
         finally:
             self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
             for p in self.torque_problems:

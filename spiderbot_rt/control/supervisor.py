@@ -235,6 +235,43 @@ class LatchStore:
             self.error = f"latch not persisted to {self.path}: {e.strerror or e}"
             log.error("%s (a restart would not start latched)", self.error)
 
+    # -- the session marker: present while a run is under way -----------------------------------------
+    @property
+    def session_path(self) -> str | None:
+        return None if not self.path else os.path.splitext(self.path)[0] + ".running"
+
+    def begin_session(self) -> str | None:
+        """Mark a run as under way. Returns why the previous run counts as unclean (its marker is still
+        there: it crashed, was killed or lost power), or None."""
+        p = self.session_path
+        if not p:
+            return None
+        why = None
+        if os.path.exists(p):
+            try:
+                with open(p) as f:
+                    prev = json.load(f)
+                when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(prev.get("time", 0))))
+                why = (f"the previous run (pid {prev.get('pid', '?')}, started {when}) did not shut down "
+                       "cleanly (crash, watchdog kill or power loss)")
+            except (OSError, ValueError, TypeError):
+                why = "the previous run did not shut down cleanly (crash, watchdog kill or power loss)"
+        try:
+            os.makedirs(os.path.dirname(p) or ".", exist_ok=True)
+            with open(p, "w") as f:
+                json.dump({"pid": os.getpid(), "time": time.time()}, f)
+        except OSError as e:
+            log.error("session marker %s not written (%s): an unclean end would not latch", p, e.strerror or e)
+        return why
+
+    def end_session(self) -> None:
+        p = self.session_path
+        if p:
+            try:
+                os.unlink(p)
+            except OSError:
+                pass
+
     def clear(self) -> None:
         if self.path:
             try:
