@@ -13,6 +13,11 @@ from .control.loop import Command, FixedCommand, install_signal_handlers, setup_
 log = logging.getLogger("spiderbot")
 
 
+def robot_name(config, in_fleet: bool) -> str:
+    """The name teleop datagrams must be addressed to: fleet.name in a fleet, else the config's robot."""
+    return config.fleet.name if in_fleet else getattr(config, "robot", "spiderbot")
+
+
 def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
         fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None, inject=None,
         latch_file=None, fleet=True, live=None) -> dict:
@@ -31,8 +36,10 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     server = None
     if teleop and config.teleop.enabled:
         from .teleop.server import TeleopServer
+        in_fleet = bool(fleet and config.fleet.enabled)
         server = TeleopServer(config.teleop, config.safety.command_timeout_s, fallback=commands,
-                              clock_ns=clock.now_ns, state_dir=config.resolve(config.teleop.state_dir) or None)
+                              clock_ns=clock.now_ns, state_dir=config.resolve(config.teleop.state_dir) or None,
+                              robot=robot_name(config, in_fleet), fleet=in_fleet)
         server.start()
         commands = server
     link = None

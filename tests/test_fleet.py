@@ -92,7 +92,7 @@ def gated(tmp_path, sessions, config):
     clock = ManualClock()
     teleop = dataclasses.replace(config.teleop, key_file=key_file)
     server = validation_only_server(teleop, 0.5, fallback=FixedCommand(Command(source="cli")),
-                                    clock_ns=clock).start()
+                                    clock_ns=clock, robot="a").start()
     link = FleetLink(sessions(), "a", TeleopGate(server)).start()
     op = sessions()
     view = FleetView(op)
@@ -124,9 +124,9 @@ def test_fleet_commands_get_exactly_the_teleop_checks(gated):
     cmd.send(["a"], vx=0.2)
     assert _acked(view, 1)
     c = server.latest(clock.t)
-    assert c.fresh and c.vx == pytest.approx(0.2) and c.source.endswith("op")
+    assert c.fresh and c.vx == pytest.approx(0.2) and c.source == "fleet:op"  # its real source
 
-    replay = cmd.payload(vx=0.4)
+    replay = cmd.payload("a", vx=0.4)
     op.put("spiderbot/a/cmd", replay)
     assert _acked(view, 2)
     op.put("spiderbot/a/cmd", replay)                    # the same bytes again
@@ -158,6 +158,55 @@ def test_fleet_estop_latches_until_a_reset_on_either_key(gated):
     assert _acked(view, 2) and server.latest(clock.t).estop  # a walk command does not release it
     cmd.send(["a"], reset=True, mode="stand")
     assert _acked(view, 3) and not server.latest(clock.t).estop
+
+
+@pytest.fixture
+def pair(tmp_path, sessions, config):
+    """Two robot-side links, r1 and r2, sharing one key, and an operator."""
+    key_file = write_key(str(tmp_path))
+    clock = ManualClock()
+    robots = {}
+    for name in ("r1", "r2"):
+        teleop = dataclasses.replace(config.teleop, key_file=key_file, state_dir=str(tmp_path / name))
+        server = validation_only_server(teleop, 0.5, fallback=FixedCommand(Command(source="cli")),
+                                        clock_ns=clock, robot=name).start()
+        robots[name] = (server, FleetLink(sessions(), name, TeleopGate(server)).start())
+    op = sessions()
+    view = FleetView(op)
+    assert view.wait(lambda v: {"r1", "r2"} <= set(v.alive), 5)
+    yield robots, clock, Commander(op, load_key(key_file), sender="op"), op, view
+    view.close()
+    for server, link in robots.values():
+        link.close()
+        server.stop()
+
+
+def _acks(view, robot, n, timeout=3.0):
+    assert view.wait(lambda v: sum(a["robot"] == robot for _, a in v.acks) >= n, timeout), list(view.acks)
+    return [a for _, a in view.acks if a["robot"] == robot]
+
+
+def test_a_fleet_command_for_r1_replayed_to_r2_is_refused_with_the_reason(pair):
+    robots, clock, cmd, op, view = pair
+    (s1, _), (s2, _) = robots["r1"], robots["r2"]
+    for_r1 = cmd.payload("r1", vx=0.3)
+    op.put("spiderbot/r1/cmd", for_r1)
+    assert _acks(view, "r1", 1)[0]["accepted"] and s1.latest(clock.t).vx == pytest.approx(0.3)
+    op.put("spiderbot/r2/cmd", for_r1)       # r2 has not seen this sender's sequence yet
+    ack = _acks(view, "r2", 1)[0]
+    assert (ack["accepted"], ack["reason"]) == (False, "wrong_robot")
+    assert _rejected(s2, "wrong_robot", 1) and s2.latest(clock.t).source == "cli"  # still the fallback
+    op.put("spiderbot/fleet/cmd", for_r1)    # nor on the fleet key: "to" is inside the signature
+    assert _acks(view, "r2", 2)[1]["reason"] == "wrong_robot"
+    assert _acks(view, "r1", 2)[1]["reason"] == "duplicate_seq"
+
+    # `fleet send --robots r1,r2` signs one datagram per robot; `--all` one for "*"
+    cmd.send(["r1", "r2"], vx=0.2)
+    assert _acks(view, "r1", 3)[2]["accepted"] and _acks(view, "r2", 3)[2]["accepted"]
+    assert s2.latest(clock.t).vx == pytest.approx(0.2) and s2.latest(clock.t).source == "fleet:op"
+    cmd.send(None, estop=True)
+    assert _acks(view, "r1", 4)[3]["accepted"] and _acks(view, "r2", 4)[3]["accepted"]
+    assert s1.latest(clock.t).estop and s2.latest(clock.t).estop
 
 
 def _record(tick, state="RUNNING", transitions=(), faults=()):

@@ -89,7 +89,7 @@ def test_eight_robots_status_commands_estop_and_liveliness(tmp_path):
             for n in names:
                 st = view.status[n][0]
                 if n in ("r0", "r1"):
-                    assert st["state"] == "RUNNING" and st["command"]["source"].endswith("test-operator"), st
+                    assert st["state"] == "RUNNING" and st["command"]["source"] == "fleet:test-operator", st
                     assert moving[n] > 0.05, moving
                 else:
                     assert st["state"] == "STAND", (n, st)
@@ -98,17 +98,23 @@ def test_eight_robots_status_commands_estop_and_liveliness(tmp_path):
             # unsigned and replayed commands: no effect on a standing robot's servos
             time.sleep(1.0)  # r0/r1 go stale -> STAND (the deadman)
             assert wait_states(view, names, ("STAND",), 5)
-            replay = cmd.payload(mode="walk", vx=0.3)
+            replay = cmd.payload("r2", mode="walk", vx=0.3)
+            for_r1 = cmd.payload("r1", mode="walk", vx=0.3)   # signed for r1: r4 has not seen this seq
             s.put("spiderbot/r2/cmd", replay)          # accepted once: r2 starts walking ...
             unsigned = Commander(s, None, sender="intruder")
             t_bad = time.monotonic()
             for _ in range(40):
                 s.put("spiderbot/r2/cmd", replay)      # ... a replay of the same bytes does not keep it going
                 unsigned.send(["r3"], mode="walk", vx=0.3)
+                s.put("spiderbot/r4/cmd", for_r1)      # another robot's command, replayed to r4
                 time.sleep(0.04)
             time.sleep(1.0)
-            assert view.status["r3"][0]["state"] == "STAND"
-            assert pos.motion("r3", t_bad) < 0.01
+            for victim in ("r3", "r4"):
+                assert view.status[victim][0]["state"] == "STAND"
+                assert pos.motion(victim, t_bad) < 0.01, victim
+            r4 = [a for _, a in view.acks if a["on"] == "spiderbot/r4/cmd"]
+            assert len(r4) == 40 and not any(a["accepted"] for a in r4)
+            assert {a["reason"] for a in r4} == {"wrong_robot"}          # NACKed with the reason
             assert view.status["r2"][0]["state"] == "STAND"   # stood again: the replays were not fresh commands
             acks = [a for _, a in view.acks if a["on"] in ("spiderbot/r2/cmd", "spiderbot/r3/cmd")]
             assert len(acks) == 81                                   # every datagram was answered ...

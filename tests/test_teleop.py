@@ -34,8 +34,8 @@ def now_us() -> int:
     return time.time_ns() // 1000
 
 
-def signed(seq, sender="op", key=KEY, **fields) -> bytes:
-    return encode(TeleopCommand(seq, sender=sender, **fields), key)
+def signed(seq, sender="op", key=KEY, to="spiderbot", **fields) -> bytes:
+    return encode(TeleopCommand(seq, sender=sender, to=to, **fields), key)
 
 
 @pytest.fixture
@@ -43,9 +43,9 @@ def link(clock, tmp_path):
     """``link(key_file="", **cfg)`` -> a started server (gate process, no pump thread) on loopback."""
     opened = []
 
-    def make(key_file="", state_dir=None, **cfg):
+    def make(key_file="", state_dir=None, robot="spiderbot", fleet=False, **cfg):
         srv = TeleopServer(TeleopConfig(port=0, key_file=key_file, **cfg), 0.5, clock_ns=clock.now_ns,
-                           state_dir=state_dir or str(tmp_path / "state"))
+                           state_dir=state_dir or str(tmp_path / "state"), robot=robot, fleet=fleet)
         opened.append(srv)
         return srv.start(pump_thread=False)
     yield make
@@ -202,6 +202,50 @@ def test_old_datagrams_are_refused_after_a_restart(clock, key_file, link, tmp_pa
 
 
 # -- rate limits after authentication -------------------------------------------------------------------
+def test_a_datagram_signed_for_r1_replayed_to_r2_is_refused_and_nacked(clock, key_file, link, tmp_path):
+    r1 = link(key_file, state_dir=str(tmp_path / "r1"), robot="r1")
+    r2 = link(key_file, state_dir=str(tmp_path / "r2"), robot="r2")  # same key, has never seen "op"
+    c = client()
+    d = signed(now_us(), to="r1", vx=0.3)
+    send(r1, c, d)
+    assert reply(c, KEY)["robot"] == "r1" and r1.latest(clock.now_ns()).vx == pytest.approx(0.3)
+    send(r2, c, d, expect=False)
+    nack = reply(c, KEY)
+    assert (nack["type"], nack["reason"], nack["robot"], nack["id"]) == ("nack", "wrong_robot", "r2", "op")
+    assert r2.gate_stats["rejects"] == {"wrong_robot": 1}
+    assert not r2.latest(clock.now_ns()).fresh
+    # the refused datagram used up nothing: r2 takes the operator's own next command for it
+    send(r2, c, signed(now_us(), to="r2", vx=0.1))
+    assert r2.latest(clock.now_ns()).vx == pytest.approx(0.1)
+
+
+def test_a_keyed_robot_needs_a_target_and_takes_the_fleet_one_only_in_a_fleet(clock, key_file, link, tmp_path):
+    lone = link(key_file, state_dir=str(tmp_path / "lone"), robot="r1")
+    member = link(key_file, state_dir=str(tmp_path / "member"), robot="r1", fleet=True)
+    c = client()
+    cases = [(signed(now_us(), to="", vx=0.3), "no_to"),          # no "to" at all
+             (signed(now_us(), to="*", vx=0.3), "not_in_fleet"),
+             (seal(b'{"v":2,"id":"op","to":"a/b","seq":%d}' % now_us(), KEY), "bad_to"),
+             (seal(b'{"v":2,"id":"op","to":7,"seq":%d}' % now_us(), KEY), "bad_to")]
+    for data, reason in cases:
+        send(lone, c, data, expect=False)
+        assert reply(c, KEY)["reason"] == reason
+    assert lone.gate_stats["rejects"] == {"no_to": 1, "not_in_fleet": 1, "bad_to": 2}
+    send(member, c, signed(now_us(), to="*", estop=True))  # the fleet-wide e-stop
+    assert reply(c, KEY)["type"] == "status" and member.latest(clock.now_ns()).estop
+    send(member, c, signed(now_us(), to="", vx=0.3), expect=False)  # required in a fleet too
+    assert reply(c, KEY)["reason"] == "no_to"
+
+
+def test_without_a_key_the_target_is_optional_but_still_checked(clock, link):
+    srv, c = link(robot="r1"), client()
+    send(srv, c, b'{"v": 2, "seq": 1, "vx": 0.2}')
+    send(srv, c, b'{"v": 2, "seq": 2, "to": "r1", "vx": 0.2}')
+    send(srv, c, b'{"v": 2, "seq": 3, "to": "r2", "vx": 0.2}', expect=False)
+    send(srv, c, b'{"v": 2, "seq": 4, "to": "*", "vx": 0.2}', expect=False)
+    assert srv.gate_stats["rejects"] == {"wrong_robot": 1, "not_in_fleet": 1}
+
+
 def test_junk_from_the_operators_host_cannot_starve_the_operator(clock, key_file, link):
     srv, operator = link(key_file, max_rate_hz=50.0), client()
     junk = [client() for _ in range(4)]  # same host, other ports; one of them could be the operator's

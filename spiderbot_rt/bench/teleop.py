@@ -81,7 +81,8 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
         teleop=dataclasses.replace(config.teleop, port=0, bind="127.0.0.1", key_file=key_file,
                                    state_dir=tmp))
     clock = RealClock()
-    server = TeleopServer(cfg.teleop, cfg.safety.command_timeout_s, clock_ns=clock.now_ns).start()
+    server = TeleopServer(cfg.teleop, cfg.safety.command_timeout_s, clock_ns=clock.now_ns,
+                          robot=cfg.robot).start()
     port = server.address[1]
     rt = runtime.build(cfg, sim=True, clock=clock, commands=server)
     loop = rt.loop
@@ -107,7 +108,7 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
         loop.start()
         nxt[0] = clock.now_ns()
         warmup = cfg.safety.standup_s + 1.5
-        operator = _helper("operator", {"port": port, "key": key.hex(), "seconds": warmup})
+        operator = _helper("operator", {"port": port, "key": key.hex(), "robot": cfg.robot, "seconds": warmup})
         tick_for(warmup)  # standing up, the operator's commands arriving
         _result(operator, 5)  # each phase gets its own operator
         for name, sources in (("no flood", 0), ("CPU hogs, no datagrams", -1), ("flood from 1 address", 1),
@@ -123,7 +124,7 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
                                                "seed": i}))
             _HELPER_NICE[0] = 0
             tick_for(1.0)  # the flood builds up (its sockets bind) before the measurement starts
-            op = _helper("operator", {"port": port, "key": key.hex(), "seconds": seconds})
+            op = _helper("operator", {"port": port, "key": key.hex(), "robot": cfg.robot, "seconds": seconds})
             before = dict(server.gate_stats)
             loop.stats = type(loop.stats)()
             t0 = time.monotonic()
@@ -202,7 +203,7 @@ def report(r: dict) -> str:
 # -- the helper processes -------------------------------------------------------------------------------
 def _operator(s: dict) -> dict:
     from ..teleop.client import Sender
-    snd = Sender("127.0.0.1", s["port"], bytes.fromhex(s["key"]), "operator")
+    snd = Sender("127.0.0.1", s["port"], bytes.fromhex(s["key"]), "operator", s["robot"])
     sent, acked = [], set()
     snd.on_reply = lambda r: acked.add(r.get("ack")) if r.get("type") == "status" else None
     period = 1.0 / OPERATOR_HZ

@@ -17,11 +17,9 @@ class _Link:
         self.sender, self.robot = sender, robot
 
 
-def _robot_name(path: str) -> str | None:
-    from ..yamlsrc import load_yaml
-    root = load_yaml(path)
-    name = root.get("robot", "spiderbot") if isinstance(root, dict) else None
-    return name if isinstance(name, str) else None
+def _robot_name(cfg) -> str:
+    """The name the daemon of this config checks datagrams against: fleet.name in a fleet, else robot."""
+    return cfg.fleet.name if cfg.fleet.enabled else cfg.robot
 
 
 @main.group(invoke_without_command=True)
@@ -31,7 +29,8 @@ def _robot_name(path: str) -> str | None:
 @click.option("--key", "key_file", default=None, type=click.Path(dir_okay=False),
               help="shared HMAC key file (default: teleop.key_file)")
 @click.option("--id", "sender_id", default="", help="this operator's identity (default: the host name)")
-@click.option("--robot", default=None, help="refuse any robot of another name (default: the config's)")
+@click.option("--robot", default=None, help="the robot's name, signed into every command (\"to\"); any other "
+              "robot refuses them (default: the config's fleet.name in a fleet, else robot)")
 @click.option("--rate", type=float, default=25.0, help="send rate, 20..50 Hz")
 @click.pass_context
 def teleop(ctx, config_path, host, port, key_file, sender_id, robot, rate):
@@ -45,8 +44,11 @@ def teleop(ctx, config_path, host, port, key_file, sender_id, robot, rate):
     key_file = key_file or (cfg.resolve(cfg.teleop.key_file) if cfg.teleop.key_file else None)
     if sender_id and not ID_RE.match(sender_id):
         raise click.BadParameter("1..32 characters of A-Z a-z 0-9 . _ -", param_hint="--id")
-    robot = robot or _robot_name(path)
-    ctx.obj = _Link(Sender(host, port, load_key(key_file) if key_file else None, sender_id), robot)
+    robot = robot or _robot_name(cfg)
+    from ..teleop.wire import TO_RE
+    if not TO_RE.match(robot):
+        raise click.BadParameter("1..64 characters of A-Z a-z 0-9 _ -", param_hint="--robot")
+    ctx.obj = _Link(Sender(host, port, load_key(key_file) if key_file else None, sender_id, robot), robot)
     if ctx.invoked_subcommand is None:
         if not 20 <= rate <= 50:
             raise click.BadParameter("rate must be 20..50 Hz", param_hint="--rate")

@@ -108,7 +108,9 @@ class FleetView:
 
 
 class Commander:
-    """Signed teleop datagrams over zenoh: to ``spiderbot/<name>/cmd`` or ``spiderbot/fleet/cmd``."""
+    """Signed teleop datagrams over zenoh: to ``spiderbot/<name>/cmd`` or ``spiderbot/fleet/cmd``. Each
+    datagram names its robot inside what is signed (``"to": "<name>"``, or ``"*"`` for the fleet key), so
+    one signed for robot a is refused by robot b."""
 
     def __init__(self, session, key_bytes: bytes | None, sender: str = ""):
         self.session = session
@@ -116,18 +118,20 @@ class Commander:
         self.sender = sender or f"{socket.gethostname()}-fleet-{os.getpid()}"
         self.seq = time.time_ns() // 1000  # increases across restarts, like the UDP client
 
-    def payload(self, **fields) -> bytes:
+    def payload(self, to: str, **fields) -> bytes:
         from ..teleop.wire import TeleopCommand, encode
         self.seq += 1
-        return encode(TeleopCommand(self.seq, sender=self.sender, **fields), self.key)
+        return encode(TeleopCommand(self.seq, sender=self.sender, to=to, **fields), self.key)
 
     def send(self, robots: list[str] | None, **fields) -> list[str]:
         """To each named robot, or (``robots`` None) once to the whole fleet; returns the keys used."""
         import zenoh
-        keys = [FLEET_CMD] if robots is None else [key(r, "cmd") for r in robots]
+        from ..teleop.wire import ALL_ROBOTS
+        targets = [(FLEET_CMD, ALL_ROBOTS)] if robots is None else [(key(r, "cmd"), r) for r in robots]
+        keys = [k for k, _ in targets]
         urgent = fields.get("estop", False)
-        for k in keys:
-            self.session.put(k, self.payload(**fields),
+        for k, to in targets:
+            self.session.put(k, self.payload(to, **fields),
                              priority=zenoh.Priority.REAL_TIME if urgent else zenoh.Priority.INTERACTIVE_HIGH,
                              congestion_control=zenoh.CongestionControl.BLOCK if urgent else None,
                              express=True)

@@ -151,6 +151,7 @@ class FleetLink:
             else:
                 self.rejected += 1
             self._put("ack", {"robot": self.name, "accepted": ok, "on": key_expr,
+                              "reason": None if ok else getattr(self.gate, "last_reason", None),
                               "accepted_total": self.accepted, "rejected_total": self.rejected})
 
     # -- publishing: the fleet thread ------------------------------------------------------------------
@@ -272,7 +273,7 @@ def attach(config, server, fallback, clock_ns):
     created = commands_on and server is None
     if created:
         server = validation_only_server(config.teleop, config.safety.command_timeout_s, fallback=fallback,
-                                        clock_ns=clock_ns).start()
+                                        clock_ns=clock_ns, robot=fc.name).start()
     try:
         from_config(fc, check_only=True)  # a bad endpoint or zenoh config file stops the daemon here
     except BaseException:

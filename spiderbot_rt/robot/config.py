@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -210,6 +211,7 @@ class Config:
     sim: SimConfig
     calibration_file: str = ""
     fleet: FleetConfig = FleetConfig()
+    robot: str = "spiderbot"        # this robot's name: teleop datagrams are addressed to it ("to")
 
     def joints_on(self, bus: str) -> list[JointConfig]:
         return [j for j in self.joints.values() if j.bus == bus]
@@ -235,7 +237,8 @@ class Config:
 
 def load_config(path: str, text: str | None = None) -> Config:
     root = Section(load_yaml(path, text), "", path)
-    robot = root.get("robot", str, "spiderbot")
+    robot = root.get("robot", str, "spiderbot", lambda v: None if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", v) else
+                     f"must be 1-64 of A-Z a-z 0-9 _ - (teleop's \"to\" and fleet.name); got {v!r}")
     buses = _buses(root.section("buses", required=True))
     joints = _joints(root.section("joints", required=True), buses)
     cfg = Config(
@@ -251,6 +254,7 @@ def load_config(path: str, text: str | None = None) -> Config:
         sim=_sim(root.section("sim")),
         calibration_file=root.get("calibration_file", str, ""),
         fleet=_fleet(root.section("fleet"), robot),
+        robot=robot,
     )
     root.finish()
     return cfg

@@ -10,7 +10,7 @@ import socket
 import sys
 import time
 
-from .wire import LIMITS, TeleopCommand, decode_reply, encode, printable
+from .wire import LIMITS, TO_RE, TeleopCommand, decode_reply, encode, printable
 
 STEP = 0.05
 LINK_TIMEOUT_S = 1.0
@@ -24,10 +24,15 @@ def default_sender_id() -> str:
 
 
 class Sender:
-    def __init__(self, host: str, port: int, key: bytes | None = None, sender: str = ""):
+    """``robot``: the robot's name, signed into every datagram as ``to`` (the robot refuses any other);
+    None: learnt from the first reply that names one (a status, or the NACK of an unaddressed datagram)."""
+
+    def __init__(self, host: str, port: int, key: bytes | None = None, sender: str = "",
+                 robot: str | None = None):
         self.addr = (host, port)
         self.key = key
         self.sender = sender or default_sender_id()
+        self.robot = robot
         self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self.seq = 0
@@ -39,7 +44,8 @@ class Sender:
     def send(self, **fields) -> int:
         # the sequence number is this host's clock in microseconds (the robot checks it against its own)
         self.seq = max(time.time_ns() // 1000, self.seq + 1)
-        self.sock.sendto(encode(TeleopCommand(self.seq, sender=self.sender, **fields), self.key), self.addr)
+        cmd = TeleopCommand(self.seq, sender=self.sender, to=self.robot or "", **fields)
+        self.sock.sendto(encode(cmd, self.key), self.addr)
         return self.seq
 
     def poll_status(self, timeout: float = 0.0) -> dict | None:
@@ -53,6 +59,8 @@ class Sender:
             reply = decode_reply(data, self.key)
             if reply is not None:
                 self.last_reply_s = time.monotonic()
+                if self.robot is None and isinstance(reply.get("robot"), str) and TO_RE.match(reply["robot"]):
+                    self.robot = reply["robot"]
                 if self.on_reply is not None:
                     self.on_reply(reply)
                 if reply.get("type") == "nack":
@@ -133,6 +141,8 @@ def keyboard(sender: Sender, rate_hz: float = 25.0, *, expect_robot: str | None 
     ks = KeyboardState()
     period = 1.0 / rate_hz
     robot = expect_robot
+    if robot is not None:
+        sender.robot = robot  # datagrams are addressed to it: another robot refuses them itself
     session = None
     out.write(LEGEND + "\r\n")
     out.flush()

@@ -3,8 +3,9 @@
 The daemon's interpreter never touches a datagram that did not pass: the gate runs as a child process
 (``python -m spiderbot_rt.teleop.gate``) sharing the daemon's UDP socket and a Unix datagram socket to
 it, so a storm of any size costs the control loop only CPU on other cores, never its interpreter lock.
-Order of checks (``Gate.handle``): size -> authenticate -> parse -> per-sender sequence (and, with a key,
-the clock window) -> per-sender rate -> a total rate. Accepted commands go to the daemon; an
+Order of checks (``Gate.handle``): size -> authenticate -> parse (the signed target ``to`` included:
+another robot's datagram is refused before its sequence number counts) -> per-sender sequence (and, with
+a key, the clock window) -> per-sender rate -> a total rate. Accepted commands go to the daemon; an
 authenticated sender's rejected datagram gets a NACK (itself rate-limited); everything else is counted.
 
 Tables are bounded: at most ``max_senders`` identities, the least recently accepted one evicted when a
@@ -52,8 +53,11 @@ class Gate:
 
     def __init__(self, key: bytes | None, *, max_packet_bytes: int = 512, max_rate_hz: float = 200.0,
                  max_senders: int = 64, clock_window_s: float = 60.0, state_path: str = "",
+                 robot: str = "spiderbot", fleet: bool = False,
                  clock_ns=time.monotonic_ns, wall_us=lambda: time.time_ns() // 1000):
         self.key = key
+        self.robot = robot    # the name a datagram's "to" must carry ("*" too when in a fleet)
+        self.fleet = fleet
         self.max_bytes = max_packet_bytes
         self.rate = max_rate_hz
         self.total_rate = 4 * max_rate_hz
@@ -129,7 +133,7 @@ class Gate:
                 self.rejects["bad_hmac"] += 1
                 return None
         try:
-            cmd = parse(data, self.key, self.max_bytes, f"{addr[0]}:{addr[1]}")
+            cmd = parse(data, self.key, self.max_bytes, f"{addr[0]}:{addr[1]}", self.robot, self.fleet)
             self._admit(cmd)
         except Reject as r:
             self.rejects[r.reason] += 1
@@ -254,7 +258,7 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
         if cmd is not None:
             msg = {"t": "cmd", "seq": cmd.seq, "id": cmd.sender, "vx": cmd.vx, "vy": cmd.vy,
                    "wz": cmd.wz, "mode": cmd.mode, "estop": cmd.estop, "reset": cmd.reset,
-                   "addr": list(addr[:2])}
+                   "to": cmd.to, "addr": list(addr[:2])}
             try:
                 pipe.send(json.dumps(msg).encode())
             except OSError:
@@ -347,7 +351,8 @@ def main() -> None:
     pipe = socket.socket(fileno=pipe_fd)
     gate = Gate(key, max_packet_bytes=cfg["max_packet_bytes"], max_rate_hz=cfg["max_rate_hz"],
                 max_senders=cfg["max_senders"], clock_window_s=cfg["clock_window_s"],
-                state_path=cfg.get("state_path", ""))
+                state_path=cfg.get("state_path", ""), robot=cfg.get("robot", "spiderbot"),
+                fleet=bool(cfg.get("fleet", False)))
     serve(gate, udp, pipe, sys.stdin, cfg.get("session", {}))
 
 

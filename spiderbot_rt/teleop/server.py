@@ -10,6 +10,12 @@ returned it (an e-stop drops any reset queued before it; a reset that comes afte
 delivered on the call after the e-stop's), and the e-stop stays latched in every command until a reset
 has been delivered. Status replies are built from the newest TickRecord (``on_tick`` only keeps the
 reference) and the SessionInfo, and carry every documented field from the first reply on.
+
+The server knows its robot's name (``robot``: fleet.name when the fleet is on, else the config's
+``robot``) and whether it is in a fleet; the gate refuses datagrams addressed to anything else. A
+command forwarded by the fleet link arrives from the forwarder's own loopback socket, which the link
+registers (``fleet_sources``): its source then reads ``fleet:<id>``, not ``udp:<id>``. That is a label
+only; the checks are the same whichever socket a datagram came from.
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ def default_state_dir() -> str:
 
 class TeleopServer:
     def __init__(self, config, timeout_s: float = 0.5, *, fallback=None, clock_ns=time.monotonic_ns,
-                 state_dir: str | None = None, nice: int = 0):
+                 state_dir: str | None = None, nice: int = 0, robot: str = "spiderbot", fleet: bool = False):
         self.cfg = config
         self.timeout_ns = int(timeout_s * 1e9)
         self.fallback = fallback
@@ -98,7 +104,9 @@ class TeleopServer:
                               f"{e.strerror or e}{hint}") from None
         self.address = self.sock.getsockname()
         self.session_id = secrets.token_hex(4)  # tells a client that the daemon restarted
-        self.robot: str | None = None
+        self.robot = robot      # the name in every status reply, and the "to" the gate takes
+        self.fleet = fleet      # in a fleet: "to": "*" is taken too
+        self.fleet_sources: set[tuple] = set()  # (host, port) of the fleet link's forwarders
         self.rate_hz: float | None = None
         self.accepted = 0
         self.gate_stats: dict = {"received": 0, "accepted": 0, "rejects": {}}
@@ -133,7 +141,8 @@ class TeleopServer:
                     "max_packet_bytes": self.cfg.max_packet_bytes, "max_rate_hz": self.cfg.max_rate_hz,
                     "max_senders": self.cfg.max_senders, "clock_window_s": self.cfg.clock_window_s,
                     "state_path": self.state_path, "nice": self.nice, "daemon_cpus": _daemon_cpus(),
-                    "session": {"session": self.session_id}}
+                    "robot": self.robot, "fleet": self.fleet,
+                    "session": {"session": self.session_id, "robot": self.robot}}
         self._proc.stdin.write(json.dumps(settings).encode() + b"\n")
         self._proc.stdin.flush()
         ready = select.select([mine], [], [], 15.0)[0]
@@ -196,6 +205,8 @@ class TeleopServer:
     def _accept(self, msg: dict) -> None:
         now = self.clock_ns()
         who = printable(msg["id"])
+        via = "fleet" if tuple(msg["addr"]) in self.fleet_sources else "udp"
+        msg["source"] = f"{via}:{who}"
         edge = None
         with self._lock:
             self.accepted += 1
@@ -211,9 +222,9 @@ class TeleopServer:
                 edge = "reset"
                 self._edges.append(("reset", msg))
         if edge == "estop":
-            log.warning("teleop e-stop from %s (%s:%s, seq %d)", who, *msg["addr"], msg["seq"])
+            log.warning("teleop e-stop from %s (%s %s:%s, seq %d)", who, via, *msg["addr"], msg["seq"])
         elif edge == "reset":
-            log.warning("teleop reset from %s (%s:%s, seq %d)", who, *msg["addr"], msg["seq"])
+            log.warning("teleop reset from %s (%s %s:%s, seq %d)", who, via, *msg["addr"], msg["seq"])
         try:
             self.sock.sendto(encode_reply(self.status(msg["seq"], msg["id"]), self.key), tuple(msg["addr"]))
         except OSError:
@@ -244,7 +255,7 @@ class TeleopServer:
         with self._lock:
             if self._edges:
                 kind, m = self._edges.popleft()
-                source = f"udp:{printable(m['id'])}"
+                source = m["source"]
                 self._delivered[kind] = m["seq"]
                 if kind == "estop":
                     return Command(0.0, 0.0, 0.0, "stand", True, False, source, m["seq"], True)
@@ -257,13 +268,13 @@ class TeleopServer:
                 return Command(c.vx, c.vy, c.wz, c.mode, latched or c.estop, c.reset, c.source, 0, c.fresh)
             return Command(fresh=False, estop=latched, source="none")
         m, t = acc
-        source = f"udp:{printable(m['id'])}"
+        source = m["source"]
         if now_ns - t > self.timeout_ns:  # stale: zero velocity, the loop stands
             return Command(0.0, 0.0, 0.0, "stand", latched, False, source, m["seq"], False)
         return Command(m["vx"], m["vy"], m["wz"], m["mode"], latched, False, source, m["seq"], True)
 
     def on_start(self, session) -> None:
-        self.robot, self.rate_hz = session.robot, session.rate_hz
+        self.rate_hz = session.rate_hz  # the robot's name is the one the gate checks, set at start
 
     def on_tick(self, record) -> None:
         self._record = record  # a reference only: replies read it in the teleop thread

@@ -2,12 +2,15 @@
 
 A command is one UDP datagram holding a JSON object, the *payload*::
 
-    {"v": 2, "id": "laptop", "seq": 1765630000000000, "vx": 0.2, "wz": 0.1, "mode": "walk"}
+    {"v": 2, "id": "laptop", "to": "r1", "seq": 1765630000000000, "vx": 0.2, "wz": 0.1, "mode": "walk"}
 
 With a shared key the datagram is the payload's exact bytes, a newline, and the 64 lowercase hex digits
 of HMAC-SHA256(key, payload bytes). The sender's identity (``id``) is inside what is signed, and ``seq``
 is then the sender's clock in microseconds since the Unix epoch (MAVLink 2 signing's timestamp idea):
-it must increase per identity and lie within ``teleop.clock_window_s`` of the robot's clock.
+it must increase per identity and lie within ``teleop.clock_window_s`` of the robot's clock. The
+target (``to``: one robot's name, or ``"*"`` for the whole fleet) is signed too, so a datagram signed
+for one robot cannot be replayed to another that shares the key: with a key it is required, and
+``"*"`` is taken only by a robot in a fleet.
 
 ``parse`` never raises anything but ``Reject``: every other exception a datagram could provoke is
 turned into a counted reject, since anything before authentication is attacker-controlled.
@@ -32,12 +35,15 @@ LIMITS = {"vx": 0.5, "vy": 0.5, "wz": 0.5}  # the policy's training command rang
 MAC_HEX = 64
 SEQ_MAX = 2**63 - 1
 ID_RE = re.compile(r"[A-Za-z0-9._-]{1,32}\Z")
-FIELDS = frozenset(("v", "id", "seq", "vx", "vy", "wz", "mode", "estop", "reset"))
+TO_RE = re.compile(r"[A-Za-z0-9_-]{1,64}\Z")  # a robot name (fleet.name's rule: one zenoh key chunk)
+ALL_ROBOTS = "*"
+FIELDS = frozenset(("v", "id", "to", "seq", "vx", "vy", "wz", "mode", "estop", "reset"))
 MIN_KEY_BYTES = 16
 
 # every reason a datagram can be refused, in the order the server checks (counter keys in status)
 REASONS = ("too_large", "unsigned", "bad_hmac", "malformed", "bad_version", "unknown_field", "bad_id",
-           "bad_seq", "bad_value", "bad_mode", "clock_window", "old_seq", "duplicate_seq", "rate",
+           "bad_seq", "bad_value", "bad_mode", "bad_to", "no_to", "wrong_robot", "not_in_fleet",
+           "clock_window", "old_seq", "duplicate_seq", "rate",
            "rate_total", "internal")
 
 
@@ -66,6 +72,7 @@ class TeleopCommand:
     estop: bool = False
     reset: bool = False
     sender: str = ""
+    to: str = ""   # the robot it is for ("*": every robot of the fleet); "" = not addressed
 
 
 def sign(key: bytes, payload: bytes) -> bytes:
@@ -95,20 +102,26 @@ def encode(cmd: TeleopCommand, key: bytes | None = None) -> bytes:
         body["reset"] = True
     if cmd.sender:
         body["id"] = cmd.sender
+    if cmd.to:
+        body["to"] = cmd.to
     return seal(json.dumps(body, separators=(",", ":")).encode("ascii"), key)
 
 
-def parse(data: bytes, key: bytes | None, max_bytes: int, default_sender: str) -> TeleopCommand:
-    """Size -> authenticate -> parse -> validate one datagram. Raises only ``Reject``."""
+def parse(data: bytes, key: bytes | None, max_bytes: int, default_sender: str, robot: str | None = None,
+          fleet: bool = False) -> TeleopCommand:
+    """Size -> authenticate -> parse -> validate one datagram. Raises only ``Reject``. ``robot``: this
+    robot's name (None: any target is taken, for tools that only decode); ``fleet``: it is in a fleet,
+    so ``"to": "*"`` is for it too."""
     try:
-        return _parse(data, key, max_bytes, default_sender)
+        return _parse(data, key, max_bytes, default_sender, robot, fleet)
     except Reject:
         raise
     except Exception:  # noqa: BLE001  anything else a hostile datagram provokes is a counted reject
         raise Reject("malformed") from None
 
 
-def _parse(data: bytes, key: bytes | None, max_bytes: int, default_sender: str) -> TeleopCommand:
+def _parse(data: bytes, key: bytes | None, max_bytes: int, default_sender: str, robot: str | None,
+           fleet: bool) -> TeleopCommand:
     if len(data) > max_bytes:
         raise Reject("too_large")
     if key is not None:
@@ -157,7 +170,18 @@ def _parse(data: bytes, key: bytes | None, max_bytes: int, default_sender: str) 
     estop, reset = obj.get("estop", False), obj.get("reset", False)
     if not isinstance(estop, bool) or not isinstance(reset, bool):
         raise Reject("bad_value", who, seq)
-    return TeleopCommand(seq, vals["vx"], vals["vy"], vals["wz"], mode, estop, reset, sender)
+    to = obj.get("to")
+    if to is None:
+        if key is not None and robot is not None:
+            raise Reject("no_to", who, seq)  # with a key every datagram names its robot
+        to = ""
+    elif not isinstance(to, str) or not (to == ALL_ROBOTS or TO_RE.match(to)):
+        raise Reject("bad_to", who, seq)
+    elif robot is not None and to == ALL_ROBOTS and not fleet:
+        raise Reject("not_in_fleet", who, seq)
+    elif robot is not None and to != ALL_ROBOTS and to != robot:
+        raise Reject("wrong_robot", who, seq)
+    return TeleopCommand(seq, vals["vx"], vals["vy"], vals["wz"], mode, estop, reset, sender, to)
 
 
 def printable(text: object, limit: int = 64) -> str:
