@@ -136,6 +136,7 @@ def test_w_then_x_typed_together_sends_an_estop_within_one_period(robot, tmp_pat
         t4 = term.type(b"w")
         assert robot.wait_for(lambda c: c.vx == 0.05 and c.mode == "walk", t4) is not None
         assert b"x E-STOP" in term.out and b"c sit" in term.out  # the legend
+        assert {c.to for _, c in robot.got} == {"spiderbot"}  # every datagram addressed to the config's robot
         robot.answer = False  # the daemon dies: the operator is told
         end = time.monotonic() + 5
         while b"LINK LOST" not in term.out[-400:] and time.monotonic() < end:
@@ -201,7 +202,7 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
     cfg.write_text(open(CONFIG).read().replace("port: 8830", f"port: {port}\n  bind: 127.0.0.1").replace(
         'bind: ""', "").replace('key_file: ""', f"key_file: {k}\n  state_dir: {tmp_path / 'state'}"))
     p = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", str(cfg),
-                          "--duration", "4", "--no-log", "--quiet"], stdout=subprocess.PIPE,
+                          "--duration", "6", "--no-log", "--quiet"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True,
                          env=dict(os.environ, SPIDERBOT_STATE_DIR=str(tmp_path / "state")))
     op = Sender("127.0.0.1", port, key, "op")
@@ -214,6 +215,15 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
         assert op.last_status is not None, p.stderr.read() if p.poll() is not None else "no reply"
         junk.sendto(b"not even json", ("127.0.0.1", port))
         junk.sendto(b'{"v":2,"id":"op","seq":1,"reset":true}\n' + b"0" * 64, ("127.0.0.1", port))
+        assert op.robot == "spiderbot"  # learnt from the NACK of its first, unaddressed, datagram
+        # `teleop send` as a user runs it: key and robot name from the config; another name is refused
+        from click.testing import CliRunner
+        from spiderbot_rt.cli import main
+        r = CliRunner().invoke(main, ["teleop", "--config", str(cfg), "--id", "cli", "send", "--mode", "stand"])
+        assert r.exit_code == 0 and json.loads(r.output)["robot"] == "spiderbot", r.output
+        r = CliRunner().invoke(main, ["teleop", "--config", str(cfg), "--id", "cli", "--robot", "r2", "send",
+                                      "--vx", "0.2"])
+        assert r.exit_code == 1 and json.loads(r.output)["reason"] == "wrong_robot", r.output
         for _ in range(20):
             op.send(estop=True)
             op.poll_status(0.05)
@@ -225,6 +235,6 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
     assert p.returncode in (0, 4), err[-2000:]  # 4: ended latched in ESTOP, where the loop says so
     assert "ESTOP" in out and "e-stop from udp:op" in out
     line = next(ln for ln in out.splitlines() if ln.startswith("teleop:"))
-    assert "unsigned 1" in line and "bad_hmac 1" in line, line
+    assert "unsigned 1" in line and "bad_hmac 1" in line and "wrong_robot 1" in line, line
     assert "teleop e-stop from op" in err
     assert "Traceback" not in err

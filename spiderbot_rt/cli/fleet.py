@@ -122,7 +122,15 @@ def fleet_status(obj, as_json, watch, wait, expect):
 def _targets(robots: str | None, all_: bool) -> list[str] | None:
     if all_ == bool(robots):
         raise click.UsageError("give --robots a,b or --all (one of them)")
-    return None if all_ else [r.strip() for r in robots.split(",") if r.strip()]
+    if all_:
+        return None
+    from ..teleop.wire import TO_RE
+    names = [r.strip() for r in robots.split(",") if r.strip()]
+    bad = [r for r in names if not TO_RE.match(r)]
+    if bad or not names:  # each name is signed into its datagram ("to") and is a zenoh key chunk
+        raise click.BadParameter(f"robot names are 1-64 of A-Z a-z 0-9 _ -; got {bad[0] if bad else robots!r}",
+                                 param_hint="--robots")
+    return names
 
 
 _robot_opts = [click.option("--robots", default=None, help="comma-separated robot names"),
