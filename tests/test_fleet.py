@@ -71,6 +71,15 @@ def test_fleet_config_defaults_to_off_and_to_the_robot_name():
     assert cfg.fleet.name == "r9" and cfg.fleet.connect == ("tcp/10.0.0.1:7447",)
 
 
+def test_the_teleop_target_is_fleet_name_in_a_fleet_else_the_robot():
+    from spiderbot_rt.daemon import robot_name
+    cfg = load_config(CONFIG, _config_text("fleet: {name: r9}", robot="rover_3"))
+    assert (cfg.robot, robot_name(cfg, True), robot_name(cfg, False)) == ("rover_3", "r9", "rover_3")
+    with pytest.raises(ConfigError) as e:
+        load_config(CONFIG, _config_text("", robot="'rover 3'"))
+    assert e.value.key == "robot" and "rover 3" in str(e.value)
+
+
 @pytest.mark.parametrize("extra, key", [
     ("fleet: {name: 'a/b'}", "fleet.name"),
     ("fleet: {name: fleet}", "fleet.name"),
