@@ -182,6 +182,7 @@ class Runtime:
     world: object = None
     closers: list = field(default_factory=list)
     simulated: bool = False
+    ground_truth: object = None   # physics runs: the GroundTruthTap observer (simulation only)
 
     def close(self) -> None:
         for fn in reversed(self.closers):
@@ -208,10 +209,35 @@ def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path:
         raise
     if latch_file is None:
         latch_file = latch_path(default_state_dir(io.config.safety.state_dir), io.simulated)
+    tap = _ground_truth_tap(io.world, io.config, recorder)
     loop = ControlLoop(io.config, robot, imu, policy, io.clock, commands=commands, recorder=recorder,
-                       observers=observers, notifier=notifier, latch=LatchStore(latch_file),
+                       observers=[*observers, tap], notifier=notifier, latch=LatchStore(latch_file),
                        simulated=io.simulated)
-    return Runtime(io.config, io.clock, robot, imu, policy, loop, io.world, [io.close], io.simulated)
+    return Runtime(io.config, io.clock, robot, imu, policy, loop, io.world, [io.close], io.simulated, tap)
+
+
+def _ground_truth_tap(world, config, recorder):
+    """A physics world's ground truth (simulation only): a GroundTruthTap observer, and with a recorder
+    its channels: ``/sim/ground_truth`` every tick, ``world -> base_truth`` on ``/tf`` and the foot
+    contacts on ``/sim/contacts`` every 2nd tick (like ``/tf``). None for any other world."""
+    if world is None or not hasattr(world, "ground_truth"):
+        return None
+    import functools
+
+    from .logs import encoding, schemas
+    from .robot.geometry import LEGS
+    from .sim.physics.truth import GroundTruthTap
+    tap = GroundTruthTap(world)
+    if recorder is not None and hasattr(recorder, "extra_source"):
+        every = 2   # the recorder's TF_EVERY_TICKS
+        recorder.extra_source(schemas.GROUND_TRUTH_TOPIC, schemas.GROUND_TRUTH, tap.snapshot,
+                              functools.partial(encoding.ground_truth, joint_names=tuple(config.joints),
+                                                foot_names=LEGS))
+        recorder.extra_source("/tf", schemas.SCHEMAS["/tf"], tap.snapshot, encoding.ground_truth_transforms,
+                              every_ticks=every)
+        recorder.extra_source(schemas.CONTACTS_TOPIC, schemas.SCENE_UPDATE, tap.snapshot,
+                              functools.partial(encoding.contact_markers, foot_names=LEGS), every_ticks=every)
+    return tap
 
 
 @dataclass

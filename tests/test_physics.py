@@ -49,15 +49,21 @@ def make_rt():
         world.close()
 
 
+RUNNING, FAULT = State.RUNNING.value, State.FAULT.value
+
+
 def run_for(rt, seconds, each=None):
-    loop = rt.loop
-    end = rt.clock.now_ns() + int(seconds * 1e9)
-    nxt = rt.clock.now_ns()
-    while rt.clock.now_ns() < end:
-        nxt = loop._wait(nxt)
-        loop.step()
+    """Ticks for ``seconds`` on the simulated clock through the loop's public API (``each(record)`` after
+    every tick); returns the last tick's record."""
+    last = []
+
+    def on_tick(record):
+        last[:] = [record]
         if each:
-            each()
+            each(record)
+
+    rt.loop.run_for(seconds, on_tick)
+    return last[0] if last else None
 
 
 def yaw_of(quat):
@@ -88,8 +94,7 @@ def test_geometry_fk_matches_the_generated_mjcf():
 
 def test_standing_with_torque_holds_the_body_height(make_rt):
     rt, world = make_rt()
-    run_for(rt, rt.config.safety.standup_s + 5.0)
-    assert rt.loop.state == State.RUNNING
+    assert run_for(rt, rt.config.safety.standup_s + 5.0).state == RUNNING
     assert torque_registers(world) == [1] * 12
     pos, _ = world.base_pose()
     assert pos[2] == pytest.approx(G.stance_height(G.DEFAULT_FEMUR), abs=0.006)
@@ -105,27 +110,23 @@ def test_walk_forward_and_sim2sim_parity(make_rt):
     and registers matches the one computed from the physics state within the quantisation bounds."""
     rt, world = make_rt(vx=0.3)
     run_for(rt, rt.config.safety.standup_s + 0.5)
-    loop = rt.loop
-    parity = ParityCheck(world, loop.policy.contract, rt.config)
-    prev = {"a": loop.last_action.copy()}
+    parity = ParityCheck(world, rt.policy.contract, rt.config)
     tilt = []
     volts = []
 
-    def each():
+    def each(record):
         volts.append(world.servos["FL_femur"].get("present_voltage"))
-        if loop.state == State.RUNNING:
-            parity.compare(loop.builder.out, prev["a"], loop._command_vector)
-        prev["a"] = loop.last_action.copy()
-        tilt.append(world.ground_truth().base_quat)
+        parity.feed(record)
+        tilt.append(rt.ground_truth.snapshot(record).base_quat)   # the runtime's tap (what the log gets)
 
     p0, q0 = world.base_pose()
     run_for(rt, 10.0, each)
     p1, _ = world.base_pose()
-    run_for(rt, 10.0, each)
+    last = run_for(rt, 10.0, each)
     c, s = math.cos(yaw_of(q0)), math.sin(yaw_of(q0))
     forward = c * (p1 - p0)[0] + s * (p1 - p0)[1]
     assert forward >= 1.0
-    assert loop.state == State.RUNNING and torque_registers(world) == [1] * 12
+    assert last.state == RUNNING and torque_registers(world) == [1] * 12
     up = [1 - 2 * (q[1] ** 2 + q[2] ** 2) for q in tilt]   # z of the body's up axis in the world
     assert min(up) > math.cos(math.radians(20))
     assert parity.count >= 990
@@ -142,25 +143,24 @@ def test_turn_in_place(make_rt):
     turned = 0.0
     last = [yaw_of(world.base_pose()[1])]
 
-    def each():
+    def each(record):
         y = yaw_of(world.base_pose()[1])
         nonlocal turned
         turned += (y - last[0] + math.pi) % (2 * math.pi) - math.pi
         last[0] = y
 
-    run_for(rt, 10.0, each)
+    assert run_for(rt, 10.0, each).state == RUNNING
     assert math.degrees(turned) >= 45
-    assert rt.loop.state == State.RUNNING
 
 
 def test_push_over_trips_the_tilt_fault_and_the_servos_unload(make_rt):
     rt, world = make_rt()
-    run_for(rt, rt.config.safety.standup_s + 1.0)
-    assert rt.loop.state == State.RUNNING and torque_registers(world) == [1] * 12
+    assert run_for(rt, rt.config.safety.standup_s + 1.0).state == RUNNING
+    assert torque_registers(world) == [1] * 12
     world.at(rt.clock.now_ns() / 1e9 + 0.1, lambda w: w.push((0, 0, 0), 0.3, torque_nm=(25, 0, 0)))
-    run_for(rt, 1.5)
-    assert rt.loop.state == State.FAULT
-    assert any("tilt" in f for f in rt.loop.faults)
+    last = run_for(rt, 1.5)
+    assert last.state == FAULT
+    assert any("tilt" in f for f in last.faults)
     assert torque_registers(world) == [0] * 12          # the firmware's own torque_enable registers
     assert all(world.servos[n].motor_torque() == 0.0 for n in world.servos)
 
@@ -181,8 +181,7 @@ def test_user_mjcf_through_a_joint_map(tmp_path, make_rt):
     cfg = physics_config(physics_model=str(path), physics_joint_map=jmap, physics_imu_site="imu_link")
     rt, world = make_rt(config=cfg)
     assert not world.binding.builtin
-    run_for(rt, rt.config.safety.standup_s + 1.0)
-    assert rt.loop.state == State.RUNNING
+    assert run_for(rt, rt.config.safety.standup_s + 1.0).state == RUNNING
     q = world.joint_positions()
     femurs = [i for i, n in enumerate(cfg.joints) if n.endswith("femur")]
     np.testing.assert_allclose(q[femurs], G.DEFAULT_FEMUR, atol=0.02)
@@ -192,21 +191,48 @@ def test_user_mjcf_through_a_joint_map(tmp_path, make_rt):
         create_world(bad, SimClock(), register=False)
 
 
-def test_ground_truth_tap_marks_its_channel_simulation_only(make_rt):
-    import json
-    from types import SimpleNamespace
+def test_ground_truth_in_the_log_of_a_physics_run(tmp_path):
+    """The composition root taps a physics world: the MCAP log (read with the mcap package's reader and
+    checked against Foxglove's definitions) has /sim/ground_truth every tick, marked simulation-only
+    and equal to the physics state; world -> base_truth on /tf; the foot contacts on /sim/contacts."""
+    from test_foxglove_log import check_log
 
-    from spiderbot_rt.sim.physics import truth
-    rt, world = make_rt()
-    run_for(rt, 0.5)
-    tap = truth.GroundTruthTap(world)
-    tap.on_start(None)
-    tap.on_tick(SimpleNamespace(tick=rt.loop.tick))
-    tick, gt = tap.snapshots[-1]
-    msg = json.loads(json.dumps(truth.message(gt, list(rt.config.joints))))
-    assert msg["simulation_only"] and "SIMULATION ONLY" in truth.SCHEMA["description"]
-    assert len(msg["joint_power"]) == 12 and len(msg["foot_contact"]) == 6
-    assert set(msg) <= set(truth.SCHEMA["properties"])
+    from spiderbot_rt.logs.recorder import Recorder
+    cfg = physics_config()
+    clock = SimClock()
+    world = create_world(cfg, clock)
+    rec = Recorder(cfg, str(tmp_path), clock_ns=clock.now_ns)
+    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3, source="test")),
+                       recorder=rec)
+    truth_at = {}
+    try:
+        rec.start(rt)
+        rt.loop.start()
+        last = run_for(rt, cfg.safety.standup_s + 0.5,
+                       lambda r: truth_at.setdefault(r.tick, (world.base_pose()[0], world.foot_contacts())))
+        assert last.state == RUNNING
+    finally:
+        path = rec.close()
+        rt.close()
+        world.close()
+    msgs = check_log(path)
+    gts = msgs["/sim/ground_truth"]
+    assert len(gts) == len(msgs["/timing"]) == last.tick + 1
+    for m, timing in zip(gts, msgs["/timing"]):
+        assert m["simulation_only"] is True and m["timestamp"] == timing["timestamp"]
+    tick = msgs["/timing"][-1]["tick"]
+    pos, contacts = truth_at[tick]
+    np.testing.assert_allclose(gts[-1]["base_position"], pos, atol=2e-6)
+    assert gts[-1]["foot_contact"] == list(contacts) and len(contacts) == 6 and sum(contacts) >= 3
+    assert len(gts[-1]["joint_power"]) == 12 and gts[-1]["joint_name"] == list(cfg.joints)
+    truth_tf = [t for m in msgs["/tf"] for t in m["transforms"] if t["child_frame_id"] == "base_truth"]
+    assert len(truth_tf) == (last.tick + 2) // 2 and truth_tf[-1]["parent_frame_id"] == "world"
+    assert truth_tf[-1]["translation"]["z"] == pytest.approx(G.stance_height(G.DEFAULT_FEMUR), abs=0.01)
+    feet = msgs["/sim/contacts"][-1]["entities"]
+    assert [e["frame_id"] for e in feet] == [f"{leg}_foot" for leg in G.LEGS]
+    swing = {leg for m in msgs["/sim/contacts"] for leg, e in zip(G.LEGS, m["entities"])
+             if e["spheres"][0]["color"]["a"] < 0.5}
+    assert swing   # walking: the markers show feet in the air
 
 
 @pytest.fixture
@@ -297,16 +323,9 @@ def test_parity_catches_a_zero_error_the_runtime_cannot_see():
     rt = runtime.build(bad_cfg, clock=clock, world=world, commands=FixedCommand(Command(source="test")))
     try:
         rt.loop.start()
-        run_for(rt, rt.config.safety.standup_s + 0.3)
-        assert rt.loop.state == State.RUNNING
-        parity = ParityCheck(world, rt.loop.policy.contract, bad_cfg)
-        prev = {"a": rt.loop.last_action.copy()}
-
-        def each():
-            parity.compare(rt.loop.builder.out, prev["a"], rt.loop._command_vector)
-            prev["a"] = rt.loop.last_action.copy()
-
-        run_for(rt, 0.2, each)
+        assert run_for(rt, rt.config.safety.standup_s + 0.3).state == RUNNING
+        parity = ParityCheck(world, rt.policy.contract, bad_cfg)
+        run_for(rt, 0.2, parity.feed)
         v = parity.violations()
         assert len(v) == 1 and v[0].startswith("joint_pos")
         assert parity.report()["joint_pos"]["max"] == pytest.approx(60 / j.counts_per_rad, abs=0.01)
@@ -336,9 +355,9 @@ def test_scripted_fall_through_world_body_trips_the_tilt_fault(make_rt):
     rt, world = make_rt()
     run_for(rt, rt.config.safety.standup_s + 0.5)
     world.at(rt.clock.now_ns() / 1e9 + 0.1, lambda w: setattr(w.body, "roll", math.pi))
-    run_for(rt, 1.5)
+    last = run_for(rt, 1.5)
     assert abs(world.body.roll) > math.radians(150)
-    assert rt.loop.state == State.FAULT and any("tilt" in f for f in rt.loop.faults)
+    assert last.state == FAULT and any("tilt" in f for f in last.faults)
     assert torque_registers(world) == [0] * 12
 
 

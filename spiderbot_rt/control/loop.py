@@ -360,7 +360,8 @@ class ControlLoop:
             transitions=tuple(self._pending), imu=imu, joints=rs, battery_v=self.battery_v,
             command=cmd, observation=frozen(observation), action=frozen(action), targets=frozen(shaped),
             sent_counts=frozen(sent), phases_ns=dict(self._phases), inference_ns=self.inference_ns,
-            overruns=self.stats.overruns, tracking_error=frozen(tracking))
+            overruns=self.stats.overruns, tracking_error=frozen(tracking),
+            command_vector=frozen(self._command_vector.copy()))
         self._pending = []
         self.observers.tick(record)
         t6 = clock.now_ns()

@@ -71,6 +71,7 @@ class TickRecord:
     inference_ns: int
     overruns: int                     # total missed deadlines so far
     tracking_error: np.ndarray | None = None  # |target - measured| per joint, rad (None when not torqued)
+    command_vector: np.ndarray | None = None  # (vx, vy, wz) the observation used: the command after the stop ramp
 
     @property
     def lateness_ns(self) -> int:

@@ -19,6 +19,7 @@ from .schemas import FORMAT_VERSION  # noqa: F401  re-exported for readers
 
 WORLD_FRAME = "world"
 BASE_FRAME = "base"
+TRUTH_FRAME = "base_truth"   # physics runs: the base where the simulator has it (simulation only)
 
 
 def stamp(t_ns: int) -> dict:
@@ -206,3 +207,45 @@ class TickEncoder:
     def log(t_ns: int, level: int, message: str, name: str, file: str, line: int) -> tuple[str, dict]:
         return ("/log", {"timestamp": stamp(t_ns), "level": level, "message": message, "name": name,
                          "file": file, "line": line})
+
+
+# -- simulation only: a physics world's ground truth (logged via Recorder.extra_source) ---------------------
+# ``gt`` is a snapshot with the fields of sim/physics/world.py GroundTruth (duck-typed: logs/ does not
+# import the simulator). Pure functions, like TickEncoder's.
+
+def ground_truth(gt, t_ns: int, joint_names=(), foot_names=()) -> dict:
+    """``/sim/ground_truth`` (schema ``spiderbot.sim.GroundTruth``), marked simulation-only."""
+    w, x, y, z = (float(v) for v in gt.base_quat)
+    return {"timestamp": stamp(t_ns), "simulation_only": True, "physics_time_ns": int(gt.t_ns),
+            "base_position": nums(gt.base_pos),
+            "base_orientation": {"x": num(x), "y": num(y), "z": num(z), "w": num(w)},
+            "base_linear_velocity_world": nums(gt.base_lin_vel), "base_angular_velocity_body": nums(gt.base_ang_vel),
+            "foot_name": list(foot_names)[:len(gt.foot_contact)], "foot_contact": [bool(c) for c in gt.foot_contact],
+            "joint_name": list(joint_names), "joint_torque": nums(gt.joint_torque),
+            "joint_velocity": nums(gt.joint_vel), "joint_power": nums(gt.joint_power),
+            "mechanical_energy_j": num(gt.energy_j), "battery_current_a": num(gt.battery_current_a)}
+
+
+def ground_truth_transforms(gt, t_ns: int) -> dict:
+    """A ``/tf`` message (foxglove.FrameTransforms) with ``world -> base_truth``: the simulator's base pose,
+    beside the attitude estimate's ``world -> base``."""
+    w, x, y, z = (float(v) for v in gt.base_quat)
+    return {"transforms": [_transform(stamp(t_ns), WORLD_FRAME, TRUTH_FRAME, gt.base_pos, (x, y, z, w))]}
+
+
+CONTACT = {"r": 1.0, "g": 0.55, "b": 0.0, "a": 0.9}
+SWING = {"r": 0.6, "g": 0.6, "b": 0.6, "a": 0.25}
+
+
+def contact_markers(gt, t_ns: int, foot_names=()) -> dict | None:
+    """``/sim/contacts`` (foxglove.SceneUpdate): a sphere on each foot link (``{leg}_foot``), orange when
+    the physics has it touching the ground, faint grey in swing. None for a model without named feet."""
+    if not gt.foot_contact:
+        return None
+    t = stamp(t_ns)
+    ents = []
+    for leg, touching in zip(foot_names, gt.foot_contact):
+        sphere = {"pose": _pose(), "size": {"x": 0.04, "y": 0.04, "z": 0.04},
+                  "color": CONTACT if touching else SWING}
+        ents.append(_entity(t, f"{leg}_foot", f"contact/{leg}", spheres=[sphere]))
+    return {"deletions": [], "entities": ents}

@@ -4,7 +4,12 @@ loop's thread. A background thread wakes every 20 ms, encodes (``encoding.TickEn
 record -> messages) and writes. A full deque drops the record and counts it: the loop never waits on disk.
 Chunks are flushed every ``flush_s`` so a SIGKILL loses about that much; files rotate by size and
 duration; a write error (full disk) stops recording, is counted and reported, and the robot keeps
-running."""
+running.
+
+Extra sources (``extra_source``): per-tick values the loop cannot know, such as a simulator's ground
+truth, logged on their own channels. Their ``fn(record)`` runs in ``on_tick`` (it must be cheap and its
+value must not change afterwards) and the value travels beside the record's reference; their
+``encode(value, t_ns)`` runs in the writer thread like the record's own encoding."""
 
 from __future__ import annotations
 
@@ -58,6 +63,18 @@ class Recorder:
         self._last_flush = 0
         self._busy = False
         self._last_arrow = None
+        self._extras: list[tuple[str, dict, object, object, int]] = []
+
+    def extra_source(self, topic: str, schema: dict, fn, encode, *, every_ticks: int = 1) -> None:
+        """Log ``encode(fn(record), t_ns)`` (a message dict, or None for nothing) on ``topic`` every
+        ``every_ticks`` ticks. ``fn`` runs on the loop's thread in ``on_tick``: a hand-off, no I/O.
+        ``encode`` runs in the writer thread; a module-level function (or a ``functools.partial`` of
+        one) so it can run in another process too. ``topic`` may be one of the recorder's own channels
+        if ``schema`` is that channel's (e.g. more transforms on ``/tf``). Call before the loop starts."""
+        known = {**SCHEMAS, **{t: sc for t, sc, *_ in self._extras}}.get(topic)
+        if known is not None and known != schema:
+            raise ValueError(f"extra source {topic}: the channel exists with another schema")
+        self._extras.append((topic, schema, fn, encode, max(1, int(every_ticks))))
 
     # -- observer side (the loop's thread: hand-off only) ---------------------------------------------
     def on_start(self, session) -> None:
@@ -71,7 +88,12 @@ class Recorder:
 
     def on_tick(self, record) -> None:
         """Hand the record over: its arrays are fresh per tick and read-only, so a reference is enough."""
-        self._put((self.clock_ns(), record))
+        if self._extras:
+            n = record.tick
+            self._put((self.clock_ns(), record, tuple(fn(record) if n % every == 0 else None
+                                                      for _, _, fn, _, every in self._extras)))
+        else:
+            self._put((self.clock_ns(), record))
 
     def on_stop(self, summary: dict) -> None:
         """Transitions after the last tick's record (the shutdown's end) still go into the log."""
@@ -125,7 +147,8 @@ class Recorder:
         w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         w.start(profile="", library="spiderbot_rt")
         self._channels = {}
-        for topic, schema in {**SCHEMAS, "/robot_description": ROBOT_DESCRIPTION}.items():
+        extra = {t: sc for t, sc, *_ in self._extras}
+        for topic, schema in {**SCHEMAS, "/robot_description": ROBOT_DESCRIPTION, **extra}.items():
             sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             self._channels[topic] = w.register_channel(topic, "json", sid)
         session = self._session
@@ -208,7 +231,7 @@ class Recorder:
             for topic, msg in TickEncoder.states(t, transitions, faults):
                 self._write(topic, t, msg)
             return
-        t, record = item
+        t, record, *extras = item
         health = record.tick % self._health_every == 0
         topics = EVERY_TICK
         if record.tick % TF_EVERY_TICKS == 0:
@@ -220,6 +243,10 @@ class Recorder:
             topics = topics | {"/markers"}
         for topic, msg in self._encoder.encode(record, t, topics, health=health):
             self._write(topic, t, msg)
+        for (topic, _, _, encode, _), value in zip(self._extras, extras[0] if extras else ()):
+            msg = None if value is None else encode(value, t)
+            if msg is not None:
+                self._write(topic, t, msg)
 
 
 _LEVELS = {logging.DEBUG: 1, logging.INFO: 2, logging.WARNING: 3, logging.ERROR: 4, logging.CRITICAL: 5}

@@ -116,5 +116,20 @@ SCHEMAS = {
             "read_tick": {"type": "integer", "description": "the robot read that last refreshed this joint"}})}}),
     "/log": LOG,
 }
+# -- physics runs only (logged through Recorder.extra_source, not in every log) ----------------------------
+GROUND_TRUTH_TOPIC = "/sim/ground_truth"
+CONTACTS_TOPIC = "/sim/contacts"
+GROUND_TRUTH = _obj("spiderbot.sim.GroundTruth", {
+    "timestamp": TIME, "simulation_only": {"type": "boolean", "const": True}, "physics_time_ns": INT,
+    "base_position": ARR, "base_orientation": QUATERNION, "base_linear_velocity_world": ARR,
+    "base_angular_velocity_body": ARR, "foot_name": STRS, "foot_contact": {"type": "array", "items": BOOL},
+    "joint_name": STRS, "joint_torque": ARR, "joint_velocity": ARR, "joint_power": ARR,
+    "mechanical_energy_j": OPT_NUM, "battery_current_a": OPT_NUM},
+    description="SIMULATION ONLY: the physics world's own state, not a measurement (nothing on the robot "
+                "can know it). Base pose in the world frame (m; orientation world <- base), linear velocity "
+                "world frame (m/s), angular velocity base frame (rad/s); per joint (config order) the servo's "
+                "applied torque (N m), velocity (rad/s) and mechanical power |tau qdot| (W); the energy "
+                "integral since the world started (J); physics_time_ns = the world clock's time")
+
 PER_TICK = ("/joint_states", "/joint_raw", "/imu", "/command", "/policy", "/targets", "/timing")
 # in the log, /tf is written every 2nd tick and /markers when the command changes (recorder.py)

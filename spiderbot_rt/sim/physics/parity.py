@@ -51,6 +51,20 @@ class ParityCheck:
         self.max_diff: dict[str, float] = {t.name: 0.0 for t in contract.terms}
         self.sum_sq: dict[str, float] = {t.name: 0.0 for t in contract.terms}
         self.count = 0
+        self._prev_action = None
+        self._fed = False
+
+    def feed(self, record) -> dict[str, float] | None:
+        """Compare one ``TickRecord`` (an ``on_tick`` for ``loop.run_for``): its observation with the
+        reference, the previous action being the previous record's (zeros after a tick the policy did
+        not run: the loop resets it). Ticks without an observation, and the first one fed (whose
+        previous action is unknown), are not compared."""
+        prev, fed = self._prev_action, self._fed
+        self._prev_action, self._fed = record.action, True
+        if record.observation is None or not fed:
+            return None
+        last = prev if prev is not None else np.zeros(self.contract.act_dim)
+        return self.compare(record.observation, last, record.command_vector)
 
     def reference(self, last_action, command) -> dict[str, np.ndarray]:
         w = self.world
