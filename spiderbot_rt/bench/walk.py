@@ -51,26 +51,22 @@ def trial(config, vx: float, settle_s: float, seconds: float) -> dict:
         wall0 = time.perf_counter()
         cpu0 = time.process_time()
         loop.start()
-        nxt = clock.now_ns()
+        last = []
 
-        parity = None
-        prev = loop.last_action.copy()
+        def keep(record):
+            last[:] = [record]
 
-        def run(sec):
-            nonlocal nxt, prev
-            end = clock.now_ns() + int(sec * 1e9)
-            while clock.now_ns() < end:
-                nxt = loop._wait(nxt)
-                loop.step()
-                if parity is not None and loop.state == State.RUNNING:
-                    parity.compare(loop.builder.out, prev, loop._command_vector)
-                prev = loop.last_action.copy()
-
-        run(cfg.safety.standup_s + settle_s)
+        # the loop's public API only: ticks on the simulated clock, each tick's record
+        loop.run_for(cfg.safety.standup_s + settle_s, keep)
         from ..sim.physics.parity import ParityCheck
-        parity = ParityCheck(world, loop.policy.contract, cfg)
+        parity = ParityCheck(world, rt.policy.contract, cfg)
         g0 = world.ground_truth()
-        run(seconds)
+
+        def each(record):
+            last[:] = [record]
+            parity.feed(record)
+
+        loop.run_for(seconds, each)
         g1 = world.ground_truth()
         wall = time.perf_counter() - wall0
         cpu = time.process_time() - cpu0
@@ -84,7 +80,7 @@ def trial(config, vx: float, settle_s: float, seconds: float) -> dict:
         mass = float(sum(world.model.body_mass))
         return {"command": vx, "speed": v, "tracking": v / vx if vx else float("nan"), "power_w": p, "servo_electrical_w": p_el,
                 "cot": p / (mass * G * v) if vx and v > 0 else float("nan"), "mass_kg": mass,
-                "upright": loop.state == State.RUNNING, "sim_s": sim_s, "wall_s": wall, "cpu_s": cpu,
+                "upright": bool(last) and last[0].state == State.RUNNING.value, "sim_s": sim_s, "wall_s": wall, "cpu_s": cpu,
                 "physics_wall_s": physics_ns[0] / 1e9, "battery_a": g1.battery_current_a,
                 "parity": parity.report(), "parity_ticks": parity.count}
     finally:
