@@ -221,3 +221,46 @@ def test_servo_health_log_carries_every_servo_femurs_included(config, clock, wor
             assert h["current_a"] is None, name  # the SC15 has no current register
     femur_voltages = sum(1 for m in msgs for n, h in m["joints"].items() if n.endswith("femur") and h["voltage"])
     assert femur_voltages >= len(msgs) * 6 // 2
+
+
+def _tick_snapshot(record):
+    return {"tick": record.tick, "targets": None if record.targets is None else record.targets.copy()}
+
+
+def _tick_message(value, t_ns):
+    if value["targets"] is None:
+        return None   # encode may skip a tick
+    return {"tick": value["tick"], "first_target": float(value["targets"][0])}
+
+
+def test_extra_source_logs_a_value_taken_in_on_tick(config, clock, world, tmp_path):
+    """Recorder.extra_source (what a physics run's ground truth uses): fn runs on the loop's thread with
+    the record, its value is encoded in the writer thread on its own channel, every N ticks; a channel
+    of the recorder's own may only be reused with its own schema."""
+    rec = Recorder(config, str(tmp_path), clock_ns=clock.now_ns)
+    seen = []
+
+    def fn(record):
+        seen.append(record.tick)
+        return _tick_snapshot(record)
+
+    schema = {"title": "test.Extra", "type": "object", "properties": {"tick": {"type": "integer"}}}
+    rec.extra_source("/test/extra", schema, fn, _tick_message, every_ticks=3)
+    with pytest.raises(ValueError, match="another schema"):
+        rec.extra_source("/tf", schema, fn, _tick_message)
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3, source="t")),
+                       recorder=rec)
+    assert rt.ground_truth is None   # a kinematic world has no ground truth
+    rec.start(rt)
+    try:
+        rt.loop.run(duration_s=4.0)
+    finally:
+        path = rec.close()
+        rt.close()
+    assert seen and all(t % 3 == 0 for t in seen) and len(seen) == (rt.loop.tick + 2) // 3
+    got = [m for _, _, m in replay.iter_json(path, ["/test/extra"])]
+    timing = [m for _, _, m in replay.iter_json(path, ["/timing"])]
+    targets = [m for _, _, m in replay.iter_json(path, ["/targets"])]
+    written = {tm["tick"] for tm, tg in zip(timing, targets) if tg["position"] is not None}
+    assert got and [m["tick"] for m in got] == sorted(t for t in seen if t in written)
+    assert replay.info(path)["messages"]["/test/extra"] == len(got)

@@ -6,5 +6,5 @@ extra).
 * ``world``: ``PhysicsWorld``, a SimWorld whose body is the MuJoCo model, stepped on the world clock;
   ``ground_truth()`` per tick (simulation only);
 * ``parity``: ``ParityCheck``, the runtime's observation vs mjlab's terms from the physics state;
-* ``truth``: ``GroundTruthTap`` (a TickObserver) and the ``/sim/ground_truth`` log channel's schema.
+* ``truth``: ``GroundTruthTap`` (a TickObserver; the runtime logs its snapshots on ``/sim/ground_truth``).
 """
