@@ -209,17 +209,18 @@ def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path:
         raise
     if latch_file is None:
         latch_file = latch_path(default_state_dir(io.config.safety.state_dir), io.simulated)
-    tap = _ground_truth_tap(io.world, io.config, recorder)
+    tap = _ground_truth_tap(io.world, io.config, recorder, observers)
     loop = ControlLoop(io.config, robot, imu, policy, io.clock, commands=commands, recorder=recorder,
                        observers=[*observers, tap], notifier=notifier, latch=LatchStore(latch_file),
                        simulated=io.simulated)
     return Runtime(io.config, io.clock, robot, imu, policy, loop, io.world, [io.close], io.simulated, tap)
 
 
-def _ground_truth_tap(world, config, recorder):
+def _ground_truth_tap(world, config, recorder, observers=()):
     """A physics world's ground truth (simulation only): a GroundTruthTap observer, and with a recorder
     its channels: ``/sim/ground_truth`` every tick, ``world -> base_truth`` on ``/tf`` and the foot
-    contacts on ``/sim/contacts`` every 2nd tick (like ``/tf``). None for any other world."""
+    contacts on ``/sim/contacts`` every 2nd tick (like ``/tf``); the same channels on a live view among
+    the observers, at its own rates. None for any other world."""
     if world is None or not hasattr(world, "ground_truth"):
         return None
     import functools
@@ -237,6 +238,14 @@ def _ground_truth_tap(world, config, recorder):
                               every_ticks=every)
         recorder.extra_source(schemas.CONTACTS_TOPIC, schemas.SCENE_UPDATE, tap.snapshot,
                               functools.partial(encoding.contact_markers, foot_names=LEGS), every_ticks=every)
+    from .live.server import LiveServer   # imports foxglove only when a server is made
+    for live in (o for o in observers if isinstance(o, LiveServer)):
+        live.extra_source(schemas.GROUND_TRUTH_TOPIC, schemas.GROUND_TRUTH, tap.snapshot,
+                          functools.partial(encoding.ground_truth, joint_names=tuple(config.joints),
+                                            foot_names=LEGS))
+        live.extra_source("/tf", schemas.SCHEMAS["/tf"], tap.snapshot, encoding.ground_truth_transforms)
+        live.extra_source(schemas.CONTACTS_TOPIC, schemas.SCENE_UPDATE, tap.snapshot,
+                          functools.partial(encoding.contact_markers, foot_names=LEGS))
     return tap
 
 

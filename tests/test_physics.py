@@ -385,3 +385,54 @@ def test_the_config_and_run_physics_choose_the_world(config, unforced_world):
     assert isinstance(physics, PhysicsWorld)
     force_world("physics")                      # what `run --sim --physics` does
     assert isinstance(SimWorld(config, SimClock(), register=False), PhysicsWorld)
+
+
+def test_live_view_of_a_physics_run_serves_the_ground_truth():
+    """``run --sim --physics --live``'s wiring: an independent ws-protocol client (tests/foxglove_check.py)
+    gets /sim/ground_truth (simulation-only), world -> base_truth on /tf and the contact markers."""
+    import asyncio
+    import json
+
+    pytest.importorskip("foxglove")
+    pytest.importorskip("websockets")
+    from foxglove_check import WsClient, check_foxglove, validate
+
+    from spiderbot_rt.live.server import LiveServer
+    cfg = physics_config()
+    clock = SimClock()
+    world = create_world(cfg, clock)
+    live = LiveServer("127.0.0.1", 0)
+    live.listen()
+    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3, source="test")),
+                       observers=[live])
+    topics = ["/sim/ground_truth", "/sim/contacts", "/tf"]
+
+    async def session():
+        async with WsClient(f"ws://127.0.0.1:{live.port}") as c:
+            await c.wait_for_channels(topics)
+            await c.subscribe(topics)
+            ticking = asyncio.get_running_loop().run_in_executor(None, rt.loop.run_for, 2.0)
+            got = []
+            while not ticking.done():
+                got += await c.messages(0.2)
+            await ticking
+            return got + await c.messages(0.3)
+
+    try:
+        rt.loop.start()
+        got = asyncio.run(session())
+    finally:
+        live.close()
+        rt.close()
+        world.close()
+    by_topic = {}
+    for ch, _, payload in got:
+        msg = json.loads(payload)
+        validate(msg, json.loads(ch["schema"]))
+        if ch["schemaName"].startswith("foxglove."):
+            check_foxglove(ch["schemaName"], msg)
+        by_topic.setdefault(ch["topic"], []).append(msg)
+    assert by_topic["/sim/ground_truth"][-1]["simulation_only"] is True
+    truth_tf = [t for m in by_topic["/tf"] for t in m["transforms"] if t["child_frame_id"] == "base_truth"]
+    assert truth_tf and truth_tf[-1]["parent_frame_id"] == "world"
+    assert len(by_topic["/sim/contacts"][-1]["entities"]) == 6

@@ -6,6 +6,10 @@ A ``TickObserver``. On the loop's thread ``on_tick`` appends the record's refere
 the records, and for each channel that is due (a per-channel rate, by tick number) and has a
 subscriber, encodes it with the recorder's own encoder (same schemas, same messages as the log) and
 hands the bytes to the SDK, whose own threads talk to the clients. Transitions are never decimated.
+
+``extra_source`` (as the recorder's): per-tick values the loop cannot know (a physics run's ground
+truth), taken by ``fn(record)`` in ``on_tick`` on the ticks the channel is due, encoded in the publisher
+thread.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ DEFAULT_PORT = 8765
 DEFAULT_RATES = {
     "/joint_states": 16.7, "/tf": 16.7, "/imu": 10.0, "/markers": 10.0, "/command": 10.0, "/timing": 10.0,
     "/servo_health": 2.0, "/state": None, "/log": None,  # None: every event
+    "/sim/ground_truth": 10.0, "/sim/contacts": 10.0,   # physics runs only (extra sources)
 }
 # the debugging channels are in every log; live only when asked for (LiveServer(rates={...}))
 OPTIONAL_RATES = {"/targets": 10.0, "/joint_raw": 5.0, "/policy": 5.0}
@@ -61,6 +66,13 @@ class LiveServer:
         self._encoder = None
         self._describe_at = 0.0
         self._log_handler = None
+        self._extras: list = []   # (topic, schema, fn, encode, every_ticks)
+
+    def extra_source(self, topic: str, schema: dict, fn, encode, *, every_ticks: int | None = None) -> None:
+        """Serve ``encode(fn(record), t_ns)`` (a message dict, or None) on ``topic`` every ``every_ticks``
+        ticks (default: the topic's configured rate; a topic without one is not served). ``fn`` runs on the
+        loop's thread; call before the loop starts."""
+        self._extras.append((topic, schema, fn, encode, every_ticks))
 
     def listen(self) -> None:
         """Bind the WebSocket server (before the robot starts, so a busy port is one clear error)."""
@@ -94,12 +106,27 @@ class LiveServer:
         schemas = {**SCHEMAS, "/robot_description": ROBOT_DESCRIPTION}
         self._channels = {t: foxglove.Channel(t, schema=s, context=self._context) for t, s in schemas.items()
                           if t in self.rates or t == "/robot_description"}
+        extras = []
+        for topic, schema, fn, encode, every in self._extras:
+            every = every or self._every.get(topic)
+            if every is None or (topic in schemas and schemas[topic] != schema):
+                continue
+            if topic not in self._channels:
+                self._channels[topic] = foxglove.Channel(topic, schema=schema, context=self._context)
+            self._every.setdefault(topic, every)
+            extras.append((topic, fn, encode, every))
+        self._extras = extras
+        self._every = {t: n for t, n in self._every.items() if t in self._channels}
         self._thread.start()
         self._log_handler = _LogHandler(self.queue)
         logging.getLogger("spiderbot").addHandler(self._log_handler)
         log.info("live view: ws://%s:%d (Foxglove: Open connection -> Foxglove WebSocket)", self.host, self.port)
 
     def on_tick(self, record) -> None:
+        if self._extras:
+            n = record.tick
+            record = _WithExtras(record, tuple(fn(record) if n % every == 0 else None
+                                               for _, fn, _, every in self._extras))
         self.queue.append(record)  # a full deque drops its oldest: the loop never waits
 
     def on_stop(self, summary: dict) -> None:
@@ -138,6 +165,9 @@ class LiveServer:
                 self._send(topic, item[0], msg)
                 continue
             self.received += 1
+            extras = ()
+            if isinstance(item, _WithExtras):
+                item, extras = item.record, item.values
             due = {t for t, n in self._every.items() if item.tick % n == 0 and self._channels[t].has_sinks()}
             if item.transitions and "/state" in self._channels and self._channels["/state"].has_sinks():
                 due.add("/state")
@@ -146,6 +176,10 @@ class LiveServer:
             t_ns = item.wall_ns or time.time_ns()
             for topic, msg in self._encoder.encode(item, t_ns, due, health="/servo_health" in due):
                 self._send(topic, t_ns, msg)
+            for (topic, _, encode, _), value in zip(self._extras, extras):
+                msg = None if value is None or topic not in due else encode(value, t_ns)
+                if msg is not None:
+                    self._send(topic, t_ns, msg)
             time.sleep(0)  # let a waiting loop thread have the GIL now, not at the next switch interval
 
     def _send(self, topic: str, t_ns: int, msg: dict) -> None:
@@ -153,6 +187,15 @@ class LiveServer:
         if ch is not None:
             ch.log(dumps(msg), log_time=t_ns)
             self.published[topic] += 1
+
+
+class _WithExtras:
+    """A record and its extra sources' values, as queued."""
+
+    __slots__ = ("record", "values")
+
+    def __init__(self, record, values):
+        self.record, self.values = record, values
 
 
 _LEVELS = {logging.DEBUG: 1, logging.INFO: 2, logging.WARNING: 3, logging.ERROR: 4, logging.CRITICAL: 5}
