@@ -71,6 +71,8 @@ class Recorder:
         ``encode`` runs in the writer thread; a module-level function (or a ``functools.partial`` of
         one) so it can run in another process too. ``topic`` may be one of the recorder's own channels
         if ``schema`` is that channel's (e.g. more transforms on ``/tf``). Call before the loop starts."""
+        if self._session is not None:
+            raise ValueError(f"extra source {topic}: the session has started (register it before)")
         known = {**SCHEMAS, **{t: sc for t, sc, *_ in self._extras}}.get(topic)
         if known is not None and known != schema:
             raise ValueError(f"extra source {topic}: the channel exists with another schema")
