@@ -7,6 +7,7 @@ import logging
 import math
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from foxglove_check import check_foxglove, validate
@@ -114,19 +115,24 @@ def _record(tick, t_ns, names, nan=False, transitions=()):
                       phases_ns={"imu": 100, "policy": 2000}, inference_ns=2000, overruns=0)
 
 
-def test_recorder_consumes_hand_built_records_and_writes_strict_json(config, tmp_path):
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_recorder_consumes_hand_built_records_and_writes_strict_json(config, tmp_path, writer):
     names = g.JOINT_NAMES
     session = SessionInfo(robot="spiderbot", joint_names=names, rate_hz=50.0, observation_terms={"x": [0, 4]},
                           policy_metadata={"k": "v"}, policy_file="p.onnx", policy_sha256="", simulated=True,
                           software_version="t")
-    rec = Recorder(config, str(tmp_path), clock_ns=iter(range(10**9, 2 * 10**9, 20_000_000)).__next__)
+    rec = Recorder(config, str(tmp_path), clock_ns=iter(range(10**9, 2 * 10**9, 20_000_000)).__next__,
+                   writer=writer)
     rec.on_start(session)
     records = [_record(i, 10**9 + i * 20_000_000, names, nan=(i % 2 == 1),
                        transitions=[TransitionRecord(i, 0, "STAND", "RUNNING", "go")] if i == 3 else ())
                for i in range(20)]
     for r in records:
         rec.on_tick(r)
-    assert rec.queue and rec.queue[-1][1] is records[-1]  # handed over by reference, not copied
+    if writer == "thread":  # handed over by reference (the arrays are not copied)
+        assert rec.queue and rec.queue[-1][1].observation is records[-1].observation
+    else:
+        assert rec.mode == "process" and rec.pickled == 0
     rec.on_stop({})
     path = rec.close()
     msgs = check_log(path)

@@ -83,7 +83,7 @@ from spiderbot_rt.timebase import SimClock
 cfg = load_config(sys.argv[1])
 clock = SimClock()
 world = SimWorld(cfg, clock)
-rec = Recorder(cfg, sys.argv[2], clock_ns=clock.now_ns)
+rec = Recorder(cfg, sys.argv[2], clock_ns=clock.now_ns, writer=sys.argv[3])
 rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(source="t")), recorder=rec)
 rec.start(rt)
 loop = rt.loop
@@ -99,20 +99,38 @@ while True:
 """
 
 
-def test_sigkilled_run_is_recovered_losing_at_most_a_second(tmp_path):
+@pytest.mark.parametrize("writer, kill", [("thread", "daemon"), ("process", "all"), ("process", "daemon")])
+def test_sigkilled_run_is_recovered_losing_at_most_a_second(tmp_path, writer, kill):
+    """SIGKILL of everything (the thread writer's process; the daemon and its writer process together, as
+    a power cut): the unfinished file is recovered, at most flush_s lost. SIGKILL of the daemon alone:
+    its writer process sees the pipe end and finishes the file."""
     from conftest import CONFIG
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, CONFIG, str(tmp_path)], stdout=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, CONFIG, str(tmp_path), writer], stdout=subprocess.PIPE,
+                            text=True, start_new_session=True)
     try:
         last = 0
         while last < 400:  # 8 s of simulated running
             last = int(proc.stdout.readline())
         time.sleep(0.2)
-        proc.send_signal(signal.SIGKILL)
+        if kill == "all":
+            os.killpg(proc.pid, signal.SIGKILL)
+        else:
+            proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait()
     files = [f for f in os.listdir(tmp_path) if f.endswith(".mcap")]
     src = os.path.join(tmp_path, files[0])
+    if writer == "process" and kill == "daemon":
+        deadline = time.monotonic() + 20
+        while True:  # the orphaned writer finishes the file on its own
+            try:
+                info = replay.info(src)
+                break
+            except Exception:
+                assert time.monotonic() < deadline
+                time.sleep(0.2)
+        assert info["messages"]["/timing"] >= last - 1
+        return
     with pytest.raises(Exception):
         replay.info(src)  # unfinished: the indexed reader cannot open it
     out = replay.recover(src, str(tmp_path / "recovered.mcap"))
@@ -165,20 +183,22 @@ def test_rotation_by_duration(config, clock, world, tmp_path):
 
 
 def test_full_disk_stops_recording_but_not_the_robot(config, clock, world, tmp_path, monkeypatch):
+    """The in-thread writer (tests/test_writer_process_recorder.py fails real writes in the process one)."""
     import errno
-    rec = Recorder(config, str(tmp_path), clock_ns=clock.now_ns)
+    from spiderbot_rt.logs.recorder import McapSink
+    rec = Recorder(config, str(tmp_path), clock_ns=clock.now_ns, writer="thread")
     rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3, source="t")),
                        recorder=rec)
     rec.start(rt)
-    real_encode = rec._encode
+    real_encode = McapSink._encode
     calls = {"n": 0}
 
-    def disk_full(item):
+    def disk_full(self, item):
         calls["n"] += 1
         if calls["n"] > 200:
             raise OSError(errno.ENOSPC, "No space left on device")
-        real_encode(item)
-    rec._encode = disk_full
+        real_encode(self, item)
+    monkeypatch.setattr(McapSink, "_encode", disk_full)
     try:
         rt.loop.run(duration_s=4.0)
     finally:

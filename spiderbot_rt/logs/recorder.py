@@ -1,10 +1,18 @@
-"""The MCAP session recorder, a ``TickObserver``. ``on_tick`` only appends the record's reference (and
-the log time) to a bounded deque: no copy, no encoding, no lock, no syscall, no thread wake-up on the
-loop's thread. A background thread wakes every 20 ms, encodes (``encoding.TickEncoder``: pure functions
-record -> messages) and writes. A full deque drops the record and counts it: the loop never waits on disk.
-Chunks are flushed every ``flush_s`` so a SIGKILL loses about that much; files rotate by size and
-duration; a write error (full disk) stops recording, is counted and reported, and the robot keeps
-running."""
+"""The MCAP session recorder, a ``TickObserver``. ``on_tick`` only hands the record over; the encoding
+(``encoding.TickEncoder``: pure functions record -> messages), JSON, zstd and file I/O run elsewhere:
+
+* ``logging.writer: process`` (the default): in a child process (``writer_process``), off the loop's
+  interpreter and, where there are CPUs outside the daemon's set, off its cores (affinity to those, nice
+  10, SCHED_OTHER). The loop's thread packs the record into one bytes blob (``tickpack``: about 25 us on
+  x86) and appends it to a buffer that goes down a non-blocking pipe in batches (16 kB or 0.2 s);
+* ``logging.writer: thread``: a thread in the daemon's process, fed by reference through a deque.
+
+Both run the same ``McapSink`` (same channels, schemas, metadata, attachments, decimation, rotation,
+flushes), so the two logs are message for message the same. A writer that falls ``queue_size`` records
+behind drops (and counts) new ones: the loop never waits on disk. Chunks are flushed every ``flush_s``,
+so a SIGKILL of everything loses about that much (a SIGKILL of the daemon alone: the child finishes the
+file, losing the unsent batch); a write error (full disk) stops recording, is counted and reported, and
+the robot keeps running."""
 
 from __future__ import annotations
 
@@ -30,48 +38,109 @@ log = logging.getLogger("spiderbot.logs")
 TF_EVERY_TICKS = 2
 MARKERS_AT_LEAST_EVERY_TICKS = 50
 EVERY_TICK = frozenset(SCHEMAS) - {"/tf", "/markers"}
+WRITER_NICE = 10  # the writer process yields to everything else in the daemon's slice of the machine
+
+
+def writer_cpus(loop_cpus=()) -> tuple[int, ...]:
+    """The CPUs for the writer process: those outside the daemon's (its current affinity, e.g. systemd's
+    CPUAffinity=2 3, and ``control.cpu_affinity``, which the loop pins itself to later); () when the
+    daemon has them all (it then shares them, at a lower priority)."""
+    try:
+        mine = set(os.sched_getaffinity(0)) | set(loop_cpus)
+        others = set(range(os.cpu_count() or 1)) - mine
+    except (AttributeError, OSError):
+        return ()
+    return tuple(sorted(others))
 
 
 class Recorder:
-    def __init__(self, config, directory: str, *, clock_ns=time.time_ns, model=None):
+    def __init__(self, config, directory: str, *, clock_ns=time.time_ns, model=None, writer: str | None = None):
         self.cfg = config.logging
         self.config = config
         self.dir = directory
         self.clock_ns = clock_ns
-        self.queue: collections.deque = collections.deque()
+        self.mode = writer or getattr(self.cfg, "writer", "process")
+        self.queue: collections.deque = collections.deque()   # the thread's input; side items for the process
         self.queue_size = self.cfg.queue_size
         self._stopping = threading.Event()
         self.dropped = 0
         self.written = 0
-        self.writer_cpu_ns = 0   # the writer thread's CPU (encoding, compression, writes)
+        self.pickled = 0         # records the fast packing did not cover (sent as pickles, just as exact)
+        self.writer_cpu_ns = 0   # the writer's CPU (encoding, compression, writes), thread or process
         self.error: str | None = None
         self.files: list[str] = []
-        self._writer = None
-        self._fh = None
-        self._channels: dict[str, int] = {}
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
-        self._health_every = 1
+        self._started = False
         self._session = None
-        self._encoder: TickEncoder | None = None
+        self._sink: McapSink | None = None
+        self._proc = None        # writer_process.WriterProcess
+        self._lock = threading.Lock()
         self._model = model
-        self._file_start = 0
-        self._last_flush = 0
         self._busy = False
-        self._last_arrow = None
 
     # -- observer side (the loop's thread: hand-off only) ---------------------------------------------
     def on_start(self, session) -> None:
         self._session = session
-        if self._model is None:
+        model = self._model
+        if model is None:
             from ..robot.model import model_for
-            self._model = model_for(session.joint_names)
-        self._encoder = TickEncoder(session, self._model)
-        self._health_every = max(1, int(round(session.rate_hz / self.cfg.servo_health_hz)))
+            model = model_for(session.joint_names)
+        setup = dict(logging_cfg=self.cfg, config_yaml=yaml.safe_dump(_plain(self.config), sort_keys=False),
+                     config_path=os.path.abspath(self.config.path), directory=self.dir, session=session,
+                     model=model)
+        if self.mode == "process" and not self.error:
+            self._proc = self._spawn(setup)
+        if self._proc is None:
+            self.mode = "thread"
+            self._sink = McapSink(**setup)
         self._begin()
 
+    def _spawn(self, setup):
+        import pickle
+        from .writer_process import WriterError, WriterProcess
+        try:
+            blob = pickle.dumps(setup, protocol=pickle.HIGHEST_PROTOCOL)
+            cpus = writer_cpus(getattr(self.config.control, "cpu_affinity", ()))
+            return WriterProcess.open(os.path.join(self.dir, "unused.mcap"), [], sink=blob, cpus=cpus,
+                                      nice=WRITER_NICE, max_buffer_bytes=max(1 << 20, self.queue_size * 4096))
+        except (WriterError, pickle.PicklingError, TypeError, AttributeError) as e:
+            log.warning("the log writer process did not start (%s); writing in a thread instead", e)
+            return None
+
     def on_tick(self, record) -> None:
-        """Hand the record over: its arrays are fresh per tick and read-only, so a reference is enough."""
-        self._put((self.clock_ns(), record))
+        """Hand the record over: a reference (thread), or one packed blob (process)."""
+        if self._proc is None:
+            self._put((self.clock_ns(), _snapshot(record)))
+            return
+        self._send((self.clock_ns(), record))
+
+    def _send(self, item) -> None:
+        with self._lock:
+            p = self._proc
+            while self.queue:  # log lines and the last transitions, queued from any thread
+                self._send_one(p, self.queue.popleft())
+            if item is not None:
+                self._send_one(p, item)
+
+    def _send_one(self, p, item) -> None:
+        from .tickpack import pack
+        from .writer_process import WriterError
+        if p.put_count - p.acked >= self.queue_size:
+            p.poll()
+            if p.put_count - p.acked >= self.queue_size:
+                self.dropped += 1
+                return
+        blob, fast = pack(item)
+        if not fast:
+            self.pickled += 1
+        try:
+            if not p.put_blob(item[1] if isinstance(item[0], str) else item[0], blob):
+                self.dropped += 1
+        except WriterError as e:  # the child died: recording stops, the robot does not
+            self.dropped += 1
+            if not self.error:
+                self.error = f"log writer process failed ({e}); recording stopped, robot unaffected"
+                log.error("%s", self.error)
 
     def on_stop(self, summary: dict) -> None:
         """Transitions after the last tick's record (the shutdown's end) still go into the log."""
@@ -85,14 +154,16 @@ class Recorder:
         self._begin()
 
     def _begin(self) -> None:
-        if self._thread.is_alive():
+        if self._started:
             return
+        self._started = True
         try:
             os.makedirs(self.dir, exist_ok=True)
         except OSError as e:  # the robot runs without a log rather than not at all; said loudly
             self.error = f"log directory {self.dir}: {e.strerror or e}; not recording"
             log.error("%s", self.error)
-        self._thread.start()
+        if self.mode == "thread":
+            self._thread.start()
         handler = _LogHandler(self)
         logging.getLogger("spiderbot").addHandler(handler)
         self._log_handler = handler
@@ -101,25 +172,106 @@ class Recorder:
         if len(self.queue) >= self.queue_size:
             self.dropped += 1
             return
-        self.queue.append(item)  # atomic under the GIL; the writer polls
+        self.queue.append(item)  # atomic under the GIL; the writer (or the next tick's hand-off) polls
 
     def pending(self) -> int:
+        """Records handed over and not yet handled by the writer (its file is up to date when 0)."""
+        if self._proc is not None:
+            from .writer_process import WriterError
+            self._send(None)
+            with self._lock:
+                try:
+                    self._proc.flush()
+                except WriterError:
+                    return 0  # nothing will be handled any more
+                self._proc.poll()
+                return self._proc.put_count - self._proc.acked + len(self.queue)
         return len(self.queue) + (1 if self._busy else 0)
 
     def log_message(self, level: int, message: str, name: str, file: str, line: int) -> None:
         self._put(("log", self.clock_ns(), level, message, name, file, line))
 
     def close(self) -> str | None:
-        if self._thread.is_alive():
-            self._stopping.set()
-            self._thread.join(timeout=30)
         if hasattr(self, "_log_handler"):
             logging.getLogger("spiderbot").removeHandler(self._log_handler)
+        if self._proc is not None:
+            self._close_process()
+        elif self._thread.is_alive():
+            self._stopping.set()
+            self._thread.join(timeout=30)
         if self.dropped or self.error:
             log.warning("recorder: %d records dropped%s", self.dropped, f"; {self.error}" if self.error else "")
         return ", ".join(self.files) if self.files else None
 
+    def _close_process(self) -> None:
+        from .writer_process import WriterError
+        self._send(None)
+        p, self._proc = self._proc, None
+        try:
+            result = p.close()
+        except WriterError as e:
+            self.error = self.error or f"log writer process failed ({e})"
+            return
+        self.written = result.get("written", 0)
+        self.files = list(result.get("files", []))
+        self.writer_cpu_ns = result.get("cpu_ns", 0)
+        self.error = self.error or result.get("error")
+
     # -- writer thread ----------------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            stopping = self._stopping.is_set()
+            if self._sink is None and not stopping:  # the file opens once the session is known
+                self._stopping.wait(0.02)
+                continue
+            t = time.thread_time_ns()
+            sink = self._sink
+            while self.queue and sink is not None:
+                self._busy = True
+                self._handle(self.queue.popleft())
+            self._busy = False
+            self.writer_cpu_ns += time.thread_time_ns() - t
+            if stopping:
+                break
+            self._stopping.wait(0.02)
+        if self._sink is not None:
+            self._sink.close()
+            self._sync()
+
+    def _handle(self, item) -> None:
+        self._sink.handle(item)
+        self._sync()
+
+    def _sync(self) -> None:
+        s = self._sink
+        self.written, self.files = s.written, s.files
+        if s.error and not self.error:
+            self.error = s.error
+
+
+class McapSink:
+    """The file side of the recorder: items in, MCAP files out. Runs in the writer thread or in the
+    writer process (built there from the same picklable arguments)."""
+
+    def __init__(self, *, logging_cfg, config_yaml: str, config_path: str, directory: str, session, model):
+        self.cfg = logging_cfg
+        self.config_yaml = config_yaml
+        self.config_path = config_path
+        self.dir = directory
+        self._session = session
+        self._model = model
+        self._encoder = TickEncoder(session, model)
+        self._health_every = max(1, int(round(session.rate_hz / logging_cfg.servo_health_hz)))
+        self.written = 0
+        self.error: str | None = None
+        self.files: list[str] = []
+        self._writer = None
+        self._fh = None
+        self._channels: dict[str, int] = {}
+        self._file_start = 0
+        self._last_flush = 0
+        self._last_arrow = None
+
     def _open(self, t_ns: int) -> None:
         path, self._fh = open_unique(self.dir, len(self.files))
         w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
@@ -129,8 +281,7 @@ class Recorder:
             sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             self._channels[topic] = w.register_channel(topic, "json", sid)
         session = self._session
-        cfg_text = yaml.safe_dump(_plain(self.config), sort_keys=False)
-        w.add_metadata("config", {"yaml": cfg_text, "path": os.path.abspath(self.config.path)})
+        w.add_metadata("config", {"yaml": self.config_yaml, "path": self.config_path})
         w.add_metadata("policy", {k: str(v) for k, v in (session.policy_metadata if session else {}).items()})
         w.add_metadata("session", {"policy_file": str(session.policy_file if session else ""),
                                    "joint_names": ",".join(session.joint_names if session else ()),
@@ -154,31 +305,17 @@ class Recorder:
             self._fh.close()
             self._writer = None
 
-    def _write(self, topic: str, t_ns: int, msg: dict) -> None:
-        self._writer.add_message(self._channels[topic], log_time=t_ns, publish_time=t_ns, data=dumps(msg))
-        self.written += 1
-
-    def _run(self) -> None:
-        while True:
-            stopping = self._stopping.is_set()
-            if self._encoder is None and not stopping:  # the file opens once the session is known
-                self._stopping.wait(0.02)
-                continue
-            t = time.thread_time_ns()
-            while self.queue:
-                self._busy = True
-                self._handle(self.queue.popleft())
-            self._busy = False
-            self.writer_cpu_ns += time.thread_time_ns() - t
-            if stopping:
-                break
-            self._stopping.wait(0.02)
+    def close(self) -> None:
         try:
             self._close_file()
         except OSError as e:
             self.error = f"log finish failed ({e.strerror or e})"
 
-    def _handle(self, item) -> None:
+    def _write(self, topic: str, t_ns: int, msg: dict) -> None:
+        self._writer.add_message(self._channels[topic], log_time=t_ns, publish_time=t_ns, data=dumps(msg))
+        self.written += 1
+
+    def handle(self, item) -> None:
         if self.error:
             return  # keep draining so the loop never blocks; nothing more is written
         try:
@@ -220,6 +357,27 @@ class Recorder:
             topics = topics | {"/markers"}
         for topic, msg in self._encoder.encode(record, t, topics, health=health):
             self._write(topic, t, msg)
+
+
+def _snapshot(record):
+    """The record with its servo health and bus errors copied: the robot keeps one JointHealth per joint
+    and one bus-error dict and updates them in place on later ticks, so a writer that reads the record
+    later (the thread) must not see those values change. Arrays are fresh per tick: kept by reference."""
+    import copy
+    import dataclasses
+    from ..robot.hardware import JointHealth
+    js = record.joints
+    health = getattr(js, "health", None)
+    if not health and not getattr(js, "bus_errors", None):
+        return record
+    js = copy.copy(js)
+    if health:
+        js.health = {k: copy.copy(h) if type(h) is not JointHealth else
+                     JointHealth(h.load, h.voltage, h.temperature, h.error_bits, h.current_a, h.torque_enable, h.tick)
+                     for k, h in health.items()}
+    if getattr(js, "bus_errors", None) is not None:
+        js.bus_errors = dict(js.bus_errors)
+    return dataclasses.replace(record, joints=js)
 
 
 _LEVELS = {logging.DEBUG: 1, logging.INFO: 2, logging.WARNING: 3, logging.ERROR: 4, logging.CRITICAL: 5}

@@ -34,6 +34,7 @@ import fcntl
 import json
 import marshal
 import os
+import pickle
 import struct
 import subprocess
 import sys
@@ -78,17 +79,22 @@ class WriterProcess:
         self._max = max_buffer_bytes
         self.put_count = 0
         self.dropped = 0
+        self.acked = 0          # records the child has handled (a sink acknowledges them)
+        self.error: str | None = None  # a sink's write error, as soon as the child reports it
         self.result: dict | None = None
+        self._out = b""
 
     @classmethod
     def open(cls, path: str, channels: list[Channel], *, metadata: dict[str, dict[str, str]] | None = None,
              profile: str = "", library: str = "spiderbot_rt", compression: str = "zstd",
              chunk_size: int = 256 * 1024, cpus: tuple[int, ...] = (), nice: int = 10,
              batch_bytes: int = 16 * 1024, max_delay_s: float = 0.2,
-             max_buffer_bytes: int = 8 * 1024 * 1024) -> "WriterProcess":
+             max_buffer_bytes: int = 8 * 1024 * 1024, sink: bytes = b"") -> "WriterProcess":
         """Start the child and hand it the file's header. ``cpus``: the child's CPU affinity (keep it
-        off the loop's core); ``nice``: its niceness; it always runs SCHED_OTHER."""
-        header = {"path": os.path.abspath(path), "profile": profile, "library": library,
+        off the loop's core); ``nice``: its niceness; it always runs SCHED_OTHER. ``sink``: a pickled
+        ``recorder.McapSink`` setup: the child then runs the recorder's own file logic (channels,
+        metadata, attachments, rotation, flushes) on ``tickpack`` blobs given to ``put_blob``."""
+        header = {"sink": base64.b64encode(sink).decode(), "path": os.path.abspath(path), "profile": profile, "library": library,
                   "compression": compression, "chunk_size": chunk_size, "metadata": metadata or {},
                   "channels": [{"topic": c.topic, "schema_name": c.schema_name,
                                 "schema_encoding": c.schema_encoding, "message_encoding": c.message_encoding,
@@ -104,8 +110,10 @@ class WriterProcess:
             except (OSError, AttributeError):
                 pass
         try:
+            # a sink's errors (a full disk) go to the daemon's own stderr, live (the journal)
             proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.logs.writer_process"],
-                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                    stderr=None if sink else subprocess.PIPE,
                                     preexec_fn=child_setup, close_fds=True)
         except OSError as e:
             raise WriterError(f"cannot start the MCAP writer process: {e}") from None
@@ -116,13 +124,20 @@ class WriterProcess:
         except OSError as e:
             proc.kill()
             raise WriterError(f"the MCAP writer process did not take its header: {e}") from None
-        fl = fcntl.fcntl(proc.stdin.fileno(), fcntl.F_GETFL)
-        fcntl.fcntl(proc.stdin.fileno(), fcntl.F_SETFL, fl | os.O_NONBLOCK)  # never block the loop
+        for fd in (proc.stdin.fileno(), proc.stdout.fileno()):  # never block the loop
+            fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_NONBLOCK)
         return cls(proc, [c.topic for c in channels], batch_bytes=batch_bytes, max_delay_s=max_delay_s,
                    max_buffer_bytes=max_buffer_bytes)
 
     def put(self, topic: str, log_time_ns: int, payload: bytes) -> bool:
         """Queue one message (an already encoded payload). False if it was dropped (writer behind)."""
+        return self.put_index(self._index[topic], log_time_ns, payload)
+
+    def put_blob(self, log_time_ns: int, blob: bytes) -> bool:
+        """Queue one ``tickpack`` blob for a sink child."""
+        return self.put_index(0, log_time_ns, blob)
+
+    def put_index(self, index: int, log_time_ns: int, payload: bytes) -> bool:
         buf = self._buf
         if len(buf) >= self._max:
             self.dropped += 1
@@ -130,12 +145,30 @@ class WriterProcess:
             return False
         if not buf:
             self._first_ns = time.monotonic_ns()
-        buf += RECORD.pack(self._index[topic], len(payload), log_time_ns)
+        buf += RECORD.pack(index, len(payload), log_time_ns)
         buf += payload
         self.put_count += 1
         if len(buf) >= self._batch or time.monotonic_ns() - self._first_ns >= self._delay_ns:
             self._flush()
         return True
+
+    def poll(self) -> None:
+        """Read the child's acknowledgements (non-blocking): ``acked`` and ``error``."""
+        try:
+            data = os.read(self._proc.stdout.fileno(), 65536)
+        except (BlockingIOError, ValueError, OSError):
+            return
+        if not data:
+            return
+        self._out += data
+        *lines, self._out = self._out.split(b"\n")
+        for line in lines:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            self.acked = msg.get("handled", self.acked)
+            self.error = msg.get("error") or self.error
 
     def put_object(self, topic: str, log_time_ns: int, obj) -> bool:
         """Queue a plain object (numbers, strings, lists, tuples, dicts) for the channel's
@@ -166,11 +199,13 @@ class WriterProcess:
         del self._buf[:n]
         if self._buf:
             self._first_ns = time.monotonic_ns()
+        self.poll()
 
     def _stderr(self) -> str:
         try:
             self._proc.wait(timeout=5)
-            err = self._proc.stderr.read().decode(errors="replace").strip().splitlines()
+            err = (self._proc.stderr.read().decode(errors="replace").strip().splitlines()
+                   if self._proc.stderr else [])  # a sink's stderr is the daemon's own
         except (OSError, subprocess.TimeoutExpired):
             err = []
         return err[-1] if err else f"exit code {self._proc.returncode}"
@@ -190,14 +225,17 @@ class WriterProcess:
         except (OSError, ValueError):
             pass  # a dead child: its exit code and stderr say why
         self._proc.stdin = None  # closed: communicate() must not flush it
+        out_fd = self._proc.stdout.fileno()
+        fcntl.fcntl(out_fd, fcntl.F_SETFL, fcntl.fcntl(out_fd, fcntl.F_GETFL) & ~os.O_NONBLOCK)
         try:
             out, err = self._proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self._proc.kill()
             out, err = self._proc.communicate()
         if self._proc.returncode != 0:
-            lines = err.decode(errors="replace").strip().splitlines()
+            lines = (err or b"").decode(errors="replace").strip().splitlines()
             raise WriterError(f"the MCAP writer process failed: {lines[-1] if lines else self._proc.returncode}")
+        out = self._out + (out or b"")
         self.result = dict(json.loads(out.decode().strip().splitlines()[-1]), dropped=self.dropped)
         return self.result
 
@@ -207,17 +245,26 @@ def _read_exact(f, n: int) -> bytes | None:
     data = f.read(n)
     if not data:
         return None
-    if len(data) < n:
-        raise EOFError(f"truncated record: {len(data)} of {n} bytes")
+    while len(data) < n:  # a raw file returns what the pipe holds
+        more = f.read(n - len(data))
+        if not more:
+            raise EOFError(f"truncated record: {len(data)} of {n} bytes")
+        data += more
     return data
 
 
 def child_main(inp=None, out=None) -> None:
     from mcap.writer import CompressionType, Writer
-    inp = inp or sys.stdin.buffer
+    import io
+    # unbuffered for the header: a sink reads the rest in whole pipe-fulls itself
+    inp = inp or io.FileIO(sys.stdin.fileno(), "rb", closefd=False)
     out = out or sys.stdout
     (n,) = HEADER.unpack(_read_exact(inp, HEADER.size))
     header = json.loads(_read_exact(inp, n))
+    if header.get("sink"):
+        return _sink_main(pickle.loads(base64.b64decode(header["sink"])), inp, out)
+    if isinstance(inp, io.FileIO):
+        inp = io.BufferedReader(inp, 1 << 16)
     compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                    "none": CompressionType.NONE}[header["compression"]]
     files: list[str] = []
@@ -266,6 +313,50 @@ def child_main(inp=None, out=None) -> None:
         w.finish()
         fh.close()
     out.write(json.dumps({"written": written, "files": files}) + "\n")
+    out.flush()
+
+
+def _sink_main(setup: dict, inp, out) -> None:
+    """The recorder's file logic (``recorder.McapSink``) on the blobs the daemon hands over. Reads what
+    the pipe holds, handles every whole record in it, then acknowledges the count (and a write error,
+    once). Ends, finishing the file, at the end of its input: the daemon closed it, or died (a SIGKILL
+    of the daemon alone still leaves a finished file). SIGINT/SIGTERM (a Ctrl-C to the terminal's
+    process group, systemd's stop to the unit's cgroup) are ignored so the last records get written."""
+    import signal
+    from . import tickpack
+    from .recorder import McapSink
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sink = McapSink(**setup)
+    buf = bytearray()
+    handled = 0
+    reported_error = None
+    unpack, size = RECORD.unpack_from, RECORD.size
+    cpu0 = time.process_time_ns()
+    while True:
+        chunk = inp.read(1 << 20)  # raw: whatever the pipe holds, blocking only when it is empty
+        if not chunk:
+            break
+        buf += chunk
+        pos, n = 0, len(buf)
+        while n - pos >= size:
+            _, length, _ = unpack(buf, pos)
+            end = pos + size + length
+            if end > n:
+                break
+            sink.handle(tickpack.unpack(bytes(buf[pos + size:end])))
+            handled += 1
+            pos = end
+        if pos:
+            del buf[:pos]
+            msg = {"handled": handled}
+            if sink.error and sink.error != reported_error:
+                msg["error"] = reported_error = sink.error
+            out.write(json.dumps(msg) + "\n")
+            out.flush()
+    sink.close()
+    out.write(json.dumps({"written": sink.written, "files": sink.files, "error": sink.error, "handled": handled,
+                          "cpu_ns": time.process_time_ns() - cpu0}) + "\n")
     out.flush()
 
 

@@ -174,6 +174,7 @@ class LoggingConfig:
     rotate_s: float = 3600.0
     queue_size: int = 1024
     servo_health_hz: float = 5.0
+    writer: str = "process"          # process (encode and write in a child process) | thread (in the daemon)
 
 
 @dataclass(frozen=True)
@@ -495,6 +496,8 @@ def _logging(s: Section) -> LoggingConfig:
         rotate_s=s.get("rotate_s", float, d.rotate_s, _positive),
         queue_size=s.get("queue_size", int, d.queue_size, _positive),
         servo_health_hz=s.get("servo_health_hz", float, d.servo_health_hz, _positive),
+        writer=s.get("writer", str, d.writer,
+                     lambda v: None if v in ("process", "thread") else "must be process or thread"),
     )
     s.finish()
     return cfg
