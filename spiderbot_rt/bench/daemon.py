@@ -62,9 +62,21 @@ def proc_snapshot(pid: int) -> dict:
         vol = int(re.search(r"^voluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
         invol = int(re.search(r"^nonvoluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
         threads[int(tid)] = {"name": name, "run_ns": run_ns, "vol": vol, "invol": invol}
+    children = {}  # the daemon's child processes (the MCAP writer process): their CPU, counted apart
+    for tid in threads:
+        try:
+            kids = _read(f"/proc/{pid}/task/{tid}/children").split()
+        except OSError:
+            continue
+        for kid in kids:
+            try:
+                children[int(kid)] = sum(int(_read(f"/proc/{kid}/task/{t}/schedstat").split()[0])
+                                         for t in os.listdir(f"/proc/{kid}/task"))
+            except (OSError, ValueError, IndexError):
+                pass
     status = _read(f"/proc/{pid}/status")
     kb = lambda key: int(re.search(rf"^{key}:\s+(\d+)", status, re.M).group(1))  # noqa: E731
-    return {"t": time.monotonic(), "threads": threads, "rss_kb": kb("VmRSS"), "hwm_kb": kb("VmHWM"),
+    return {"t": time.monotonic(), "threads": threads, "children": children, "rss_kb": kb("VmRSS"), "hwm_kb": kb("VmHWM"),
             "locked_kb": kb("VmLck")}
 
 
@@ -86,11 +98,13 @@ def proc_delta(a: dict, b: dict, rate_hz: float, seconds_samples: list[float]) -
         invol += t["invol"] - s["invol"]
     cpu_s = (_run_ns(b) - _run_ns(a)) / 1e9
     period_ms = 1e3 / rate_hz
+    kids_s = sum(ns - a.get("children", {}).get(k, 0) for k, ns in b.get("children", {}).items()) / 1e9
     return {
         "window_s": dt, "cpu_pct": cpu_s / dt * 100, "cpu_ms_per_tick": cpu_s / dt * period_ms,
         # median over one-second windows: robust to a burst (a log flush, a GC pass)
         "cpu_ms_per_tick_p50": (float(np.median(seconds_samples)) * period_ms / 100
                                 if seconds_samples else float("nan")),
+        "children_cpu_pct": kids_s / dt * 100, "children_cpu_ms_per_tick": kids_s / dt * period_ms,
         "threads": len(b["threads"]), "thread_cpu_pct": dict(sorted(per_thread.items(), key=lambda x: -x[1])),
         "voluntary_cs_per_s": vol / dt, "involuntary_cs_per_s": invol / dt,
         "peak_rss_mb": b["hwm_kb"] / 1024, "rss_mb": b["rss_kb"] / 1024, "locked_mb": b["locked_kb"] / 1024,
@@ -289,7 +303,7 @@ def _stats(values: list[float]) -> dict:
 
 SUMMARY_KEYS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_cs_per_s", "involuntary_cs_per_s",
                 "peak_rss_mb", "lateness_ms_p50", "lateness_ms_p99", "overruns", "threads",
-                "wakeup_floor_ms_per_tick")
+                "wakeup_floor_ms_per_tick", "children_cpu_pct", "children_cpu_ms_per_tick")
 
 
 def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, baseline: bool = True,
@@ -371,6 +385,10 @@ def report(r: dict) -> str:
         lines.append(f"    context switches/s voluntary {f(d['voluntary_cs_per_s'], '{:.0f}')}, involuntary "
                      f"{f(d['involuntary_cs_per_s'], '{:.0f}')}; threads {f(d['threads'], '{:.0f}')}; "
                      f"peak RSS {f(d['peak_rss_mb'], '{:.0f}')} MB")
+        if key != "sdk_baseline" and d["children_cpu_pct"]["max"] > 0:
+            lines.append(f"    not included above, its child processes (the log writer process, on other cores where "
+                         f"there are any): {f(d['children_cpu_pct'], '{:.1f}')} % of a core, "
+                         f"{f(d['children_cpu_ms_per_tick'], '{:.2f}')} ms per tick")
         if key != "sdk_baseline":
             lines.append(f"    of the CPU per tick, wake-ups alone ({d['voluntary_cs_per_s']['median'] / r['rate_hz']:.0f} a tick "
                          f"at {r['wakeup_cpu_us']:.0f} us each on this machine): {f(d['wakeup_floor_ms_per_tick'], '{:.2f}')} ms")

@@ -33,6 +33,8 @@ def run(config, seconds: float = 20.0) -> dict:
         ticks = rt.loop.tick
     handoff = np.array(rt.loop.stats.phase_ns["log"]) / 1e3
     return {"machine": machine(), "ticks": ticks, "dropped": rec.dropped, "error": rec.error,
+            "writer": getattr(rec, "mode", "thread"), "load_average": os.getloadavg(),
+            "writer_cpu_ms_per_tick": getattr(rec, "writer_cpu_ns", 0) / 1e6 / max(1, ticks),
             "handoff_us_p50": pct(handoff, 50), "handoff_us_p99": pct(handoff, 99),
             "bytes": size, "bytes_per_hour": size / (ticks / 50.0) * 3600}
 
@@ -40,5 +42,7 @@ def run(config, seconds: float = 20.0) -> dict:
 def report(r: dict) -> str:
     return (f"bench log on {r['machine']}\n  loop-thread cost per tick (50 Hz, real time) p50 "
             f"{r['handoff_us_p50']:.1f} us, p99 {r['handoff_us_p99']:.1f} us; {r['dropped']} dropped\n"
+            f"  writer ({r.get('writer', 'thread')}): {r.get('writer_cpu_ms_per_tick', 0):.3f} ms of CPU per tick, "
+            f"off the loop's thread; load average {r.get('load_average', (0,))[0]:.2f}\n"
             f"  {r['bytes'] / 1e6:.2f} MB for {r['ticks']} ticks -> {r['bytes_per_hour'] / 1e6:.0f} MB per "
             f"hour at 50 Hz (zstd)")

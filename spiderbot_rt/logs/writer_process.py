@@ -44,6 +44,8 @@ from dataclasses import dataclass
 from ..errors import SpiderbotError
 
 RECORD = struct.Struct("<HIQ")
+POLL_S = 0.05          # a sink child reads the pipe this often
+PIPE_BYTES = 1 << 20   # asked for (F_SETPIPE_SZ; the unprivileged limit is usually 1 MiB): bursts fit
 CONTROL = 0xFFFF
 HEADER = struct.Struct("<I")
 
@@ -124,6 +126,10 @@ class WriterProcess:
         except OSError as e:
             proc.kill()
             raise WriterError(f"the MCAP writer process did not take its header: {e}") from None
+        try:
+            fcntl.fcntl(proc.stdin.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+        except OSError:
+            pass  # the default 64 kB
         for fd in (proc.stdin.fileno(), proc.stdout.fileno()):  # never block the loop
             fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_NONBLOCK)
         return cls(proc, [c.topic for c in channels], batch_bytes=batch_bytes, max_delay_s=max_delay_s,
@@ -333,8 +339,16 @@ def _sink_main(setup: dict, inp, out) -> None:
     reported_error = None
     unpack, size = RECORD.unpack_from, RECORD.size
     cpu0 = time.process_time_ns()
+    # polled, not blocked on: a daemon's write into a pipe that a reader waits on wakes the reader, and
+    # on a busy machine that wake-up can preempt the control loop in the middle of its tick
+    fd = inp.fileno()
+    os.set_blocking(fd, False)
     while True:
-        chunk = inp.read(1 << 20)  # raw: whatever the pipe holds, blocking only when it is empty
+        try:
+            chunk = os.read(fd, 1 << 20)
+        except BlockingIOError:
+            time.sleep(POLL_S)
+            continue
         if not chunk:
             break
         buf += chunk
