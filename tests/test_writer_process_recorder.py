@@ -120,3 +120,34 @@ def test_thread_is_the_fallback_by_config(config, tmp_path):
     cfg = dataclasses.replace(config, logging=dataclasses.replace(config.logging, writer="thread"))
     assert Recorder(cfg, str(tmp_path)).mode == "thread"
     assert Recorder(config, str(tmp_path)).mode == "process"
+
+
+def test_tickpack_round_trips_records_exactly(monkeypatch):
+    import math
+    import numpy as np
+    from test_foxglove_log import _record
+    from spiderbot_rt.control.record import TransitionRecord
+    from spiderbot_rt.logs import tickpack
+    from spiderbot_rt.robot import geometry as g
+    names = g.JOINT_NAMES
+    records = [_record(i, 10**9 + i, names, nan=bool(i % 2),
+                       transitions=[TransitionRecord(i, 5, "STAND", "RUNNING", "go")] if i == 1 else ())
+               for i in range(3)]
+    records.append(dataclasses.replace(records[0], observation=None, action=None, command=None))
+    for special in (True, False):  # the per-tick path and the generic one give the same records
+        monkeypatch.setattr(tickpack, "_SPECIAL", special)
+        for r in records:
+            blob, fast = tickpack.pack((7, r))
+            assert fast
+            t, back = tickpack.unpack(blob)
+            assert t == 7 and repr(back) == repr(r)
+            for f in ("observation", "targets", "sent_counts"):
+                a, b = getattr(r, f), getattr(back, f)
+                assert (a is None and b is None) or (a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True))
+    # a numpy scalar where a float was expected: pickled, still exact
+    odd = dataclasses.replace(records[0], battery_v=np.float64(7.5))
+    blob, fast = tickpack.pack((1, odd))
+    assert not fast and type(tickpack.unpack(blob)[1].battery_v) is np.float64
+    line = ("log", 3, 2, "hello", "spiderbot", "x.py", 1)
+    assert tickpack.unpack(tickpack.pack(line)[0]) == line
+    assert math.isnan(tickpack.unpack(tickpack.pack((1, records[1]))[0])[1].battery_v)

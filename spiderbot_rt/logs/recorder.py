@@ -26,6 +26,7 @@ import time
 import yaml
 from mcap.writer import CompressionType, Writer
 
+from . import tickpack
 from .encoding import TickEncoder, dumps
 from .provenance import open_unique, write_provenance
 from .schemas import FORMAT_VERSION, ROBOT_DESCRIPTION, SCHEMAS
@@ -117,26 +118,27 @@ class Recorder:
     def _send(self, item) -> None:
         with self._lock:
             p = self._proc
-            while self.queue:  # log lines and the last transitions, queued from any thread
-                self._send_one(p, self.queue.popleft())
+            if p is None:
+                return
+            queue = self.queue
+            while queue:  # log lines and the last transitions, queued from any thread
+                self._send_one(p, queue.popleft())
             if item is not None:
                 self._send_one(p, item)
 
     def _send_one(self, p, item) -> None:
-        from .tickpack import pack
-        from .writer_process import WriterError
         if p.put_count - p.acked >= self.queue_size:
             p.poll()
             if p.put_count - p.acked >= self.queue_size:
                 self.dropped += 1
                 return
-        blob, fast = pack(item)
+        blob, fast = tickpack.pack(item)
         if not fast:
             self.pickled += 1
         try:
             if not p.put_blob(item[1] if isinstance(item[0], str) else item[0], blob):
                 self.dropped += 1
-        except WriterError as e:  # the child died: recording stops, the robot does not
+        except Exception as e:  # WriterError: the child died: recording stops, the robot does not
             self.dropped += 1
             if not self.error:
                 self.error = f"log writer process failed ({e}); recording stopped, robot unaffected"
@@ -363,21 +365,21 @@ def _snapshot(record):
     """The record with its servo health and bus errors copied: the robot keeps one JointHealth per joint
     and one bus-error dict and updates them in place on later ticks, so a writer that reads the record
     later (the thread) must not see those values change. Arrays are fresh per tick: kept by reference."""
-    import copy
-    import dataclasses
-    from ..robot.hardware import JointHealth
     js = record.joints
-    health = getattr(js, "health", None)
-    if not health and not getattr(js, "bus_errors", None):
-        return record
-    js = copy.copy(js)
-    if health:
-        js.health = {k: copy.copy(h) if type(h) is not JointHealth else
-                     JointHealth(h.load, h.voltage, h.temperature, h.error_bits, h.current_a, h.torque_enable, h.tick)
-                     for k, h in health.items()}
-    if getattr(js, "bus_errors", None) is not None:
-        js.bus_errors = dict(js.bus_errors)
-    return dataclasses.replace(record, joints=js)
+    if type(js) is not tickpack.RobotState or type(record) is not tickpack.TickRecord:
+        return record  # not the robot's own: nothing known to change later
+    jh, get = tickpack.JointHealth, tickpack._GET[tickpack.JointHealth]
+    fields = list(tickpack._GET[tickpack.RobotState](js))
+    fields[_HEALTH_AT] = {k: jh(*get(h)) if type(h) is jh else h for k, h in js.health.items()}
+    fields[_BUS_ERRORS_AT] = dict(js.bus_errors)
+    rec = list(tickpack._GET[tickpack.TickRecord](record))
+    rec[_JOINTS_AT] = tickpack.RobotState(*fields)
+    return tickpack.TickRecord(*rec)
+
+
+_HEALTH_AT = tickpack._FIELDS[tickpack.RobotState].index("health")
+_BUS_ERRORS_AT = tickpack._FIELDS[tickpack.RobotState].index("bus_errors")
+_JOINTS_AT = tickpack._FIELDS[tickpack.TickRecord].index("joints")
 
 
 _LEVELS = {logging.DEBUG: 1, logging.INFO: 2, logging.WARNING: 3, logging.ERROR: 4, logging.CRITICAL: 5}

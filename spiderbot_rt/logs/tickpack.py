@@ -59,9 +59,74 @@ def _value(v):
     raise _Unknown
 
 
+# the per-tick path, field by field (about 2x the generic one's speed); used only while the dataclasses
+# have exactly these fields, so a field added later falls back to the generic path, never gets lost
+_TICK_FIELDS = ("tick", "scheduled_ns", "t_ns", "wall_ns", "state", "torque_on", "faults", "transitions", "imu",
+                "joints", "battery_v", "command", "observation", "action", "targets", "sent_counts", "phases_ns",
+                "inference_ns", "overruns", "tracking_error")
+_IMU_FIELDS = ("t_ns", "gyro", "accel", "projected_gravity", "temperature_c", "samples", "healthy", "reason")
+_JS_FIELDS = ("t_ns", "position", "velocity", "counts", "responded", "error_bits", "health", "io_ns", "bus_errors",
+              "torque_enabled", "tick")
+_SPECIAL = (_FIELDS[TickRecord] == _TICK_FIELDS and _FIELDS[ImuReading] == _IMU_FIELDS
+            and _FIELDS[RobotState] == _JS_FIELDS)
+_ND_TYPE = np.ndarray
+
+
+def _a(v):
+    if type(v) is _ND_TYPE and v.dtype.kind != "O":
+        return (v.dtype.str, v.shape, v.tobytes())
+    if v is None:
+        return None
+    raise _Unknown
+
+
+def _pack_tick(t, r) -> bytes:
+    imu, js, c = r.imu, r.joints, r.command
+    if type(r) is not TickRecord or type(imu) is not ImuReading or type(js) is not RobotState or \
+            (c is not None and type(c) is not Command):
+        raise _Unknown
+    health = js.health
+    hv = tuple(health.values())
+    for h in hv:
+        if type(h) is not JointHealth:
+            raise _Unknown
+    return marshal.dumps((
+        "\0T", t, r.tick, r.scheduled_ns, r.t_ns, r.wall_ns, r.state, r.torque_on, r.faults,
+        _value(r.transitions) if r.transitions else (),
+        (imu.t_ns, _a(imu.gyro), _a(imu.accel), _a(imu.projected_gravity), imu.temperature_c, imu.samples,
+         imu.healthy, imu.reason),
+        (js.t_ns, _a(js.position), _a(js.velocity), _a(js.counts), _a(js.responded), _a(js.error_bits),
+         tuple(health), tuple(map(_GET[JointHealth], hv)), js.io_ns, js.bus_errors, _a(js.torque_enabled),
+         js.tick),
+        r.battery_v, None if c is None else _GET[Command](c), _a(r.observation), _a(r.action), _a(r.targets),
+        _a(r.sent_counts), r.phases_ns, r.inference_ns, r.overruns, _a(r.tracking_error)))
+
+
+def _nd(v):
+    return None if v is None else np.frombuffer(v[2], dtype=np.dtype(v[0])).reshape(v[1])
+
+
+def _unpack_tick(v):
+    (_, t, tick, scheduled, t_ns, wall, state, torque, faults, transitions, imu, js, battery, c, obs, action,
+     targets, sent, phases, inference, overruns, tracking) = v
+    imu = ImuReading(imu[0], _nd(imu[1]), _nd(imu[2]), _nd(imu[3]), *imu[4:])
+    health = {k: JointHealth(*h) for k, h in zip(js[6], js[7])}
+    js = RobotState(js[0], _nd(js[1]), _nd(js[2]), _nd(js[3]), _nd(js[4]), _nd(js[5]), health, js[8], js[9],
+                    _nd(js[10]), js[11])
+    record = TickRecord(tick, scheduled, t_ns, wall, state, torque, faults, _rebuild(transitions), imu, js, battery,
+                        None if c is None else Command(*c), _nd(obs), _nd(action), _nd(targets), _nd(sent), phases,
+                        inference, overruns, _nd(tracking))
+    return (t, record)
+
+
 def pack(item) -> tuple[bytes, bool]:
     """(blob, fast): ``item`` is a recorder queue item (a tuple with a TickRecord, a log line or the
     final transitions)."""
+    if _SPECIAL and len(item) == 2 and type(item[1]) is TickRecord:
+        try:
+            return FAST + _pack_tick(*item), True
+        except (_Unknown, ValueError):
+            pass
     try:
         return FAST + marshal.dumps(tuple(_value(x) if type(x) is not TickRecord else
                                           ("\0tick", tuple(map(_value, _GET[TickRecord](x))))
@@ -91,4 +156,7 @@ def _rebuild(v):
 def unpack(blob: bytes):
     if blob[:1] == PICKLED:
         return pickle.loads(blob[1:])
-    return tuple(_rebuild(x) for x in marshal.loads(blob[1:]))
+    v = marshal.loads(blob[1:])
+    if v[0] == "\0T":
+        return _unpack_tick(v)
+    return tuple(_rebuild(x) for x in v)
