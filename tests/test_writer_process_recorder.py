@@ -151,3 +151,22 @@ def test_tickpack_round_trips_records_exactly(monkeypatch):
     line = ("log", 3, 2, "hello", "spiderbot", "x.py", 1)
     assert tickpack.unpack(tickpack.pack(line)[0]) == line
     assert math.isnan(tickpack.unpack(tickpack.pack((1, records[1]))[0])[1].battery_v)
+
+
+def test_the_child_places_itself_on_the_cpus_it_is_given(tmp_path):
+    from spiderbot_rt.logs.writer_process import WriterProcess
+    cpu = max(os.sched_getaffinity(0))
+    w = WriterProcess.open(str(tmp_path / "x.mcap"), [], cpus=(cpu,), nice=7)
+    import time
+    want_nice = min(19, os.getpriority(os.PRIO_PROCESS, 0) + 7)
+
+    def placed():
+        return (set(os.sched_getaffinity(w._proc.pid)) == {cpu} and
+                os.getpriority(os.PRIO_PROCESS, w._proc.pid) == want_nice)
+    try:
+        deadline = time.monotonic() + 10
+        while not placed() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert placed()
+    finally:
+        w.close()

@@ -103,20 +103,15 @@ class WriterProcess:
                                 "transform": c.transform,
                                 "schema": base64.b64encode(c.schema).decode()} for c in channels]}
 
-        def child_setup():
-            try:  # the loop may be SCHED_FIFO and pinned: the writer must not be either
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-                if cpus:
-                    os.sched_setaffinity(0, set(cpus))
-                os.nice(nice)
-            except (OSError, AttributeError):
-                pass
+        # the child places itself (``placement``), after exec: a preexec_fn is not safe in a process with
+        # threads (the daemon has several), fork copies their locks
         try:
             # a sink's errors (a full disk) go to the daemon's own stderr, live (the journal)
-            proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.logs.writer_process"],
+            proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.logs.writer_process",
+                                     ",".join(str(c) for c in cpus), str(int(nice))],
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=None if sink else subprocess.PIPE,
-                                    preexec_fn=child_setup, close_fds=True)
+                                    close_fds=True)
         except OSError as e:
             raise WriterError(f"cannot start the MCAP writer process: {e}") from None
         data = json.dumps(header).encode()
@@ -374,5 +369,19 @@ def _sink_main(setup: dict, inp, out) -> None:
     out.flush()
 
 
+def placement(cpus: str, nice: int) -> None:
+    """The loop may be SCHED_FIFO and pinned: the writer is neither. Each step on its own: a sandbox
+    (the unit's system-call filter) may refuse one."""
+    for step in (lambda: os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)),
+                 lambda: os.sched_setaffinity(0, {int(c) for c in cpus.split(",")}) if cpus else None,
+                 lambda: os.nice(nice) if nice else None):
+        try:
+            step()
+        except (OSError, AttributeError, ValueError):
+            pass
+
+
 if __name__ == "__main__":
+    if len(sys.argv) >= 3:
+        placement(sys.argv[1], int(sys.argv[2]))
     child_main()
