@@ -170,3 +170,31 @@ def test_the_child_places_itself_on_the_cpus_it_is_given(tmp_path):
         assert placed()
     finally:
         w.close()
+
+
+def test_a_writer_process_that_dies_stops_recording_not_the_robot(config, tmp_path):
+    import signal
+    clock = SimClock()
+    world = SimWorld(config, clock)
+    rec = Recorder(config, str(tmp_path), clock_ns=clock.now_ns, writer="process")
+
+    class Killer:
+        def on_start(self, session):
+            pass
+
+        def on_tick(self, record):
+            if record.tick == 100:
+                os.kill(rec._proc._proc.pid, signal.SIGKILL)
+
+        def on_stop(self, summary):
+            pass
+    rt = runtime.build(config, clock=clock, world=world, commands=Scripted(), recorder=rec, observers=[Killer()])
+    rec.start(rt)
+    try:
+        rt.loop.run(duration_s=8.0)
+    finally:
+        rec.close()
+        rt.close()
+        world.close()
+    assert rt.loop.summary()["final_state"] == "SHUTDOWN" and not rt.loop.faults
+    assert rec.error and "writer process" in rec.error and rec.dropped > 0

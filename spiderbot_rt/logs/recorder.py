@@ -78,6 +78,7 @@ class Recorder:
         self._lock = threading.Lock()
         self._model = model
         self._busy = False
+        self._dead = False       # the writer process died: nothing more is sent
 
     # -- observer side (the loop's thread: hand-off only) ---------------------------------------------
     def on_start(self, session) -> None:
@@ -127,6 +128,9 @@ class Recorder:
                 self._send_one(p, item)
 
     def _send_one(self, p, item) -> None:
+        if self._dead:
+            self.dropped += 1
+            return
         if p.put_count - p.acked >= self.queue_size:
             p.poll()
             if p.put_count - p.acked >= self.queue_size:
@@ -140,6 +144,7 @@ class Recorder:
                 self.dropped += 1
         except Exception as e:  # WriterError: the child died: recording stops, the robot does not
             self.dropped += 1
+            self._dead = True
             if not self.error:
                 self.error = f"log writer process failed ({e}); recording stopped, robot unaffected"
                 log.error("%s", self.error)
