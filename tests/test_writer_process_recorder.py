@@ -198,3 +198,14 @@ def test_a_writer_process_that_dies_stops_recording_not_the_robot(config, tmp_pa
         world.close()
     assert rt.loop.summary()["final_state"] == "SHUTDOWN" and not rt.loop.faults
     assert rec.error and "writer process" in rec.error and rec.dropped > 0
+
+
+def test_a_writer_process_that_cannot_start_falls_back_to_the_thread(config, tmp_path, monkeypatch):
+    from spiderbot_rt.logs import writer_process
+
+    def refuse(*a, **k):
+        raise writer_process.WriterError("cannot start the MCAP writer process: test")
+    monkeypatch.setattr(writer_process.WriterProcess, "open", refuse)
+    (rec,), loop = run(config, tmp_path, ("process",), seconds=4.0)
+    assert rec.mode == "thread" and rec.error is None and len(rec.files) == 1
+    assert read(rec.files[0])[1]["/timing"] == loop.tick

@@ -62,7 +62,7 @@ def proc_snapshot(pid: int) -> dict:
         vol = int(re.search(r"^voluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
         invol = int(re.search(r"^nonvoluntary_ctxt_switches:\s+(\d+)", status, re.M).group(1))
         threads[int(tid)] = {"name": name, "run_ns": run_ns, "vol": vol, "invol": invol}
-    children = {}  # the daemon's child processes (the MCAP writer process): their CPU, counted apart
+    children = {}  # the daemon's child processes (MCAP writer, teleop gate): their CPU, counted apart
     for tid in threads:
         try:
             kids = _read(f"/proc/{pid}/task/{tid}/children").split()
@@ -387,7 +387,7 @@ def report(r: dict) -> str:
                      f"peak RSS {f(d['peak_rss_mb'], '{:.0f}')} MB")
         if key != "sdk_baseline" and d["children_cpu_pct"]["max"] > 0:
             lines.append(f"    not included above, its child processes (the log writer process, on other cores where "
-                         f"there are any): {f(d['children_cpu_pct'], '{:.1f}')} % of a core, "
+                         f"there are any; the teleop gate): {f(d['children_cpu_pct'], '{:.1f}')} % of a core, "
                          f"{f(d['children_cpu_ms_per_tick'], '{:.2f}')} ms per tick")
         if key != "sdk_baseline":
             lines.append(f"    of the CPU per tick, wake-ups alone ({d['voluntary_cs_per_s']['median'] / r['rate_hz']:.0f} a tick "

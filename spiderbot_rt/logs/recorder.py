@@ -96,6 +96,8 @@ class Recorder:
             self.mode = "thread"
             self._sink = McapSink(**setup)
         self._begin()
+        if self.mode == "thread" and not self._thread.is_alive():  # the process did not start
+            self._thread.start()
 
     def _spawn(self, setup):
         import pickle
@@ -218,6 +220,7 @@ class Recorder:
             result = p.close()
         except WriterError as e:
             self.error = self.error or f"log writer process failed ({e})"
+            self.files = list(p.files)  # as the child announced them (unfinished: `log recover` reads them)
             return
         self.written = result.get("written", 0)
         self.files = list(result.get("files", []))

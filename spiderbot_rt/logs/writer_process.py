@@ -83,6 +83,7 @@ class WriterProcess:
         self.dropped = 0
         self.acked = 0          # records the child has handled (a sink acknowledges them)
         self.error: str | None = None  # a sink's write error, as soon as the child reports it
+        self.files: list[str] = []     # the files a sink has opened so far
         self.result: dict | None = None
         self._out = b""
 
@@ -170,6 +171,7 @@ class WriterProcess:
                 continue
             self.acked = msg.get("handled", self.acked)
             self.error = msg.get("error") or self.error
+            self.files = msg.get("files") or self.files
 
     def put_object(self, topic: str, log_time_ns: int, obj) -> bool:
         """Queue a plain object (numbers, strings, lists, tuples, dicts) for the channel's
@@ -332,6 +334,8 @@ def _sink_main(setup: dict, inp, out) -> None:
     buf = bytearray()
     handled = 0
     reported_error = None
+    reported_files = 0
+    orphan = False
     unpack, size = RECORD.unpack_from, RECORD.size
     cpu0 = time.process_time_ns()
     # polled, not blocked on: a daemon's write into a pipe that a reader waits on wakes the reader, and
@@ -358,15 +362,32 @@ def _sink_main(setup: dict, inp, out) -> None:
             pos = end
         if pos:
             del buf[:pos]
+            if orphan:
+                continue
             msg = {"handled": handled}
             if sink.error and sink.error != reported_error:
                 msg["error"] = reported_error = sink.error
-            out.write(json.dumps(msg) + "\n")
-            out.flush()
+            if len(sink.files) != reported_files:
+                reported_files = len(sink.files)
+                msg["files"] = list(sink.files)
+            orphan = orphan or not _say(out, msg)
     sink.close()
-    out.write(json.dumps({"written": sink.written, "files": sink.files, "error": sink.error, "handled": handled,
-                          "cpu_ns": time.process_time_ns() - cpu0}) + "\n")
-    out.flush()
+    _say(out, {"written": sink.written, "files": sink.files, "error": sink.error, "handled": handled,
+               "cpu_ns": time.process_time_ns() - cpu0})
+
+
+def _say(out, msg: dict) -> bool:
+    """One line to the daemon; False once nobody reads (the daemon died: the file is finished anyway)."""
+    try:
+        out.write(json.dumps(msg) + "\n")
+        out.flush()
+        return True
+    except (BrokenPipeError, ValueError, OSError):
+        try:  # nothing more is heard: keep the interpreter's exit from tripping on the same pipe
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return False
 
 
 def placement(cpus: str, nice: int) -> None:
