@@ -86,6 +86,7 @@ class Recorder:
         self._busy = False
         self._last_arrow = None
         self._extras: list[tuple[str, dict, object, object, int]] = []
+        self._dead = False       # the writer process died: nothing more is sent
 
     def extra_source(self, topic: str, schema: dict, fn, encode, *, every_ticks: int = 1) -> None:
         """Log ``encode(fn(record), t_ns)`` (a message dict, or None for nothing) on ``topic`` every
@@ -99,7 +100,6 @@ class Recorder:
         if known is not None and known != schema:
             raise ValueError(f"extra source {topic}: the channel exists with another schema")
         self._extras.append((topic, schema, fn, encode, max(1, int(every_ticks))))
-        self._dead = False       # the writer process died: nothing more is sent
 
     # -- observer side (the loop's thread: hand-off only) ---------------------------------------------
     def on_start(self, session) -> None:
@@ -142,6 +142,39 @@ class Recorder:
             self._put(item)
             return
         self._send((self.clock_ns(), record))
+
+    def _send(self, item) -> None:
+        with self._lock:
+            p = self._proc
+            if p is None:
+                return
+            queue = self.queue
+            while queue:  # log lines and the last transitions, queued from any thread
+                self._send_one(p, queue.popleft())
+            if item is not None:
+                self._send_one(p, item)
+
+    def _send_one(self, p, item) -> None:
+        if self._dead:
+            self.dropped += 1
+            return
+        if p.put_count - p.acked >= self.queue_size:
+            p.poll()
+            if p.put_count - p.acked >= self.queue_size:
+                self.dropped += 1
+                return
+        blob, fast = tickpack.pack(item)
+        if not fast:
+            self.pickled += 1
+        try:
+            if not p.put_blob(item[1] if isinstance(item[0], str) else item[0], blob):
+                self.dropped += 1
+        except Exception as e:  # WriterError: the child died: recording stops, the robot does not
+            self.dropped += 1
+            self._dead = True
+            if not self.error:
+                self.error = f"log writer process failed ({e}); recording stopped, robot unaffected"
+                log.error("%s", self.error)
 
     def on_stop(self, summary: dict) -> None:
         """Transitions after the last tick's record (the shutdown's end) still go into the log."""
