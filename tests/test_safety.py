@@ -526,3 +526,164 @@ def test_unclean_end_of_the_previous_run_starts_latched(config, clock, world, tm
     assert summary["ended"] == "fault" and torque_ons(world) == 0
     assert any("did not shut down cleanly" in c for c in summary["causes"])
     assert not (tmp_path / "latch.running").exists()  # this run ended cleanly (latched, by a stop)
+
+
+# -- found by the independent review ------------------------------------------------------------------------
+def _latched_by_estop(loop):
+    loop.commands = FixedCommand(Command(estop=True, source="test"))
+    loop.run_for(0.1)
+    assert loop.state == State.ESTOP
+
+
+def test_torque_on_that_does_not_take_is_a_fault_with_torque_off(rt, world):
+    loop = running(rt)
+    _latched_by_estop(loop)
+    world.servos["ML_coxa"].faults.refuse_torque = True
+    loop.commands = FixedCommand(Command(reset=True, source="test"))
+    loop.run_for(0.2)
+    assert loop.state == State.FAULT
+    assert "torque on failed" in loop.supervisor.causes[-1] and "ML_coxa" in loop.supervisor.causes[-1]
+    assert all_off(world)
+
+
+def test_latched_robot_turns_a_servo_torqued_from_elsewhere_off_again(rt, world):
+    loop = running(rt)
+    _latched_by_estop(loop)
+    world.servos["FR_femur"].set("torque_enable", 1)   # something else turned it on
+    loop.run_for(1.0)
+    assert all_off(world)
+
+
+def test_fault_during_shutdown_ends_it_within_a_tick(rt, world, clock):
+    loop = running(rt)
+    loop.request_stop()
+    loop.run_for(0.3)
+    assert loop.state == State.SHUTDOWN
+    world.servos["RL_femur"].faults.error_bits = 0x20  # overload while it sits down
+    t0 = clock.now_ns()
+    loop.run_for(3.0)
+    assert (clock.now_ns() - t0) <= 3 * loop.period_ns and all_off(world)
+    assert loop.summary()["ended"] == "fault"
+
+
+def test_estop_latch_survives_a_restart_as_an_estop(config, tmp_path):
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.timebase import SimClock
+    for attempt in range(2):
+        clock = SimClock()
+        world = SimWorld(config, clock)
+        rt = build(config, clock, world, tmp_path, command=Command(source="test"))
+        try:
+            if attempt == 0:
+                _latched_by_estop(running(rt))
+            else:
+                rt.loop.start()
+                rt.loop.run_for(0.5)
+                assert rt.loop.state == State.ESTOP and torque_ons(world) == 0
+                assert rt.loop.summary()["ended"] == "estop"
+        finally:
+            rt.close()
+            world.close()
+
+
+@pytest.mark.parametrize("fault", ["frozen", "errno", "error_bits"])
+def test_reset_is_refused_while_the_cause_persists(rt, world, fault):
+    loop = running(rt)
+    _latched_by_estop(loop)
+    if fault == "frozen":
+        world.imu.faults.frozen = True
+    elif fault == "errno":
+        world.imu.faults.errno, world.imu.faults.count = errno.EIO, 10**9
+    else:
+        world.servos["MR_coxa"].faults.error_bits = 0x04   # overheat
+    loop.run_for(0.3)
+    ons = torque_ons(world)
+    loop.commands = FixedCommand(Command(reset=True, source="test"))
+    loop.run_for(0.5)
+    assert loop.state == State.ESTOP and torque_ons(world) == ons and all_off(world)
+
+
+def test_standup_runs_at_the_standup_torque_limit(rt, world):
+    rt.loop.start()
+    femurs = [s for s in world.servos.values() if s.model.name == "st3215"]
+    assert all(s.get("torque_limit") == round(rt.config.safety.standup_torque_limit * 1000) for s in femurs)
+    rt.loop.run_for(rt.config.safety.standup_s + 0.2)
+    assert all(s.get("torque_limit") == 1000 for s in femurs)
+
+
+def test_lost_standup_limit_frame_is_rewritten(rt, world):
+    world.wires["left"].faults.lose_frames = 0
+    loop = running(rt)
+    _latched_by_estop(loop)
+    # the next frames on the left bus: the reset's goal sync write is read back and retried anyway;
+    # lose the torque-limit SYNC_WRITE that follows it
+    original = world.wires["left"].transmit
+
+    def lose_torque_limit(data, t_ns, baud):
+        if len(data) > 7 and data[4] == 0x83 and data[5] == 48:   # SYNC_WRITE to torque_limit
+            world.wires["left"].transmit = original
+            return [], t_ns
+        return original(data, t_ns, baud)
+    world.wires["left"].transmit = lose_torque_limit
+    loop.commands = FixedCommand(Command(reset=True, source="test"))
+    loop.run_for(0.1)
+    femurs = [world.servos[j] for j, c in rt.config.joints.items() if c.bus == "left" and c.model.name == "st3215"]
+    assert loop.state == State.STANDUP
+    assert all(s.get("torque_limit") == 350 for s in femurs)
+
+
+def test_imu_frozen_during_calibration_never_torques(rt, world, clock):
+    world.at(clock.now_ns() / 1e9 + 0.5, lambda w: setattr(w.imu.faults, "frozen", True))
+    summary = rt.loop.run(duration_s=2)
+    assert summary["ended"] == "fault" and torque_ons(world) == 0
+    assert "frozen" in summary["causes"][0] or "IMU" in summary["causes"][0]
+
+
+def test_stop_right_after_calibration_never_torques(rt, world, clock):
+    t = clock.now_ns() / 1e9 + rt.config.imu.bias_seconds + 0.03   # during the start-up reads
+    world.at(t, lambda w: rt.loop.request_stop())
+    rt.loop.run(duration_s=5)
+    assert torque_ons(world) == 0 and all_off(world)
+
+
+def test_repeated_stalls_under_the_limit_fault(rt, clock):
+    loop = running(rt)
+    original = loop.robot.read
+    n = [0]
+
+    def every_other_slow():
+        n[0] += 1
+        if n[0] % 2:
+            clock.advance_ns(200_000_000)   # each gap misses exactly 10 deadlines: under the stall limit
+        return original()
+    loop.robot.read = every_other_slow
+    loop.run_for(5.0)
+    assert loop.state == State.FAULT and "deadlines missed within the last second" in loop.supervisor.causes[0]
+
+
+def test_the_latch_is_written_after_torque_is_off(rt, world):
+    loop = running(rt)
+    store = loop.supervisor.latch
+    seen = []
+    original = store.save
+
+    def save(state, causes):
+        seen.append(all_off(world))
+        original(state, causes)
+    store.save = save
+    world.servos["ML_coxa"].faults.error_bits = 0x20
+    loop.run_for(0.2)
+    assert loop.state == State.FAULT and seen and all(seen)
+
+
+def test_torque_left_on_by_a_killed_process_goes_off_before_calibration(rt, world, clock):
+    for s in world.servos.values():
+        s.set("torque_enable", 1)
+    seen = []
+
+    def during_calibration(w):
+        seen.append(all_off(w))
+        rt.loop.request_stop()
+    world.at(clock.now_ns() / 1e9 + 0.3, during_calibration)
+    rt.loop.run(duration_s=5)
+    assert seen == [True]

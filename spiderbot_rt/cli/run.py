@@ -24,6 +24,13 @@ def status_line(state: str, tick: int, rate_hz: float, late_p99_ms: float, overr
             f"{bat}  cmd {vx:+.2f} {vy:+.2f} {wz:+.2f}")
     return line[:STATUS_WIDTH]
 
+def _finite(ctx, param, value):
+    """click's FloatRange lets NaN through (every comparison with NaN is false): refuse it, and inf."""
+    if value is not None and not math.isfinite(value):
+        raise click.BadParameter(f"{value} is not a finite number", ctx=ctx, param=param)
+    return value
+
+
 class StatusLine:
     """The terminal's live status line, redrawn twice a second from the tick records."""
 
@@ -63,13 +70,17 @@ def _physics_option(ctx, param, value):
 @click.option("--policy", "policy_path", default=None, type=click.Path(dir_okay=False), show_default=False,
               help="ONNX policy (default: policy.file from the config)")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None, show_default=False,
+              callback=lambda c, p, v: _finite(c, p, v),
               help="seconds, then a graceful shutdown (default: until SIGINT/SIGTERM)")
 @click.option("--log-dir", default=None, type=click.Path(file_okay=False), show_default=False,
               help="MCAP session logs here (default: logging.dir from the config)")
 @click.option("--no-log", is_flag=True, help="do not record an MCAP log")
-@click.option("--vx", type=float, default=0.0, help="fixed forward command when teleop is off, m/s")
-@click.option("--vy", type=float, default=0.0, help="fixed sideways command when teleop is off, m/s")
-@click.option("--wz", type=float, default=0.0, help="fixed yaw-rate command when teleop is off, rad/s")
+@click.option("--vx", type=click.FloatRange(-0.5, 0.5), default=0.0, callback=lambda c, p, v: _finite(c, p, v),
+              help="fixed forward command when teleop is off, m/s (the policy's range)")
+@click.option("--vy", type=click.FloatRange(-0.5, 0.5), default=0.0, callback=lambda c, p, v: _finite(c, p, v),
+              help="fixed sideways command when teleop is off, m/s (the policy's range)")
+@click.option("--wz", type=click.FloatRange(-0.5, 0.5), default=0.0, callback=lambda c, p, v: _finite(c, p, v),
+              help="fixed yaw-rate command when teleop is off, rad/s (the policy's range)")
 @click.option("--no-teleop", is_flag=True, help="ignore UDP teleop; use the fixed command")
 @click.option("--quiet", is_flag=True, help="no live status line")
 @click.option("--inject", "inject", multiple=True, metavar="'TIME TARGET FAULT [VALUE]'",

@@ -147,6 +147,10 @@ class ControlLoop:
         self._log_ns = 0
         self._cmd: Command | None = None
         self._torque_epoch = 0   # Robot.reads when torque last went on or off
+        self._fresh_torque = np.zeros(0, dtype=bool)
+        self._shutdown_from = None
+        self._missed_window: list[int] = []   # missed deadlines per tick over the last second
+        self._last_keep_off = -10**9
         self._track_buf = None   # targets and positions of the last tracking_ticks ticks (jam check)
         self._track_fill = 0
         self._last_rs = None   # this tick's robot reading (saves a bus read when torque goes on)
@@ -184,14 +188,15 @@ class ControlLoop:
             log.warning("%s", reason)
             self.faults.append(reason)
         self._last_refusal = reason if event == Event.RESET_REFUSED else None
-        for action in actions:
-            self._do(action, event, reason)
         if new != old and self.notifier:
-            # READY once the robot is up (standup done), or latched: either way started
+            # READY once the robot is up (standup done), or latched: either way started. Sent before the
+            # actions, so a nested transition (torque on failing -> FAULT) has the last word.
             if not self._ready_sent and (new == State.STAND or new in LATCHED_STATES):
                 self._ready_sent = True
                 self.notifier.ready(new.value)
             self.notifier.status(f"{new.value}: {reason}")
+        for action in actions:
+            self._do(action, event, reason)
 
     def _do(self, action: Action, event: Event, reason: str) -> None:
         if action == Action.TORQUE_OFF:
@@ -205,6 +210,7 @@ class ControlLoop:
                 self._latched_as = State.ESTOP
             elif self._latched_as is None:
                 self._latched_as = State.FAULT
+            self.supervisor.persist(self._latched_as)
         elif action == Action.UNLATCH:
             self.faults.clear()
             self._latched_as = None
@@ -219,6 +225,7 @@ class ControlLoop:
             self._reset_policy()
         elif action == Action.BEGIN_SHUTDOWN:
             self._shutdown_t0 = self.clock.now_ns()
+            self._shutdown_from = self.targets.copy()  # from where it is (mid-standup too), not the default pose
             if self.cfg.safety.on_shutdown == "torque_off":
                 self._event(Event.SHUTDOWN_DONE, "shutdown: torque off (safety.on_shutdown)")
         elif action == Action.EXIT:
@@ -270,14 +277,19 @@ class ControlLoop:
             return
         if previous is not None:
             state, causes = previous
-            reason = "latched from an earlier run: " + ("; ".join(causes[-3:]) or state.value) + \
+            earlier = [c for c in causes if not c.startswith("latched from an earlier run")]
+            reason = "latched from an earlier run: " + ("; ".join(earlier[-3:]) or state.value) + \
                 " (send a reset once the cause is fixed)"
-            self.supervisor.causes.extend(causes)
+            self.supervisor.causes.extend(earlier)  # the original causes, not this restart's summary
             self._event(Event.ESTOP if state == State.ESTOP else Event.FAULT, reason)
             return
         if bias is None:
             return
         problems = self._startup_problems()
+        if self._stop_requests:  # a stop during the start-up reads: still no torque
+            self._stops_handled = self._stop_requests
+            self._event(Event.STOP, "stop requested during start-up")
+            return
         cmd = self.commands.latest(self.clock.now_ns())
         if cmd.estop:
             self._event(Event.ESTOP, f"e-stop from {cmd.source} held at start-up")
@@ -291,13 +303,16 @@ class ControlLoop:
         """Before any torque: read the sensors until every bus reported a supply voltage (bounded), then
         apply the reset checks (tilt, IMU, servos, battery)."""
         imu = rs = None
-        for _ in range(2 * max(1, len(self.robot.names))):
+        least = self.cfg.safety.imu_stale_ticks + 1   # enough reads to see a frozen or silent IMU
+        for k in range(max(least, 2 * max(1, len(self.robot.names)))):
+            if self._stop_requests:
+                return ["stop requested"]
             self.clock.sleep_ns(self.period_ns)  # as the loop would: new IMU samples, fresh health
             imu, rs = self._read_imu(), self.robot.read()
             self._last_rs = rs
             self._stale_ticks = self._stale_ticks + 1 if self._imu_stale(imu) else 0
             self._update_battery(rs)
-            if math.isfinite(self.battery_v) and rs.responded.all():
+            if k + 1 >= least and math.isfinite(self.battery_v) and rs.responded.all():
                 break
         return self._reset_problems(imu, rs)
 
@@ -386,24 +401,33 @@ class ControlLoop:
             self.battery_v = min(volts)
 
     def _keep_torque_off(self, rs) -> None:
-        """Not allowed torque (latched, not yet up): a servo whose read-back says torque is on (it missed
-        the broadcast, or something else turned it on) gets torque off again."""
+        """Not allowed torque (latched, not yet up): a servo whose fresh read-back says torque is on (it
+        missed the broadcast, or something else turned it on) gets torque off again: one quick round, at
+        most twice a second, so a silent servo cannot stall the loop (and its watchdog pings)."""
         on = self._torque_readback(rs)
-        if on is None or not self.robot.buses:
+        if on is None or not self.robot.buses or self.state == State.SHUTDOWN:
             return
-        if np.any(on) and self.state != State.SHUTDOWN:
+        if np.any(on) and self.tick - self._last_keep_off >= 25:
+            self._last_keep_off = self.tick
             names = [n for n, v in zip(self.robot.names, on) if v]
             log.error("torque read back on while %s: %s; torque off again", self.state.value, ", ".join(names))
             self._torque_epoch = getattr(self.robot, "reads", 0)
-            self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+            self.torque_problems = self.robot.deactivate(1)
 
     def _torque_readback(self, rs):
-        """The servos' torque_enable as read back, or None when this reading predates the last torque
-        change (a reading from the start of the tick in which torque went on or off says nothing)."""
+        """Per joint, torque_enable as read back: True/False where the joint answered this tick and its
+        value was read after the last torque change, else False (unknown counts as not on here; a joint
+        that is silent is the unresponsive trigger's business). None when nothing is fresh."""
         on = getattr(rs, "torque_enabled", None)
-        if on is None or len(on) != len(self.robot.names) or getattr(rs, "tick", 0) <= self._torque_epoch:
+        if on is None or len(on) != len(self.robot.names):
             return None
-        return on
+        epoch = self._torque_epoch
+        fresh = np.array([ok and getattr(rs.health.get(n), "tick", 0) > epoch
+                          for n, ok in zip(self.robot.names, rs.responded)], dtype=bool)
+        if not fresh.any():
+            return None
+        self._fresh_torque = fresh
+        return on & fresh
 
     def _handle_command(self, cmd: Command, imu, rs) -> None:
         st = self.state
@@ -508,7 +532,7 @@ class ControlLoop:
                     return self.fault(f"servo {self.robot.names[i]} reports {', '.join(bits)}")
         torque = self._torque_readback(rs)
         if torque is not None and self.robot.active and st != State.SHUTDOWN:
-            limp = [n for n, on, ok in zip(self.robot.names, torque, rs.responded) if ok and not on]
+            limp = [n for n, on, f in zip(self.robot.names, torque, self._fresh_torque) if f and not on]
             if limp:
                 return self.fault(f"servo {limp[0]} lost torque (reset or brown-out?)"
                                   + (f" and {len(limp) - 1} more" if len(limp) > 1 else ""))
@@ -591,7 +615,8 @@ class ControlLoop:
             # first half: stand; second half: a linear ramp down to the sit pose; then torque off
             half = self.cfg.safety.shutdown_s / 2
             a = min(1.0, max(0.0, (self.clock.now_ns() - self._shutdown_t0) / 1e9 - half) / half)
-            return self.default_pose + a * (self.sit_pose - self.default_pose)
+            start = self._shutdown_from if self._shutdown_from is not None else self.default_pose
+            return start + a * (self.sit_pose - start)
         return None
 
     # -- running ----------------------------------------------------------------------------------------
@@ -679,6 +704,19 @@ class ControlLoop:
                         log.warning("%s", msg)
             else:
                 self.stats.consecutive_overruns = 0
+            # stalls that each stay under the limit but keep coming: count missed deadlines over a second
+            w = self._missed_window
+            w.append(0 if on_time else missed)
+            if len(w) > self.cfg.control.rate_hz:
+                del w[0]
+            lost = sum(w)
+            if lost > 2 * self.cfg.safety.overrun_limit and self.state in TORQUED_STATES:
+                w.clear()
+                msg = f"{lost} deadlines missed within the last second (repeated stalls)"
+                if self.cfg.safety.stall_action == "fault":
+                    self.fault(msg)
+                else:
+                    log.warning("%s", msg)
         # alive and on time: ping, in FAULT and ESTOP too, or a watchdog restart would stand the
         # robot back up and undo the latch (the latch also persists, so a restart starts latched)
         if on_time and self.notifier:

@@ -49,7 +49,7 @@ class Action(str, Enum):
     FULL_TORQUE = "full_torque"      # standup done: full torque limit, no speed limit
     RESET_POLICY = "reset_policy"    # clear the observation history and last action before walking
     TORQUE_OFF = "torque_off"        # torque off on every servo, verified by read-back
-    LATCH = "latch"                  # record the cause, persist the latch
+    LATCH = "latch"                  # record the cause, persist the latch (after torque_off)
     UNLATCH = "unlatch"              # clear the causes and the persisted latch
     BEGIN_SHUTDOWN = "begin_shutdown"  # stand, then sit (or torque off) within safety.shutdown_s
     EXIT = "exit"                    # leave the run loop now
@@ -74,7 +74,8 @@ def _ignore(state: State) -> Row:
 # The whole table. Each state lists every event.
 TABLE: dict[tuple[State, Event], Row] = {
     # INIT: nothing is torqued yet.
-    (S.INIT, E.START): Row(S.IMU_CALIBRATION, (), "calibrate the IMU with torque off"),
+    (S.INIT, E.START): Row(S.IMU_CALIBRATION, (A.TORQUE_OFF,), "torque off (verified) whatever an earlier "
+                                                                  "process left; calibrate the IMU"),
     (S.INIT, E.CALIBRATED): _ignore(S.INIT),
     (S.INIT, E.STANDUP_DONE): _ignore(S.INIT),
     (S.INIT, E.WALK): _ignore(S.INIT),
@@ -315,6 +316,10 @@ class Supervisor:
         self.history: list[TransitionRecord] = []
         self.latch = latch or LatchStore(None)
 
+    def persist(self, latched_as: State) -> None:
+        """Write the latch (the LATCH action: after TORQUE_OFF, so an fsync never delays torque off)."""
+        self.latch.save(latched_as, self.causes)
+
     @property
     def latched(self) -> bool:
         return self.state in LATCHED_STATES
@@ -331,9 +336,7 @@ class Supervisor:
             self.latch.clear()
         self.state = row.new
         if A.LATCH in row.actions:
-            self.causes.append(reason)
-            self.latch.save(self.state if self.state in LATCHED_STATES else State.FAULT
-                            if event == E.FAULT else State.ESTOP, self.causes)
+            self.causes.append(reason)  # persisted by the caller's LATCH action, after torque is off
         if row.new != old or A.LATCH in row.actions:
             # a latched cause is history even without a state change (a second fault, one in shutdown)
             self.history.append(TransitionRecord(tick, t_ns, old.value, row.new.value, reason))

@@ -360,6 +360,9 @@ class MPU6050:
                                    f"{errno_name(last_error.errno or 0)}: {last_error.strerror or last_error})")
                 continue
             g = np.array(gyros)
+            if not np.any(np.ptp(g, axis=0)) and not np.any(np.ptp(np.array(accels), axis=0)):
+                # a real sensor's noise never repeats to the last bit for a second: the output is frozen
+                raise ImuError(f"gyro bias: IMU output frozen ({len(gyros)} identical samples)")
             a = np.linalg.norm(np.array(accels), axis=1)
             still = (g.std(axis=0) < math.radians(1.0)).all() and abs(a.mean() - R.G) < 0.05 * R.G
             if still:

@@ -186,34 +186,48 @@ class Robot:
                         bus.write(sid, "goal_position", goal)  # acknowledged write, retried by the bus
             except FeetechError as e:
                 raise RobotError(f"cannot enable torque: bus {name}: {e}") from None
-        self.set_torque_limit(torque_limit)
-        self.set_speed_limit(speed_limit_rad_s)
+        limits = self.set_torque_limit(torque_limit, verify=True) + self.set_speed_limit(speed_limit_rad_s, verify=True)
+        if limits:  # a standup at full torque or speed is not a standup: refuse before torque
+            raise RobotError("standup limits not verified: " + "; ".join(limits))
         problems = self._set_torque(True, retries)
         if problems:
             self.deactivate(retries)
             raise RobotError("torque on not verified: " + "; ".join(problems))
         self.active = True
 
-    def set_torque_limit(self, fraction: float) -> None:
-        """RAM torque limit on the ST3215s (the SC15 has none in RAM; its EEPROM max_torque stays)."""
+    def set_torque_limit(self, fraction: float, verify: bool = False) -> list[str]:
+        """RAM torque limit on the ST3215s (the SC15 has none in RAM; its EEPROM max_torque stays).
+        With ``verify``, read back and rewrite what did not take; returns the problems left."""
         value = int(round(max(0.0, min(1.0, fraction)) * 1000))
-        for name, bus in self.buses.items():
-            sts = {j.id: value for _, j in self._by_bus[name] if j.model.family is STS}
-            if sts:
-                try:
-                    bus.sync_write("torque_limit", sts)
-                except BusError:
-                    pass  # a dead bus is reported by read() and the torque checks
+        return self._write_all("torque_limit", lambda j: value if j.model.family is STS else None, verify)
 
-    def set_speed_limit(self, rad_s: float | None) -> None:
+    def set_speed_limit(self, rad_s: float | None, verify: bool = False) -> list[str]:
         """Goal speed of every servo (counts/s, 0 = the servo's maximum): a gentle standup on both models."""
+        return self._write_all("goal_speed", lambda j: 0 if not rad_s else
+                               max(1, int(round(rad_s * j.counts_per_rad))), verify)
+
+    def _write_all(self, register: str, value_of, verify: bool) -> list[str]:
+        """One SYNC_WRITE per bus of ``value_of(joint)`` (None: skip the joint); with ``verify``, each
+        value is read back and rewritten with an acknowledged write where it did not take (a lost frame)."""
+        problems = []
         for name, bus in self.buses.items():
-            values = {j.id: 0 if not rad_s else max(1, int(round(rad_s * j.counts_per_rad)))
-                      for _, j in self._by_bus[name]}
+            values = {j.id: v for _, j in self._by_bus[name] if (v := value_of(j)) is not None}
+            if not values:
+                continue
             try:
-                bus.sync_write("goal_speed", values)
-            except BusError:
-                pass
+                bus.sync_write(register, values)
+                if not verify:
+                    continue
+                seen = bus.read_group([register], list(values)).values
+                for sid, v in values.items():
+                    if seen.get(sid, {}).get(register) != v:
+                        bus.write(sid, register, v)
+                        if bus.read(sid, register) != v:
+                            problems.append(f"bus {name}: ID {sid} {register} reads back other than {v}")
+            except FeetechError as e:
+                if verify:
+                    problems.append(f"bus {name}: {register} not verified ({e})")
+        return problems
 
     def deactivate(self, retries: int = 3) -> list[str]:
         """Torque off on every servo of every bus, verified: a broadcast per bus, then every servo's
