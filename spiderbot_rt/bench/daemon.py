@@ -190,7 +190,9 @@ def run_daemon(config_path: str, seconds: float, rate_hz: float, log: bool, work
     """``spiderbot-rt run`` on the bench config; /proc figures over ``seconds`` once it walks."""
     cmd = [sys.executable, "-m", "spiderbot_rt.cli", "run", "--config", config_path, "--quiet", "--vx", "0.3",
            "--log-dir", os.path.join(workdir, "logs")] + ([] if log else ["--no-log"])
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # each run its own state directory: a latch from an earlier (or another user's) run must not stop it
+    env = {**os.environ, "SPIDERBOT_STATE_DIR": tempfile.mkdtemp(prefix="state-", dir=workdir)}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     walking = threading.Event()
     err_lines: list[str] = []
 
