@@ -7,6 +7,8 @@ two buses are driven in parallel (``clock.parallel``), so a tick's I/O costs the
 
 from __future__ import annotations
 
+import copy
+
 import logging
 from dataclasses import dataclass, field
 
@@ -329,7 +331,9 @@ class Robot:
         self._last_counts = counts
         t1 = self.clock.now_ns()
         return RobotState(t1, self._position.copy(), self._velocity.copy(), counts, responded, error_bits,
-                          self.health, io_ns=t1 - t0, bus_errors=self._bus_errors,
+                          # a snapshot: the Robot updates its own JointHealth objects in place next tick
+                          {n: copy.copy(h) for n, h in self.health.items()}, io_ns=t1 - t0,
+                          bus_errors=self._bus_errors,
                           torque_enabled=self._torque_enabled.copy(), tick=self._tick)
 
     def _read_bus(self, bus_name: str):
