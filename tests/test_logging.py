@@ -88,10 +88,8 @@ rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(
 rec.start(rt)
 loop = rt.loop
 loop.start()
-nxt = clock.now_ns()
 while True:
-    nxt = loop._wait(nxt)
-    loop.step()
+    loop.next_tick()
     if loop.tick % 50 == 0:
         while rec.pending():
             time.sleep(0.001)   # let the writer catch up, so the file reflects the simulated time

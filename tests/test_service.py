@@ -44,16 +44,13 @@ def test_ready_after_standup_and_watchdog_pings_stop_when_the_loop_stalls(config
     loop = rt.loop
     try:
         loop.start()
-        nxt = clock.now_ns()
         for _ in range(50):  # 1 s into the 3 s standup
-            nxt = loop._wait(nxt)
-            loop.step()
+            loop.next_tick()
         msgs = received(sock)
         assert not any("READY=1" in m for m in msgs)
         assert msgs.count("WATCHDOG=1") == 1  # 1 s at half of a 2 s watchdog
         for _ in range(150):
-            nxt = loop._wait(nxt)
-            loop.step()
+            loop.next_tick()
         msgs = received(sock)
         assert any(m.startswith("READY=1") for m in msgs)
         assert msgs.count("WATCHDOG=1") >= 2
@@ -63,12 +60,10 @@ def test_ready_after_standup_and_watchdog_pings_stop_when_the_loop_stalls(config
             clock.advance_ns(300_000_000)  # the bus hangs for 300 ms every tick
             return original()
         loop.robot.read = stalled
-        nxt = loop._wait(nxt)
-        loop.step()
+        loop.next_tick()
         received(sock)  # the wait before the first stalled tick closes the last on-time tick
         for _ in range(10):
-            nxt = loop._wait(nxt)
-            loop.step()
+            loop.next_tick()
         assert "WATCHDOG=1" not in received(sock)  # 3 s without a ping: systemd would restart us
     finally:
         rt.close()

@@ -336,25 +336,21 @@ def test_reset_then_a_command_in_one_tick_still_resets_the_loop(config, clock, w
     loop = rt.loop
     try:
         loop.start()
-        nxt = clock.now_ns()
         seq = 0
         for i in range(200):
             if i % 10 == 0:  # fresh well within the 0.5 s timeout
                 seq += 1
                 send(srv, c, json.dumps({"v": 2, "seq": seq, "vx": 0.2}).encode())
-            nxt = loop._wait(nxt)
-            loop.step()
+            loop.next_tick()
         assert loop.state == State.RUNNING
         send(srv, c, json.dumps({"v": 2, "seq": seq + 1, "estop": True}).encode())
-        nxt = loop._wait(nxt)
-        loop.step()
+        loop.next_tick()
         assert loop.state == State.ESTOP
         assert all(s.get("torque_enable") == 0 for s in world.servos.values())
         # reset and, before the next tick, an ordinary command: the reset must not be lost
         send(srv, c, json.dumps({"v": 2, "seq": seq + 2, "reset": True}).encode())
         send(srv, c, json.dumps({"v": 2, "seq": seq + 3, "vx": 0.1}).encode())
-        nxt = loop._wait(nxt)
-        loop.step()
+        loop.next_tick()
         assert loop.state == State.STANDUP
         assert any(s.get("torque_enable") == 1 for s in world.servos.values())
         send(srv, c, json.dumps({"v": 2, "seq": seq + 4}).encode())
@@ -462,23 +458,19 @@ def test_command_reaches_the_observation(config, clock, world, link):
     try:
         loop = rt.loop
         loop.start()
-        next_ns = clock.now_ns()
         seq = 0
         while loop.state != State.RUNNING or seq < 20:
             if loop.tick % 10 == 0:
                 seq += 1
                 send(srv, c, json.dumps({"v": 2, "seq": seq, "vx": 0.25, "wz": -0.1}).encode())
-            next_ns = loop._wait(next_ns)
-            loop.step()
+            loop.next_tick()
         a, b = loop.builder.c.offsets()["command"]
         rec = getattr(loop, "last_record", None)  # the loop's record where it emits one
         obs = rec.observation if rec is not None else loop.last_obs
         assert obs[a:b] == pytest.approx([0.25, 0.0, -0.1])
-        clock.advance_ns(600_000_000)  # operator gone: timeout
-        next_ns = clock.now_ns()
+        loop.run_for(0.6)  # operator gone: nothing sent for longer than the 0.5 s timeout
         for _ in range(30):  # the stale command ramps to zero over 0.5 s, then the robot stands
-            next_ns = loop._wait(next_ns)
-            loop.step()
+            loop.next_tick()
         assert loop.state == State.STAND
     finally:
         rt.close()

@@ -98,8 +98,7 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
     def tick_for(s: float) -> None:
         end = clock.now_ns() + int(s * 1e9)
         while clock.now_ns() < end:
-            nxt[0] = loop._wait(nxt[0])
-            loop.step()
+            loop.next_tick()
 
     out = {"machine": machine(), "load_average": os.getloadavg(), "seconds_per_phase": seconds,
            "flood_processes": flood_processes, "loop_scheduling": scheduling, "flood_nice": flood_nice,

@@ -387,6 +387,14 @@ class ControlLoop:
         self.last_record = record
         return record
 
+    def next_tick(self) -> TickRecord:
+        """Wait for the next deadline (the scheduler's sleep, lateness and overrun accounting, stall
+        detection, watchdog ping), then run one tick. ``run_for`` is this in a loop."""
+        if self._next_deadline is None:
+            self._next_deadline = self.clock.now_ns()
+        self._next_deadline = self._wait(self._next_deadline)
+        return self.tick_once()
+
     step = tick_once  # older name
 
     def _read_imu(self):
