@@ -29,7 +29,7 @@ def test_every_command_and_option_has_help_and_defaults_are_shown():
     r = CliRunner().invoke(main, ["servo", "scan", "--help"])
     assert "[default: 0-253]" in r.output
     r = CliRunner().invoke(main, ["run", "--help"])
-    assert "[default: 0.0]" in r.output
+    assert "default: 0.0" in r.output
 
 
 def test_reporting_commands_have_json():

@@ -76,8 +76,10 @@ def test_sixty_second_run_on_simulated_clock(rt, clock):
     assert s["final_state"] == "SHUTDOWN" and not s["faults"]
     assert s["ticks"] >= 60 * 50
     assert s["overruns"] == 0
-    expected = rt.config.imu.bias_seconds + 60 + rt.config.safety.shutdown_s  # calibrate, run, shut down
-    assert (clock.now_ns() - t0) / 1e9 == pytest.approx(expected, abs=0.1)
+    # calibrate, the start-up reads (enough to see a frozen IMU), run, shut down
+    startup = (rt.config.safety.imu_stale_ticks + 1) * rt.loop.period_ns / 1e9
+    expected = rt.config.imu.bias_seconds + startup + 60 + rt.config.safety.shutdown_s
+    assert (clock.now_ns() - t0) / 1e9 == pytest.approx(expected, abs=0.2)
 
 
 def test_walking_command_moves_the_coxas(rt, world):

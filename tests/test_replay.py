@@ -52,10 +52,13 @@ def test_info_figures_come_from_the_tick_timestamps(known_run):
     r = replay.info(known_run["path"])
     loop = known_run["loop"]
     assert r["ticks"] == loop.tick
-    assert r["rate_hz"] == 50.0  # the simulated clock keeps every deadline: exactly the configured rate
-    assert r["overruns"] == 0 and r["lateness_ms_p99"] == 0.0
-    assert abs(r["tick_span_s"] - (loop.tick - 1) / 50) < 1e-6
-    assert r["topics"]["/timing"]["count"] == loop.tick and abs(r["topics"]["/timing"]["rate_hz"] - 50) < 0.1
+    # the simulated clock keeps every deadline except where a tick really took longer: the reset's
+    # verified torque-on (goal, limits and torque_enable written and read back on both buses)
+    over = loop.summary()["overruns"]
+    assert r["overruns"] == over and over <= 2
+    assert r["rate_hz"] == pytest.approx(50.0 * (loop.tick - 1) / (loop.tick - 1 + over), abs=0.01)
+    assert abs(r["tick_span_s"] - (loop.tick - 1 + over) / 50) < 1e-6
+    assert r["topics"]["/timing"]["count"] == loop.tick and abs(r["topics"]["/timing"]["rate_hz"] - r["rate_hz"]) < 0.1
     assert all(t["schema"] for t in r["topics"].values())
     assert r["size_bytes"] == os.path.getsize(known_run["path"]) and r["start"] < r["end"]
     to = [s["to"] for s in r["states"]]
@@ -65,7 +68,7 @@ def test_info_figures_come_from_the_tick_timestamps(known_run):
     assert r["faults"] == ["e-stop from op"]  # once, not once per state it passed through
     assert r["state_seconds"]["ESTOP"] == pytest.approx((RESET_TICK - ESTOP_TICK) / 50, abs=0.05)
     text = CliRunner().invoke(main, ["replay", "info", known_run["path"]]).output
-    for needed in ("Duration:", "Size:", "50.00 Hz achieved", "Topics:", "/timing", "State timeline:", "ESTOP"):
+    for needed in ("Duration:", "Size:", f"{r['rate_hz']:.2f} Hz achieved", "Topics:", "/timing", "State timeline:", "ESTOP"):
         assert needed in text
 
 

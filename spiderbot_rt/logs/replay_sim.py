@@ -44,7 +44,11 @@ class LoggedCommands:
         estops: set[int] = set()
         resets: set[int] = set()
         shutdown = None
-        for topic, t, msg in iter_json(path, ["/command", "/state"]):
+        overruns: dict[int, int] = {}   # tick -> missed deadlines so far (a tick is a deadline kept)
+        for topic, t, msg in iter_json(path, ["/command", "/state", "/timing"]):
+            if topic == "/timing":
+                overruns[int(msg.get("tick", 0))] = int(msg.get("overruns") or 0)
+                continue
             if topic == "/state":
                 reason = msg.get("reason", "")
                 if msg.get("to") == "SHUTDOWN" and shutdown is None:
@@ -78,6 +82,9 @@ class LoggedCommands:
             self.commands.append(held)
         self.ticks = (shutdown - first - skip) if shutdown is not None and shutdown > first + skip \
             else len(self.commands)
+        # the stop came after this many deadlines, kept or missed (a reset's verified torque-on can miss one)
+        missed = overruns.get(first + skip + self.ticks, 0) - overruns.get(first + skip, 0) if overruns else 0
+        self.deadlines = self.ticks + max(0, missed)
         self.estops = sum(1 for c in self.commands if c.estop)
         self.resets = sum(1 for c in self.commands if c.reset)
         self.rate_hz = rate_hz
@@ -94,7 +101,7 @@ class LoggedCommands:
     @property
     def duration_s(self) -> float:
         """How long the original ran before it was asked to stop (its shutdown is the replay's own)."""
-        return self.ticks / self.rate_hz
+        return self.deadlines / self.rate_hz
 
 
 def _held(c: Command) -> Command:
