@@ -47,3 +47,17 @@ def robot(world, config, clock):
     r.configure()
     yield r
     r.close()
+
+
+def wait_for_stderr(proc, text: str, timeout_s: float = 60.0) -> str:
+    """Read a running process's stderr line by line until ``text`` appears (or it ends, or the timeout);
+    returns what was read. The caller asserts on it."""
+    import time
+    deadline = time.monotonic() + timeout_s
+    seen = ""
+    while text not in seen and time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        seen += line
+    return seen

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import CONFIG
+from conftest import CONFIG, wait_for_stderr
 
 RUN = [sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", CONFIG]
 
@@ -30,14 +30,7 @@ def test_sigterm_stands_then_shuts_down_in_bounded_time(tmp_path):
     p = subprocess.Popen(RUN + ["--no-log", "--no-teleop"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
     try:
-        deadline = time.monotonic() + 60
-        seen = ""
-        while "STAND -> RUNNING" not in seen and time.monotonic() < deadline:
-            line = p.stderr.readline()
-            if not line:
-                break
-            seen += line
-        assert "STAND -> RUNNING" in seen
+        assert "STAND -> RUNNING" in wait_for_stderr(p, "STAND -> RUNNING")
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=30)

@@ -10,7 +10,7 @@ import time
 
 from mcap.reader import make_reader
 
-from conftest import CONFIG
+from conftest import CONFIG, wait_for_stderr
 
 RUN = [sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", CONFIG, "--no-teleop", "--quiet"]
 
@@ -52,14 +52,7 @@ def test_unplugged_bus_scenario_names_the_bus(tmp_path):
 def test_sigterm_during_imu_calibration_never_stands_up():
     p = subprocess.Popen(RUN + ["--no-log"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        seen = ""
-        while "INIT -> IMU_CALIBRATION" not in seen and time.monotonic() < deadline:
-            line = p.stderr.readline()
-            if not line:
-                break
-            seen += line
-        assert "INIT -> IMU_CALIBRATION" in seen
+        assert "INIT -> IMU_CALIBRATION" in wait_for_stderr(p, "INIT -> IMU_CALIBRATION")
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=30)
