@@ -612,22 +612,24 @@ def test_standup_runs_at_the_standup_torque_limit(rt, world):
 
 
 def test_lost_standup_limit_frame_is_rewritten(rt, world):
-    world.wires["left"].faults.lose_frames = 0
     loop = running(rt)
     _latched_by_estop(loop)
     # the next frames on the left bus: the reset's goal sync write is read back and retried anyway;
     # lose the torque-limit SYNC_WRITE that follows it
     original = world.wires["left"].transmit
+    lost = []
 
     def lose_torque_limit(data, t_ns, baud):
         if len(data) > 7 and data[4] == 0x83 and data[5] == 48:   # SYNC_WRITE to torque_limit
             world.wires["left"].transmit = original
+            lost.append(bytes(data))
             return [], t_ns
         return original(data, t_ns, baud)
     world.wires["left"].transmit = lose_torque_limit
     loop.commands = FixedCommand(Command(reset=True, source="test"))
     loop.run_for(0.1)
     femurs = [world.servos[j] for j, c in rt.config.joints.items() if c.bus == "left" and c.model.name == "st3215"]
+    assert lost, "the torque-limit frame was never sent, so nothing was lost"
     assert loop.state == State.STANDUP
     assert all(s.get("torque_limit") == 350 for s in femurs)
 

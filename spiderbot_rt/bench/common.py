@@ -8,6 +8,13 @@ import time
 
 import numpy as np
 
+from ..errors import SpiderbotError
+
+
+class BenchError(SpiderbotError):
+    """A benchmark could not run as set up (a process did not come up, the run left RUNNING): one line,
+    exit 2, like any other expected error."""
+
 
 class SimCpuMeter:
     """Accumulates the thread CPU spent inside the simulator's entry points."""

@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from .common import machine
+from .common import BenchError, machine
 
 DEFAULT_A53_RATIO = 7.0
 SDK_RATE_HZ = 50.0
@@ -207,7 +207,7 @@ def run_daemon(config_path: str, seconds: float, rate_hz: float, log: bool, work
         deadline = time.monotonic() + startup_timeout_s
         while not walking.wait(0.2):
             if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("the daemon did not start walking: " + "".join(err_lines[-5:]).strip())
+                raise BenchError("the daemon did not start walking: " + "".join(err_lines[-5:]).strip())
         time.sleep(min(1.0, seconds / 4))  # the first RUNNING ticks load the policy's kernels
         figures = watch(proc.pid, seconds, rate_hz)
         proc.send_signal(signal.SIGINT)
@@ -230,7 +230,7 @@ def run_sdk_baseline(ports: dict, config_path: str, seconds: float, fifo: int = 
                             preexec_fn=(lambda: set_fifo(fifo)) if fifo > 0 else None)
     try:
         if proc.stdout.readline().strip() != "ready":
-            raise RuntimeError("the scservo_sdk baseline did not start: " + proc.stderr.read()[-500:])
+            raise BenchError("the scservo_sdk baseline did not start: " + proc.stderr.read()[-500:])
         time.sleep(1.0)
         figures = watch(proc.pid, seconds, SDK_RATE_HZ)
     finally:
@@ -301,7 +301,7 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
         buses = PtyBuses(config.path, list(config.buses), fifo + 10 if fifo > 0 else 0)
         try:
             if len(buses.ports) != len(config.buses):
-                raise RuntimeError("sim-bus did not serve every bus")
+                raise BenchError("sim-bus did not serve every bus")
             path = _daemon_config(config, buses.ports, workdir, rate_hz, _free_udp_port(), fifo)
             for _ in range(repeat):
                 for key, log in (("logging_on", True), ("logging_off", False)):
@@ -311,7 +311,7 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
                         try:
                             runs[key].append(run_daemon(path, seconds, rate_hz, log, workdir))
                             break
-                        except RuntimeError as e:
+                        except BenchError as e:
                             out["failed_starts"].append(str(e)[-300:])
                             if attempt:
                                 raise
@@ -320,7 +320,7 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
                 if baseline:
                     try:
                         runs["sdk_baseline"].append(run_sdk_baseline(buses.ports, config.path, seconds, fifo))
-                    except (ImportError, RuntimeError) as e:
+                    except (ImportError, BenchError) as e:
                         out["sdk_baseline_error"] = str(e)
                         baseline = False
         finally:

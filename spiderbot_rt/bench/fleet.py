@@ -24,7 +24,7 @@ import time
 import numpy as np
 import yaml
 
-from .common import machine, pct
+from .common import BenchError, machine, pct
 
 PY = [sys.executable, "-m", "spiderbot_rt.cli"]
 
@@ -102,7 +102,7 @@ class SimFleet:
                 if self.router.poll() is not None:
                     break
                 time.sleep(0.1)
-        raise RuntimeError(f"the zenoh router on {self.endpoint} did not come up")
+        raise BenchError(f"the zenoh router on {self.endpoint} did not come up")
 
     def log(self, name: str) -> str:
         if not os.path.isdir(self.dir):
@@ -198,7 +198,7 @@ def run_estop(n: int, trials: int, base_config: str, rate_hz: float = 50.0) -> d
             view = FleetView(s)
             cmd = Commander(s, fleet.key(), sender="bench")
             if not wait_states(view, fleet.names, ("RUNNING", "STAND"), 90):
-                raise RuntimeError("the simulated robots did not all come up: " +
+                raise BenchError("the simulated robots did not all come up: " +
                                    ", ".join(f"{k}={v[0].get('state')}" for k, v in view.status.items()))
             for _ in range(trials):
                 got = estop_and_wait(view, cmd, fleet.names)
@@ -208,7 +208,7 @@ def run_estop(n: int, trials: int, base_config: str, rate_hz: float = 50.0) -> d
                 t_reset = time.time_ns()
                 cmd.send(None, reset=True, mode="stand")
                 if not wait_transitions(view, fleet.names, ("RUNNING", "STAND"), t_reset, 30):
-                    raise RuntimeError("the robots did not stand up again after a reset")
+                    raise BenchError("the robots did not stand up again after a reset")
             view.close()
         finally:
             s.close()

@@ -23,7 +23,7 @@ from ..control.loop import Command, FixedCommand
 from ..live.server import LiveServer
 from ..sim.world import SimWorld
 from ..timebase import RealClock, reduce_timer_slack
-from .common import SimCpuMeter, machine, pct
+from .common import BenchError, SimCpuMeter, machine, pct
 
 # a viewer: subscribes to every channel and counts what arrives, until the server goes away
 CLIENT = r"""
@@ -111,7 +111,7 @@ def run(config, seconds: float = 40.0, blocks: int = 8) -> dict:
         world.close()
     if not subscribed.is_set():
         client.kill()
-        raise RuntimeError("bench live: the WebSocket client did not subscribe")
+        raise BenchError("bench live: the WebSocket client did not subscribe")
     received = int(client.communicate(timeout=10)[0].strip() or 0)
     publisher_ms = live.publisher_cpu_ns / 1e6
     late = np.array(rt.loop.stats.lateness_ns) / 1e6
@@ -137,7 +137,7 @@ def run(config, seconds: float = 40.0, blocks: int = 8) -> dict:
                      "process_cpu_us_per_tick": s["process_ns"] / n / 1e3,
                      "publisher_thread_cpu_us_per_tick": s["publisher_ns"] / n / 1e3}
     if len(marks) < blocks + 1:
-        raise RuntimeError(f"bench live: the run left RUNNING before the blocks were done "
+        raise BenchError(f"bench live: the run left RUNNING before the blocks were done "
                            f"(final state {rt.loop.state.value}; faults: {rt.loop.summary().get('faults')})")
     off, on = out["off"], out["on"]
     out["process_cpu_increase_pct"] = 100.0 * (on["process_cpu_us_per_tick"] / off["process_cpu_us_per_tick"] - 1)

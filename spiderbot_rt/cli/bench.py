@@ -15,6 +15,10 @@ def bench():
     """Benchmarks for the performance targets (figures, not pass/fail)."""
 
 
+def _emit(module, report: dict, as_json: bool) -> None:
+    click.echo(json.dumps(report, indent=2) if as_json else module.report(report))
+
+
 @bench.command("bus")
 @config_option
 @click.option("--ticks", type=click.IntRange(1), default=300, help="bus ticks to time")
@@ -23,7 +27,7 @@ def bench_bus(config_path, ticks, as_json):
     """One tick of servo I/O on the simulated buses with realistic timing, vs the model and the SDK."""
     from ..bench import bus as b
     r = b.run(_load(config_path), ticks)
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+    _emit(b, r, as_json)
 
 
 @bench.command("loop")
@@ -39,7 +43,7 @@ def bench_loop(config_path, seconds, pty, sweep_seconds, fifo, as_json):
     """Control-loop CPU by phase, lateness at 50 Hz, and the highest rate sustained in real time vs the bus model."""
     from ..bench import loop as b
     r = b.run(_load(config_path), seconds, pty, sweep_seconds, fifo)
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+    _emit(b, r, as_json)
 
 
 @bench.command("imu")
@@ -51,7 +55,7 @@ def bench_imu(config_path, transport, as_json):
     """IMU read + filter CPU per control tick (FIFO mode)."""
     from ..bench import imu as b
     r = b.run(_load(config_path), transport=transport)
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+    _emit(b, r, as_json)
 
 
 @bench.command("walk")
@@ -64,7 +68,7 @@ def bench_walk(config_path, seconds, as_json):
     real-time factor (needs the physics extra)."""
     from ..bench import walk as b
     r = b.run(_load(config_path), seconds)
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+    _emit(b, r, as_json)
 
 
 @bench.command("log")
@@ -75,7 +79,7 @@ def bench_log(config_path, seconds, as_json):
     """Logging cost per tick in the loop thread, and bytes per hour."""
     from ..bench import logging as b
     r = b.run(_load(config_path), seconds)
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+    _emit(b, r, as_json)
 
 
 @bench.command("teleop")
@@ -90,7 +94,7 @@ def bench_teleop(config_path, seconds, flood_processes, flood_nice, fifo, as_jso
     """Loop lateness and overruns at 50 Hz, and the operator's acks, under a loopback datagram flood."""
     from ..bench import teleop as b
     r = b.run(_load(config_path), seconds, flood_processes, fifo, flood_nice)
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+    _emit(b, r, as_json)
 
 
 @bench.command("live")
@@ -101,7 +105,7 @@ def bench_live(config_path, seconds, as_json):
     """The live view's cost to the loop: lateness and CPU per tick, server fed + client vs not, one run."""
     from ..bench import live as b
     r = b.run(_load(config_path), seconds)
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+    _emit(b, r, as_json)
 
 
 @bench.command("daemon")
@@ -119,10 +123,6 @@ def bench_daemon(config_path, seconds, rate_hz, repeat, no_baseline, fifo, a53_r
     """The whole daemon (the real CLI on sim-bus ptys, teleop and logging on, then off) measured from
     /proc, next to a naive scservo_sdk program doing the bus work."""
     from ..bench import daemon as b
-    try:
-        r = b.run(_load(config_path), seconds, rate_hz, max(1, repeat), not no_baseline,
-                  a53_ratio or b.DEFAULT_A53_RATIO, fifo)
-    except RuntimeError as e:  # the daemon or a sim-bus did not come up: one line, exit 2
-        click.echo(f"error: {e}", err=True)
-        raise SystemExit(2) from None
-    click.echo(json.dumps(r, indent=2) if as_json else b.report(r))
+    r = b.run(_load(config_path), seconds, rate_hz, max(1, repeat), not no_baseline,
+              a53_ratio or b.DEFAULT_A53_RATIO, fifo)  # BenchError: the daemon did not come up (one line)
+    _emit(b, r, as_json)

@@ -144,7 +144,6 @@ class ControlLoop:
         self._latched_as: State | None = None
         self._phases: dict = {}
         self._imu_ns = 0
-        self._log_ns = 0
         self._cmd: Command | None = None
         self._torque_epoch = 0   # Robot.reads when torque last went on or off
         self._fresh_torque = np.zeros(0, dtype=bool)
@@ -367,21 +366,18 @@ class ControlLoop:
         else:
             self._keep_torque_off(rs)
         t5 = clock.now_ns()
-        if self._phases:
-            self._phases["log"] = self._log_ns
         record = TickRecord(
             tick=self.tick, scheduled_ns=self._deadline or t0, t_ns=t0, wall_ns=wall,
             state=self.state.value, torque_on=bool(self.robot.active), faults=tuple(self.faults),
             transitions=tuple(self._pending), imu=imu, joints=rs, battery_v=self.battery_v,
             command=cmd, observation=frozen(observation), action=frozen(action), targets=frozen(shaped),
-            sent_counts=frozen(sent), phases_ns=dict(self._phases), inference_ns=self.inference_ns,
+            sent_counts=frozen(sent), phases_ns=self._phases, inference_ns=self.inference_ns,
             overruns=self.stats.overruns, tracking_error=frozen(tracking),
             command_vector=frozen(self._command_vector.copy()))
         self._pending = []
         self.observers.tick(record)
         t6 = clock.now_ns()
-        self._log_ns = t6 - t5
-        self._phases = {"imu": self._imu_ns, "bus_read": rs.io_ns, "sensors": t2 - t0, "policy": t3 - t2,
+        self._phases = {  # a new dict each tick: the one in the record is never changed"imu": self._imu_ns, "bus_read": rs.io_ns, "sensors": t2 - t0, "policy": t3 - t2,
                         "safety": t4 - t3, "write": t5 - t4, "log": t6 - t5}
         self.tick += 1
         self.last_record = record
@@ -656,10 +652,10 @@ class ControlLoop:
             if self.notifier:
                 self.notifier.stopping()
             summary = self.summary()
-            summary["unrecorded_transitions"] = list(self._pending)  # after the last tick record
+            # the transitions after the last tick record travel with the summary
+            self.observers.stop({**summary, "unrecorded_transitions": self._pending})
             self._pending = []
-            self.observers.stop(summary)
-        return self.summary()
+        return summary
 
     def run_for(self, seconds: float, on_tick=None) -> None:
         """Run ticks on the loop's clock for ``seconds`` (or until an exit), without starting or

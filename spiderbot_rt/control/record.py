@@ -67,7 +67,8 @@ class TickRecord:
     targets: np.ndarray | None        # shaped joint targets, rad (None when nothing was written)
     sent_counts: np.ndarray | None    # goal counts actually put on the wire (None when nothing was written)
     # timing
-    phases_ns: dict                   # per-phase durations of this tick
+    phases_ns: dict                   # per-phase durations of the previous tick (this tick's, its own
+                                      # hand-off included, are only known after the record is out)
     inference_ns: int
     overruns: int                     # total missed deadlines so far
     tracking_error: np.ndarray | None = None  # |target - measured| per joint, rad (None when not torqued)
@@ -101,13 +102,6 @@ class Observers:
         self._observers = [o for o in observers if o is not None]
         self._log = log
         self.failed: list[str] = []
-
-    def add(self, observer) -> None:
-        if observer is not None:
-            self._observers.append(observer)
-
-    def __iter__(self):
-        return iter(self._observers)
 
     def _call(self, method: str, arg) -> None:
         for o in list(self._observers):

@@ -1,8 +1,6 @@
-"""The safety layer: the state machine, fault triggers, and the shaping of every target that reaches a
-servo (joint limits, maximum change per tick, non-finite rejection).
-
-States: INIT -> IMU_CALIBRATION -> STANDUP -> RUNNING <-> STAND; FAULT and ESTOP latch (torque off)
-until an explicit reset; SHUTDOWN stands, then sits or drops torque, within a bounded time.
+"""The safety layer's pieces: the states (the transitions between them are the supervisor's table,
+``supervisor.py``), the consecutive-tick counter the fault triggers use, the tilt and action checks, and
+the shaping of every target that reaches a servo (joint limits, maximum change per tick).
 """
 
 from __future__ import annotations
@@ -23,18 +21,6 @@ class State(str, Enum):
     FAULT = "FAULT"
     ESTOP = "ESTOP"
     SHUTDOWN = "SHUTDOWN"
-
-
-TORQUE_OFF_STATES = {State.INIT, State.IMU_CALIBRATION, State.FAULT, State.ESTOP}
-
-
-@dataclass
-class Transition:
-    t_ns: int
-    tick: int
-    old: State
-    new: State
-    reason: str
 
 
 @dataclass

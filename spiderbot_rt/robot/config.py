@@ -500,8 +500,7 @@ def _logging(s: Section) -> LoggingConfig:
         rotate_s=s.get("rotate_s", float, d.rotate_s, _positive),
         queue_size=s.get("queue_size", int, d.queue_size, _positive),
         servo_health_hz=s.get("servo_health_hz", float, d.servo_health_hz, _positive),
-        writer=s.get("writer", str, d.writer,
-                     lambda v: None if v in ("process", "thread") else "must be process or thread"),
+        writer=s.get("writer", str, d.writer, _one_of("process", "thread")),
     )
     s.finish()
     return cfg

@@ -76,7 +76,6 @@ class Robot:
         self.index = {n: i for i, n in enumerate(self.names)}
         self.buses: dict[str, FeetechBus] = {}
         self.active = False
-        self.torque_problems: list[str] = []
         self._bus_errors: dict[str, str] = {}
         n = len(self.joints)
         self._last_counts = np.array([j.zero for j in self.joints], dtype=float)
@@ -238,7 +237,6 @@ class Robot:
         servo; a bus whose port fails is reported as that bus. Never raises."""
         problems = self._set_torque(False, retries)
         self.active = False
-        self.torque_problems = problems
         return problems
 
     @property
