@@ -61,3 +61,21 @@ def wait_for_stderr(proc, text: str, timeout_s: float = 60.0) -> str:
             break
         seen += line
     return seen
+
+
+def recorded_run(config, clock, world, directory, seconds, commands=None):
+    """The daemon's loop run for ``seconds`` on the simulated clock with an MCAP recorder in
+    ``directory`` (default command: walk at 0.3 m/s); returns (runtime, log path)."""
+    from spiderbot_rt import runtime
+    from spiderbot_rt.control.loop import Command, FixedCommand
+    from spiderbot_rt.logs.recorder import Recorder
+    rec = Recorder(config, str(directory), clock_ns=clock.now_ns)
+    rt = runtime.build(config, clock=clock, world=world, recorder=rec,
+                       commands=commands or FixedCommand(Command(vx=0.3, source="t")))
+    rec.start(rt)
+    try:
+        rt.loop.run(duration_s=seconds)
+    finally:
+        path = rec.close()
+        rt.close()
+    return rt, path

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from conftest import recorded_run
 from foxglove_check import check_foxglove, validate
-from spiderbot_rt import runtime
-from spiderbot_rt.control.loop import Command, FixedCommand
+from spiderbot_rt.control.loop import Command
 from spiderbot_rt.control.record import SessionInfo, TickRecord, TransitionRecord, frozen
 from spiderbot_rt.imu.mpu6050 import ImuReading
 from spiderbot_rt.logs.recorder import Recorder
@@ -63,15 +63,7 @@ def check_log(path):
 
 def test_simulated_run_log_is_foxglove_readable(config, clock, world, tmp_path, caplog):
     caplog.set_level(logging.INFO, logger="spiderbot")  # the daemon logs at INFO; a test has no config
-    rec = Recorder(config, str(tmp_path), clock_ns=clock.now_ns)
-    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3, source="t")),
-                       recorder=rec)
-    rec.start(rt)
-    try:
-        rt.loop.run(duration_s=6.0)
-    finally:
-        path = rec.close()
-        rt.close()
+    rt, path = recorded_run(config, clock, world, tmp_path, 6.0)
     msgs = check_log(path)
     ticks = rt.loop.tick
     assert len(msgs["/joint_states"]) == ticks and len(msgs["/tf"]) == (ticks + 1) // 2

@@ -6,9 +6,9 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
+from conftest import recorded_run
 from spiderbot_rt import runtime
 from spiderbot_rt.control.loop import Command, FixedCommand
 from spiderbot_rt.logs import replay
@@ -17,15 +17,7 @@ from spiderbot_rt.logs.schemas import PER_TICK
 
 
 def record_run(config, clock, world, tmp_path, seconds):
-    rec = Recorder(config, str(tmp_path), clock_ns=clock.now_ns)
-    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3, source="t")),
-                       recorder=rec)
-    rec.start(rt)
-    try:
-        rt.loop.run(duration_s=seconds)
-    finally:
-        path = rec.close()
-        rt.close()
+    rt, path = recorded_run(config, clock, world, tmp_path, seconds)
     return rt.loop, path
 
 
@@ -141,7 +133,6 @@ def test_replay_sim_reproduces_the_logged_commands(config, clock, world, tmp_pat
     from spiderbot_rt.control.loop import Command
     from spiderbot_rt.logs.replay_sim import replay_sim
     rec = Recorder(config, str(tmp_path / "orig"), clock_ns=clock.now_ns)
-    script = iter([])
 
     class Scripted:
         """vx steps 0 -> 0.3 -> -0.2 and a yaw command: a log worth replaying"""
