@@ -134,6 +134,9 @@ def test_tickpack_round_trips_records_exactly(monkeypatch):
                        transitions=[TransitionRecord(i, 5, "STAND", "RUNNING", "go")] if i == 1 else ())
                for i in range(3)]
     records.append(dataclasses.replace(records[0], observation=None, action=None, command=None))
+    records.append(dataclasses.replace(records[0], command_vector=np.array([0.3, 0.0, -0.1])))
+    # the per-tick path must cover today's record layout (a field added without it silently costs 2x)
+    assert tickpack._SPECIAL
     for special in (True, False):  # the per-tick path and the generic one give the same records
         monkeypatch.setattr(tickpack, "_SPECIAL", special)
         for r in records:
@@ -141,7 +144,7 @@ def test_tickpack_round_trips_records_exactly(monkeypatch):
             assert fast
             t, back = tickpack.unpack(blob)
             assert t == 7 and repr(back) == repr(r)
-            for f in ("observation", "targets", "sent_counts"):
+            for f in ("observation", "targets", "sent_counts", "command_vector"):
                 a, b = getattr(r, f), getattr(back, f)
                 assert (a is None and b is None) or (a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True))
     # a numpy scalar where a float was expected: pickled, still exact

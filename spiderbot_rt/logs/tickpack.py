@@ -63,7 +63,7 @@ def _value(v):
 # have exactly these fields, so a field added later falls back to the generic path, never gets lost
 _TICK_FIELDS = ("tick", "scheduled_ns", "t_ns", "wall_ns", "state", "torque_on", "faults", "transitions", "imu",
                 "joints", "battery_v", "command", "observation", "action", "targets", "sent_counts", "phases_ns",
-                "inference_ns", "overruns", "tracking_error")
+                "inference_ns", "overruns", "tracking_error", "command_vector")
 _IMU_FIELDS = ("t_ns", "gyro", "accel", "projected_gravity", "temperature_c", "samples", "healthy", "reason")
 _JS_FIELDS = ("t_ns", "position", "velocity", "counts", "responded", "error_bits", "health", "io_ns", "bus_errors",
               "torque_enabled", "tick")
@@ -99,7 +99,7 @@ def _pack_tick(t, r) -> bytes:
          tuple(health), tuple(map(_GET[JointHealth], hv)), js.io_ns, js.bus_errors, _a(js.torque_enabled),
          js.tick),
         r.battery_v, None if c is None else _GET[Command](c), _a(r.observation), _a(r.action), _a(r.targets),
-        _a(r.sent_counts), r.phases_ns, r.inference_ns, r.overruns, _a(r.tracking_error)))
+        _a(r.sent_counts), r.phases_ns, r.inference_ns, r.overruns, _a(r.tracking_error), _a(r.command_vector)))
 
 
 def _nd(v):
@@ -108,14 +108,14 @@ def _nd(v):
 
 def _unpack_tick(v):
     (_, t, tick, scheduled, t_ns, wall, state, torque, faults, transitions, imu, js, battery, c, obs, action,
-     targets, sent, phases, inference, overruns, tracking) = v
+     targets, sent, phases, inference, overruns, tracking, command_vector) = v
     imu = ImuReading(imu[0], _nd(imu[1]), _nd(imu[2]), _nd(imu[3]), *imu[4:])
     health = {k: JointHealth(*h) for k, h in zip(js[6], js[7])}
     js = RobotState(js[0], _nd(js[1]), _nd(js[2]), _nd(js[3]), _nd(js[4]), _nd(js[5]), health, js[8], js[9],
                     _nd(js[10]), js[11])
     record = TickRecord(tick, scheduled, t_ns, wall, state, torque, faults, _rebuild(transitions), imu, js, battery,
                         None if c is None else Command(*c), _nd(obs), _nd(action), _nd(targets), _nd(sent), phases,
-                        inference, overruns, _nd(tracking))
+                        inference, overruns, _nd(tracking), _nd(command_vector))
     return (t, record)
 
 
