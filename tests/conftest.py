@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
 import pytest
 
@@ -13,6 +14,10 @@ from spiderbot_rt.timebase import SimClock
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG = os.path.join(REPO, "config", "spiderbot.yaml")
+
+# module- and session-scoped fixtures run before the per-test state directory below is set: they get
+# one of their own for the whole session, never the user's real latch
+os.environ["SPIDERBOT_STATE_DIR"] = tempfile.mkdtemp(prefix="spiderbot-test-state-")
 
 
 @pytest.fixture(autouse=True)

@@ -151,9 +151,9 @@ def test_repeated_overruns_fault(rt, clock):
     loop = started(rt)
     original = loop.robot.read
 
-    def slow_read():
+    def slow_read(**kw):
         clock.advance_ns(45_000_000)  # every tick takes 45 ms of a 20 ms budget
-        return original()
+        return original(**kw)
     loop.robot.read = slow_read
     run_until(rt, 1.5)
     assert loop.state == State.FAULT and "overruns" in loop.faults[0]

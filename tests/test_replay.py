@@ -27,6 +27,8 @@ def known_run(tmp_path_factory):
     from spiderbot_rt.sim.world import SimWorld
     from spiderbot_rt.timebase import SimClock
     d = tmp_path_factory.mktemp("known")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SPIDERBOT_STATE_DIR", str(d / "state"))  # its own latch, whatever ran before it
     config = load_config(CONFIG)
     clock = SimClock()
     world = SimWorld(config, clock)
@@ -45,6 +47,7 @@ def known_run(tmp_path_factory):
         path = rec.close()
         rt.close()
         world.close()
+        mp.undo()
     return {"config": config, "path": path, "loop": rt.loop, "dir": d, "policy": rt.policy.path}
 
 

@@ -283,11 +283,12 @@ def test_stall_limit_is_overrun_limit_deadlines(rt, clock, stall_ms, faults):
     original = loop.robot.read
     calls = [0]
 
-    def once_slow():
+    def once_slow(**kw):
         calls[0] += 1
-        if calls[0] == 1:
+        state = original(**kw)
+        if calls[0] == 1:  # after the read: the IMU then has the usual backlog, the gap is the stall alone
             clock.advance_ns(stall_ms * 1_000_000)
-        return original()
+        return state
     loop.robot.read = once_slow
     loop.run_for(0.3)
     assert (loop.state == State.FAULT) == faults, loop.summary()["causes"]
@@ -653,11 +654,12 @@ def test_repeated_stalls_under_the_limit_fault(rt, clock):
     original = loop.robot.read
     n = [0]
 
-    def every_other_slow():
+    def every_other_slow(**kw):
         n[0] += 1
+        state = original(**kw)
         if n[0] % 2:
             clock.advance_ns(200_000_000)   # each gap misses exactly 10 deadlines: under the stall limit
-        return original()
+        return state
     loop.robot.read = every_other_slow
     loop.run_for(5.0)
     assert loop.state == State.FAULT and "deadlines missed within the last second" in loop.supervisor.causes[0]

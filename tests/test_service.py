@@ -56,9 +56,9 @@ def test_ready_after_standup_and_watchdog_pings_stop_when_the_loop_stalls(config
         assert msgs.count("WATCHDOG=1") >= 2
         original = loop.robot.read
 
-        def stalled():
+        def stalled(**kw):
             clock.advance_ns(300_000_000)  # the bus hangs for 300 ms every tick
-            return original()
+            return original(**kw)
         loop.robot.read = stalled
         loop.next_tick()
         received(sock)  # the wait before the first stalled tick closes the last on-time tick

@@ -60,8 +60,8 @@ def test_worst_profile_runs_sixty_seconds_at_50_hz_without_a_fault(worst):
         io = []
         read = rt.robot.read
 
-        def timed_read():
-            s = read()
+        def timed_read(**kw):
+            s = read(**kw)
             io.append(s.io_ns)
             assert s.responded.all(), "a servo did not answer"
             return s

@@ -2,9 +2,10 @@
 
 The servos are served by ``spiderbot-rt sim-bus`` processes on pseudo-terminals (one per bus, so the
 emulated firmware shares neither the daemon's interpreter nor its CPU accounting); the daemon is the real
-CLI (``spiderbot-rt run``) on a copy of the config whose buses point at those ptys and whose IMU is the
-in-process simulator (``imu.transport: sim``), with teleop on (a client sends commands at 20 Hz) and
-logging on, then off. Everything is read from /proc over a window that starts once the robot walks:
+CLI (``spiderbot-rt run``) on a copy of the config whose buses point at those ptys and whose IMU comes
+over the UNO Q's path (``imu.transport: bridge``: msgpack-RPC on a unix socket, served by the first
+``sim-bus`` process as arduino-router and the MCU sketch would be, so the emulated sensor's CPU is not
+the daemon's), with teleop on (a client sends commands at 20 Hz) and logging on, then off. Everything is read from /proc over a window that starts once the robot walks:
 
 * process CPU (% of one core) and CPU per tick: the sum of every thread's ``schedstat`` run time (ns);
   "p50" is the median over one-second windows;
@@ -127,16 +128,21 @@ def watch(pid: int, seconds: float, rate_hz: float) -> dict:
 
 
 # -- the pieces ---------------------------------------------------------------------------------------
-def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_port: int, fifo: int = 0) -> str:
-    """A copy of the config for the benchmark: buses on the ptys, the IMU simulated, paths absolute, the
-    overrun fault off (overruns are counted, not faulted on), teleop on a free loopback port."""
+def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_port: int, fifo: int = 0,
+                   imu_socket: str | None = None) -> str:
+    """A copy of the config for the benchmark: buses on the ptys, the IMU over the simulated UNO Q bridge
+    on ``imu_socket`` (else simulated in the daemon's process), paths absolute, the overrun fault off
+    (overruns are counted, not faulted on), teleop on a free loopback port."""
     import yaml
     raw = yaml.safe_load(_read(config.path))
     for name, port in ports.items():
         raw["buses"][name]["port"] = port
     raw["calibration_file"] = config.resolve(config.calibration_file) if config.calibration_file else ""
     imu = raw.setdefault("imu", {})
-    imu["transport"] = "sim"
+    if imu_socket:
+        imu.update(transport="bridge", bridge_socket=imu_socket)
+    else:
+        imu["transport"] = "sim"
     if config.imu.calibration_file:
         imu["calibration_file"] = config.resolve(config.imu.calibration_file)
     raw.setdefault("policy", {})["file"] = config.resolve(config.policy.file)
@@ -298,11 +304,13 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
            "failed_starts": []}
     runs: dict[str, list[dict]] = {"logging_on": [], "logging_off": [], "sdk_baseline": []}
     with tempfile.TemporaryDirectory(prefix="spiderbot-bench-") as workdir:
-        buses = PtyBuses(config.path, list(config.buses), fifo + 10 if fifo > 0 else 0)
+        buses = PtyBuses(config.path, list(config.buses), fifo + 10 if fifo > 0 else 0,
+                         imu_socket=os.path.join(workdir, "arduino-router.sock"))
         try:
-            if len(buses.ports) != len(config.buses):
-                raise BenchError("sim-bus did not serve every bus")
-            path = _daemon_config(config, buses.ports, workdir, rate_hz, _free_udp_port(), fifo)
+            if len(buses.ports) != len(config.buses) or not buses.imu_socket:
+                raise BenchError("sim-bus did not serve every bus and the IMU bridge")
+            path = _daemon_config(config, buses.ports, workdir, rate_hz, _free_udp_port(), fifo,
+                                  imu_socket=buses.imu_socket)
             for _ in range(repeat):
                 for key, log in (("logging_on", True), ("logging_off", False)):
                     for attempt in range(2):  # a loaded machine can make start-up fail: once more, counted

@@ -128,21 +128,28 @@ class PtyBuses:
     bus) on pseudo-terminals, so that in real time the emulators share neither the daemon's interpreter
     lock nor each other's, as real servos don't. The daemon drives real file descriptors via pyserial."""
 
-    def __init__(self, config_path: str, buses, fifo_priority: int = 0):
+    def __init__(self, config_path: str, buses, fifo_priority: int = 0, imu_socket: str | None = None):
         """``fifo_priority`` > 0 runs the emulators SCHED_FIFO (where permitted): servos answer in
-        hardware time, not when a loaded machine gets round to scheduling them."""
+        hardware time, not when a loaded machine gets round to scheduling them. ``imu_socket``: the first
+        emulator also serves the simulated UNO Q bridge there (``imu_socket`` is then set, else None)."""
         import subprocess
         import sys
         self.procs = []
         self.ports = {}
-        for bus in buses:
+        self.imu_socket = None
+        for k, bus in enumerate(buses):
+            extra = ["--imu-socket", imu_socket] if imu_socket and k == 0 else []
             p = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "sim-bus", "--config", config_path,
-                                  "--bus", bus], stdout=subprocess.PIPE, text=True,
+                                  "--bus", bus, *extra], stdout=subprocess.PIPE, text=True,
                                  preexec_fn=(lambda: set_fifo(fifo_priority)) if fifo_priority > 0 else None)
             self.procs.append(p)
             line = p.stdout.readline().split()
             if len(line) == 2:
                 self.ports[line[0]] = line[1]
+            if extra:
+                line = p.stdout.readline().split()
+                if len(line) == 2 and line[0] == "imu":
+                    self.imu_socket = line[1]
 
     def close(self) -> None:
         for p in self.procs:

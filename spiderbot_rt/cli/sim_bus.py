@@ -13,8 +13,12 @@ from .base import _load, _wait_for_signal, config_option, main
 @config_option
 @click.option("--bus", "only", multiple=True, show_default=False,
               help="serve only this bus (repeatable; default: every bus)")
-def sim_bus(config_path, only):
-    """Serve the simulated buses on pseudo-terminals: prints '<bus> <pty>' per bus, serves until SIGINT."""
+@click.option("--imu-socket", type=click.Path(dir_okay=False), default=None,
+              help="also serve the simulated UNO Q bridge (arduino-router + IMU sketch) on this unix socket, "
+                   "for a daemon with imu.transport: bridge")
+def sim_bus(config_path, only, imu_socket):
+    """Serve the simulated buses on pseudo-terminals: prints '<bus> <pty>' per bus (and 'imu <socket>'),
+    serves until SIGINT."""
     from .. import runtime
     from ..sim.pty_server import PtyBus
     from ..timebase import reduce_timer_slack
@@ -29,6 +33,13 @@ def sim_bus(config_path, only):
                    for name, wire in world.wires.items() if not only or name in only]
         for s in servers:
             click.echo(f"{s.name} {s.path}")
+        if imu_socket:
+            from ..sim.router_server import UnixRouter
+            try:
+                servers.append(UnixRouter(world.router, imu_socket).start())
+            except OSError as e:
+                raise click.ClickException(f"--imu-socket {imu_socket}: {e.strerror or e}") from None
+            click.echo(f"imu {imu_socket}")
         sys.stdout.flush()
         try:
             _wait_for_signal()

@@ -144,6 +144,7 @@ class ControlLoop:
         self._latched_as: State | None = None
         self._phases: dict = {}
         self._imu_ns = 0
+        self._imu = None  # the IMU reading of the tick in progress (read while the buses answer)
         self._cmd: Command | None = None
         self._torque_epoch = 0   # Robot.reads when torque last went on or off
         self._fresh_torque = np.zeros(0, dtype=bool)
@@ -338,8 +339,10 @@ class ControlLoop:
         clock = self.clock
         t0 = clock.now_ns()
         wall = time.time_ns()
-        # the IMU (I2C) and the two servo buses (USB) are independent: read all three at once
-        imu, rs = clock.parallel([self._read_imu, self.robot.read])
+        # the IMU (I2C) and the two servo buses (USB) are independent: the IMU is read while the
+        # servos answer the first requests
+        rs = self.robot.read(meanwhile=self._read_imu)
+        imu = self._imu
         t2 = clock.now_ns()
         cmd = self._cmd = self.commands.latest(t2)
         self._last_rs = rs
@@ -395,7 +398,7 @@ class ControlLoop:
 
     def _read_imu(self):
         t = self.clock.now_ns()
-        reading = self.imu.read()
+        reading = self._imu = self.imu.read()
         self._imu_ns = self.clock.now_ns() - t
         return reading
 

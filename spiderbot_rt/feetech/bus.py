@@ -177,10 +177,39 @@ class FeetechBus:
                 data = self._read_fd(n, t if t is not None and t >= 0 else (self.port.timeout or 0.0))
         except (serial.SerialException, OSError) as e:
             raise BusError(f"bus {self.name}: read failed: {e}") from None
-        self.bus_stats.bytes_received += len(data)
-        if len(data) < n:
-            self._stale = True
+        self._arrived(data, n)
         return data
+
+    def _arrived(self, data: bytes, wanted: int) -> None:
+        self.bus_stats.bytes_received += len(data)
+        if len(data) < wanted:
+            self._stale = True
+
+    # Every exchange is written once, as a generator ("steps"): it sends its own requests and yields
+    # (bytes wanted, timeout in s) whenever it must wait for a reply; whoever drives it sends back what
+    # arrived in that time (fewer bytes on a timeout) or throws the port's BusError into it. ``_drive``
+    # runs one on this bus with blocking reads; ``drive_together`` runs several buses' at once from one
+    # thread and one poll (no thread hand-offs, no wake-up per bus).
+    def _drive(self, steps):
+        """Run an exchange generator to its end on this bus alone; its return value."""
+        try:
+            want = next(steps)
+            while True:
+                n, timeout = want
+                self._set_timeout(timeout)
+                try:
+                    data = self._read(n)
+                except BusError as e:
+                    want = steps.throw(e)
+                    continue
+                want = steps.send(data)
+        except StopIteration as done:
+            return done.value
+
+    @property
+    def pollable(self) -> bool:
+        """Driven through its file descriptor (a USB adapter, a pty): ``drive_together`` can run it."""
+        return self._fd is not None
 
     def _read_fd(self, n: int, timeout: float) -> bytes:
         fd, poll = self._fd, self._poll
@@ -200,7 +229,11 @@ class FeetechBus:
         return data
 
     def _exchange(self, packet: bytes, expected: dict[int, int]) -> tuple[dict[int, protocol.Frame], set[int]]:
-        """Send ``packet``; collect status frames from the IDs in ``expected`` (ID -> data length).
+        """Send ``packet``; collect status frames from the IDs in ``expected`` (ID -> data length)."""
+        return self._drive(self._exchange_steps(packet, expected))
+
+    def _exchange_steps(self, packet: bytes, expected: dict[int, int]):
+        """``_exchange`` as steps: send ``packet``; collect status frames from the IDs in ``expected``.
 
         Returns (frames by ID, IDs whose frame failed its checksum). One blocking read covers the whole
         expected reply. Bytes that turn out not to belong to it (an echo of our request, line noise, a
@@ -209,8 +242,7 @@ class FeetechBus:
         self._send(packet)
         sizes = {sid: STATUS_OVERHEAD + n for sid, n in expected.items()}
         want = sum(sizes.values())
-        self._set_timeout(self.timeout_for(len(packet), want))
-        chunk = self._read(want)
+        chunk = yield want, self.timeout_for(len(packet), want)
         if len(chunk) == want and not chunk.startswith(packet[:want]):  # an echo shares the checksum rule
             frames = self._split(chunk, expected)
             if frames is not None:
@@ -243,8 +275,7 @@ class FeetechBus:
             if short_read or owed <= 0 or len(frames) == len(expected):
                 break
             want = owed
-            self._set_timeout(self.timeout_for(0, owed) + self.reply_allowance_s / 2)
-            chunk = self._read(owed)
+            chunk = yield owed, self.timeout_for(0, owed) + self.reply_allowance_s / 2
             buf += chunk
         return frames, corrupt - set(frames)
 
@@ -281,8 +312,11 @@ class FeetechBus:
 
     def _transaction(self, servo_id: int, packet: bytes, data_len: int) -> protocol.Frame:
         """A single-servo request with bounded retries; raises ServoTimeout after the last one."""
+        return self._drive(self._transaction_steps(servo_id, packet, data_len))
+
+    def _transaction_steps(self, servo_id: int, packet: bytes, data_len: int):
         for attempt in range(self.retries + 1):
-            frames, corrupt = self._exchange(packet, {servo_id: data_len})
+            frames, corrupt = yield from self._exchange_steps(packet, {servo_id: data_len})
             frame = frames.get(servo_id)
             self._account(servo_id, frame, servo_id in corrupt, attempt > 0)
             if frame is not None and len(frame.params) == data_len:
@@ -396,12 +430,20 @@ class FeetechBus:
         Values are encoded per servo: byte order and sign convention of that servo's family.
         Returns the number of bytes sent.
         """
+        key = ("w", name, tuple(values), tuple((sid, id(m)) for sid, m in self.servos.items()))
+        plan = self._plans.get(key)
+        if plan is None:  # which register of which family per servo: the same every tick
+            if len(self._plans) > 64:
+                self._plans.clear()
+            plan = []
+            for servo_id in values:
+                model = self.model(servo_id)  # an unconfigured ID raises here, before anything is cached
+                plan.append((servo_id, model.family.register(name), model.family.big_endian))
+            self._plans[key] = plan
         by_address: dict[tuple[int, int], list[tuple[int, bytes]]] = {}
-        for servo_id, value in values.items():
-            model = self.model(servo_id)
-            reg = model.family.register(name)
+        for servo_id, reg, big in plan:
             by_address.setdefault((reg.address, reg.size), []).append(
-                (servo_id, encode_register(reg, model.family.big_endian, value)))
+                (servo_id, encode_register(reg, big, values[servo_id])))
         sent = 0
         for (address, size), items in by_address.items():
             packet = protocol.sync_write(address, size, items)
@@ -412,6 +454,12 @@ class FeetechBus:
     def read_group(self, names: Iterable[str], ids: Iterable[int] | None = None,
                    extra: dict[int, Iterable[str]] | None = None) -> GroupRead:
         """Read contiguous registers ``names`` from every servo in ``ids`` (default: all configured).
+        See ``read_group_steps``."""
+        return self._drive(self.read_group_steps(names, ids, extra))
+
+    def read_group_steps(self, names: Iterable[str], ids: Iterable[int] | None = None,
+                         extra: dict[int, Iterable[str]] | None = None):
+        """``read_group`` as steps (for ``drive_together``): contiguous registers ``names`` of ``ids``.
 
         STS servos share one SYNC_READ; SCS servos get one READ each. Missing replies are retried
         individually (bounded), the good replies kept. ``extra`` widens the read of given IDs by more
@@ -430,12 +478,13 @@ class FeetechBus:
         values, error_bits, missing = result.values, result.error_bits, result.missing
         for (sync, start, length), group in plans:
             if sync:
-                got = self._sync_read(start, length, [sid for sid, _ in group])
+                got = yield from self._sync_read_steps(start, length, [sid for sid, _ in group])
             else:
                 got = {}
                 for sid, _ in group:
                     try:
-                        got[sid] = self._transaction(sid, protocol.read(sid, start, length), length)
+                        got[sid] = yield from self._transaction_steps(sid, protocol.read(sid, start, length),
+                                                                      length)
                     except ServoTimeout:
                         pass
             for sid, decode in group:
@@ -499,12 +548,12 @@ class FeetechBus:
         self._decoders[key] = fn
         return fn
 
-    def _sync_read(self, start: int, length: int, ids: list[int]) -> dict[int, protocol.Frame]:
+    def _sync_read_steps(self, start: int, length: int, ids: list[int]):
         got: dict[int, protocol.Frame] = {}
         pending = list(ids)
         for attempt in range(self.retries + 1):
             packet = protocol.sync_read(start, length, pending)
-            frames, corrupt = self._exchange(packet, {sid: length for sid in pending})
+            frames, corrupt = yield from self._exchange_steps(packet, {sid: length for sid in pending})
             for sid in pending:
                 f = frames.get(sid)
                 ok = f is not None and len(f.params) == length
@@ -515,3 +564,81 @@ class FeetechBus:
             if not pending:
                 break
         return got
+
+
+def drive_together(jobs, meanwhile=None) -> list:
+    """Run several buses' exchange generators at the same time on this thread: ``jobs`` is a list of
+    (bus, steps), every bus ``pollable``, at most one job per bus. Each job sends its first request at
+    once; then ``meanwhile()`` runs (if given: other I/O of the tick, e.g. the IMU, done while the
+    servos answer); then one ``poll`` over every port waits for whichever reply comes first, hands it to
+    its job, and the job sends its next request. The thread wakes once per reply, never per bus.
+
+    Returns the jobs' return values in order. A port that fails gets a BusError thrown into its job (as
+    ``FeetechBus._drive`` does); any other exception of a job (or of ``meanwhile``) is raised once every
+    other job has ended, so no bus is left in the middle of an exchange."""
+    results: list = [None] * len(jobs)
+    errors: list[BaseException] = []
+    poll = select.poll()
+    waiting: dict[int, list] = {}   # fd -> [job index, bus, steps, bytes wanted, buffer, deadline]
+
+    def resume(i, bus, steps, *, data=None, error=None, first=False):
+        try:
+            if first:
+                want = next(steps)
+            elif error is not None:
+                want = steps.throw(error)
+            else:
+                want = steps.send(data)
+        except StopIteration as done:
+            results[i] = done.value
+            return
+        except BaseException as e:
+            errors.append(e)
+            return
+        n, timeout = want
+        waiting[bus._fd] = [i, bus, steps, n, b"", time.monotonic() + timeout]
+
+    for i, (bus, steps) in enumerate(jobs):
+        resume(i, bus, steps, first=True)
+    for fd in waiting:
+        poll.register(fd, select.POLLIN)
+    if meanwhile is not None:
+        try:
+            meanwhile()
+        except BaseException as e:
+            errors.append(e)
+    while waiting:
+        left = min(w[5] for w in waiting.values()) - time.monotonic()
+        ready = poll.poll(int(left * 1000.0) + 1) if left > 0 else poll.poll(0)  # ms, rounded up
+        failed = {}
+        for fd, _ in ready:
+            w = waiting.get(fd)
+            if w is None:
+                continue
+            try:
+                chunk = os.read(fd, w[3] - len(w[4]))
+            except BlockingIOError:
+                continue
+            except OSError as e:
+                failed[fd] = BusError(f"bus {w[1].name}: read failed: {e}")
+                continue
+            if not chunk:
+                failed[fd] = BusError(f"bus {w[1].name}: read failed: port closed")
+                continue
+            w[4] += chunk
+        now = time.monotonic()
+        for fd, w in list(waiting.items()):
+            i, bus, steps, n, buf, deadline = w
+            if fd not in failed and len(buf) < n and now < deadline:
+                continue
+            del waiting[fd]
+            if fd in failed:
+                resume(i, bus, steps, error=failed[fd])
+            else:
+                bus._arrived(buf, n)
+                resume(i, bus, steps, data=buf)
+            if fd not in waiting:
+                poll.unregister(fd)
+    if errors:
+        raise errors[0]
+    return results

@@ -7,6 +7,7 @@ Checksum:    ``~(ID + LEN + INST/ERR + sum(P)) & 0xFF``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -50,6 +51,7 @@ def ping(servo_id: int) -> bytes:
     return build_packet(servo_id, Instruction.PING)
 
 
+@functools.lru_cache(maxsize=1024)  # the tick asks the same few reads every time; bytes are immutable
 def read(servo_id: int, address: int, length: int) -> bytes:
     return build_packet(servo_id, Instruction.READ, bytes((address, length)))
 
@@ -67,6 +69,11 @@ def action(servo_id: int = BROADCAST_ID) -> bytes:
 
 
 def sync_read(address: int, length: int, ids: list[int] | tuple[int, ...]) -> bytes:
+    return _sync_read(address, length, tuple(ids))
+
+
+@functools.lru_cache(maxsize=1024)
+def _sync_read(address: int, length: int, ids: tuple[int, ...]) -> bytes:
     return build_packet(BROADCAST_ID, Instruction.SYNC_READ, bytes((address, length, *ids)))
 
 

@@ -7,14 +7,13 @@ two buses are driven in parallel (``clock.parallel``), so a tick's I/O costs the
 
 from __future__ import annotations
 
-import copy
 
 import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..feetech.bus import FeetechBus, GroupRead
+from ..feetech.bus import FeetechBus, GroupRead, drive_together
 from ..feetech.errors import BusError, FeetechError, ServoTimeout
 from ..feetech.scan import RoundTrip, answers, measure_round_trip, probe_family
 from ..feetech.tables import BROADCAST_ID, STS, identify_model
@@ -49,6 +48,12 @@ class JointHealth:
     current_a: float = float("nan")   # STS present_current; NaN on the SC15 (no such register)
     torque_enable: int = -1           # last read-back of register 40 (-1: never read)
     tick: int = -1                    # Robot.read() count when these values were last refreshed
+
+    def snapshot(self) -> "JointHealth":
+        """A copy (what each tick's RobotState carries), about 5x cheaper than ``copy.copy``."""
+        new = object.__new__(JointHealth)
+        new.__dict__.update(self.__dict__)
+        return new
 
 
 @dataclass
@@ -291,7 +296,13 @@ class Robot:
         self.buses.clear()
 
     # -- per tick ---------------------------------------------------------------------------------
-    def read(self) -> RobotState:
+    def read(self, meanwhile=None) -> RobotState:
+        """Position and speed of every joint (plus the rotating health read), both buses at once.
+
+        ``meanwhile``: other I/O of the tick (the loop's IMU read), run while the servos answer. Buses on
+        file descriptors (USB adapters, ptys) are driven together from this thread with one poll; others
+        (``sim://``) one branch each through ``clock.parallel`` (threads in real time, parallel time lines
+        on a simulated clock)."""
         t0 = self.clock.now_ns()
         n = len(self.joints)
         counts = self._last_counts.copy()
@@ -299,7 +310,14 @@ class Robot:
         error_bits = np.zeros(n, dtype=np.int64)
         speeds = np.zeros(n)
         self._bus_errors = {}
-        results = self.clock.parallel([lambda b=b: self._read_bus(b) for b in self.buses])
+        jobs = [(bus, self._read_bus_steps(name)) for name, bus in self.buses.items()]
+        if jobs and all(bus.pollable for bus, _ in jobs):
+            results = drive_together(jobs, meanwhile)
+        else:
+            branches = [lambda bus=bus, steps=steps: bus._drive(steps) for bus, steps in jobs]
+            results = self.clock.parallel(([meanwhile] if meanwhile else []) + branches)
+            if meanwhile:
+                del results[0]
         self._tick += 1
         for bus_name, (group, health) in zip(self.buses, results):
             for i, j in self._by_bus[bus_name]:
@@ -330,11 +348,11 @@ class Robot:
         t1 = self.clock.now_ns()
         return RobotState(t1, self._position.copy(), self._velocity.copy(), counts, responded, error_bits,
                           # a snapshot: the Robot updates its own JointHealth objects in place next tick
-                          {n: copy.copy(h) for n, h in self.health.items()}, io_ns=t1 - t0,
+                          {n: h.snapshot() for n, h in self.health.items()}, io_ns=t1 - t0,
                           bus_errors=self._bus_errors,
                           torque_enabled=self._torque_enabled.copy(), tick=self._tick)
 
-    def _read_bus(self, bus_name: str):
+    def _read_bus_steps(self, bus_name: str):
         """Position and speed of every servo, plus a rotating health read that covers every servo of
         the bus: each tick one SCS servo's READ is widened to its health block (no extra exchange, only
         bytes), and every HEALTH_EVERY ticks the STS servos' SYNC_READ is widened to theirs (one block,
@@ -353,7 +371,7 @@ class Robot:
             for _, j in synced:
                 extra[j.id] = HEALTH_STS
         try:
-            group = bus.read_group(POSITION_SPEED, extra=extra)
+            group = yield from bus.read_group_steps(POSITION_SPEED, extra=extra)
         except BusError as e:
             group = GroupRead(missing=[m.id for _, m in members])
             self._bus_errors[bus_name] = str(e)
@@ -377,6 +395,9 @@ class Robot:
                 return self.buses[bus_name].sync_write("goal_position", goals)
             except BusError:
                 return 0
+        if all(bus.pollable for bus in self.buses.values()):
+            # a write waits for nothing on a real port (the kernel takes the bytes): no threads
+            return sum(send(b) for b in self.buses)
         return sum(self.clock.parallel([lambda b=b: send(b) for b in self.buses]))
 
     def bus_stats(self) -> dict[str, dict]:

@@ -258,6 +258,10 @@ class SimRouterSocket:
                 self._rx.append((t, data))
         return bytes(out)
 
+    def next_arrival_ns(self) -> int | None:
+        """When the earliest byte still on its way reaches this connection (None: nothing queued)."""
+        return min((t for t, _ in self._rx), default=None)
+
     def recv(self, bufsize: int = 4096) -> bytes:
         if self._closed:
             raise OSError(errno.EBADF, "socket closed")
