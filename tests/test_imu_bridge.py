@@ -237,3 +237,39 @@ def test_transport_survives_the_real_units_three_second_restart(client, router, 
     assert errors and errors <= {errno.ECONNREFUSED, errno.ECONNRESET, errno.EPIPE, errno.ETIMEDOUT}
     assert 3.0 <= (ok_at - t_restart) / 1e9 < 3.2 and client.reconnects >= 2
     assert client.read_byte_data(0x68, R.WHO_AM_I) == 0x68
+
+
+def test_the_simulated_router_on_a_real_unix_socket_streams_to_the_driver(config, tmp_path):
+    """``sim-bus --imu-socket``: the bridge transport as the daemon uses it on the board (a real stream
+    socket, real time), the sensor and sketch in the server's thread; a router restart is survived."""
+    import time
+    from spiderbot_rt.sim.router_server import UnixRouter
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.timebase import RealClock
+    clock = RealClock()
+    world = SimWorld(config, clock, register=False)
+    path = str(tmp_path / "router.sock")
+    server = UnixRouter(world.router, path).start()
+    bus = BridgeI2C(path)
+    try:
+        dev = MPU6050(bus, config.imu, clock)
+        dev.start()
+        samples = 0
+        for _ in range(10):
+            time.sleep(0.02)
+            r = dev.read()
+            assert r.healthy, r.reason
+            samples += r.samples
+        assert samples >= 10 * 0.02 * config.imu.sample_rate_hz * 0.5   # the FIFO's frames arrive
+        assert abs(float(np.linalg.norm(r.accel)) - R.G) < 0.5          # a robot at rest: gravity
+        batches = bus.batches
+        world.router.restart(downtime_s=0.1)   # arduino-router restarts: connection closed, routes gone
+        time.sleep(0.3)
+        for _ in range(20):
+            time.sleep(0.02)
+            r = dev.read()
+        assert r.healthy, r.reason
+        assert bus.reconnects == 2 and bus.batches > batches
+    finally:
+        bus.close()
+        server.stop()
