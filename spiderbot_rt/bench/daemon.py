@@ -283,6 +283,31 @@ def wakeup_cpu_us(seconds: float = 2.0, per_tick: int = 25) -> float:
     return (time.process_time() - c0) / (ticks * (per_tick + 1)) * 1e6
 
 
+def cold_start_us(config, period_s: float, n: int = 60) -> dict:
+    """The same work (one policy inference) hot, and right after sleeping one control period, in this
+    process. On a VM an idle vCPU is descheduled and its caches refill from memory after each wake-up,
+    so work after every sleep costs several times its hot price: much of the daemon's CPU per tick on
+    such a machine is this, not the work. Run on the board to see its own factor."""
+    import statistics
+    from .. import runtime
+    policy = runtime.load_policy(config)
+    obs = np.zeros(policy.contract.obs_dim, dtype=np.float32)
+    for _ in range(200):
+        policy.act(obs)
+    hot, cold = [], []
+    for _ in range(n):
+        t = time.thread_time_ns()
+        policy.act(obs)
+        hot.append(time.thread_time_ns() - t)
+    for _ in range(n):
+        time.sleep(period_s)
+        t = time.thread_time_ns()
+        policy.act(obs)
+        cold.append(time.thread_time_ns() - t)
+    h, c = statistics.median(hot) / 1e3, statistics.median(cold) / 1e3
+    return {"policy_hot_us": h, "policy_after_sleep_us": c, "factor": c / h if h else float("nan")}
+
+
 # -- the benchmark ------------------------------------------------------------------------------------
 def _stats(values: list[float]) -> dict:
     v = [x for x in values if x == x]
@@ -335,6 +360,7 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
             buses.close()
     out["load_average_after"] = os.getloadavg()
     out["wakeup_cpu_us"] = wakeup_cpu_us()
+    out["cold_start"] = cold_start_us(config, 1.0 / rate_hz)
     for r in runs["logging_on"] + runs["logging_off"]:
         # the share of the CPU per tick that is only the machine's price of waking up
         r["wakeup_floor_ms_per_tick"] = r["voluntary_cs_per_s"] / rate_hz * out["wakeup_cpu_us"] / 1e3
@@ -393,6 +419,11 @@ def report(r: dict) -> str:
         lines.append(f"  CPU per tick over the SDK baseline's: {f(r['cpu_over_sdk'], '{:.2f}')}x")
     elif "sdk_baseline_error" in r:
         lines.append(f"  no SDK baseline: {r['sdk_baseline_error']}")
+    c = r.get("cold_start")
+    if c:
+        lines.append(f"  cold caches: one policy inference costs {c['policy_hot_us']:.0f} us hot and "
+                     f"{c['policy_after_sleep_us']:.0f} us right after a {1e3 / r['rate_hz']:.0f} ms sleep on this machine "
+                     f"({c['factor']:.1f}x); the daemon's work after each of its wake-ups pays such a price here")
     a = r["a53_estimate_pct_of_core"]
     lines.append(f"  Cortex-A53 estimate (x{r['a53_ratio']:g}, see tools/cpu_ratio.py): {f(a, '{:.0f}')} % of one core")
     return "\n".join(lines)

@@ -74,6 +74,7 @@ class FeetechBus:
         self.silent_writes: set[int] = set()
         self.bus_stats = BusStats()
         self._timeout: float | None = -1.0
+        self._baud: int | None = None
         # A port with a file descriptor (a USB adapter, a pty) is driven with os.read/os.write and one
         # poll object: no termios change per timeout, no ioctl per write, no select per write. Other
         # pyserial-compatible ports (sim://) go through their read/write with port.timeout.
@@ -107,10 +108,13 @@ class FeetechBus:
     # -- helpers -------------------------------------------------------------------------------------
     @property
     def baud(self) -> int:
-        return int(self.port.baudrate)
+        if self._baud is None:  # pyserial's property is a Python call chain: read it once per change
+            self._baud = int(self.port.baudrate)
+        return self._baud
 
     def set_baud(self, baud: int) -> None:
         self.port.baudrate = baud
+        self._baud = None
 
     def stat(self, servo_id: int) -> ServoStats:
         s = self.stats.get(servo_id)
