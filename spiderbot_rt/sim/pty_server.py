@@ -1,11 +1,19 @@
 """Serve simulated buses on pseudo-terminals, so any Feetech client (the official SDK, rustypot, a
-terminal) can talk to the emulated firmware in real time. One thread per bus."""
+terminal) can talk to the emulated firmware in real time. One thread per bus.
+
+The pty hop itself takes time (a write, the kernel's flush to the other side, a wake-up: 100-200 us
+each way on a VM), and it stands in for the USB hop the wire model already charges (``usb_latency_us``
+each way). So that a client sees the modelled round trip and not the model plus the pty twice, the
+server measures the hop when it starts (``hop_ns``: median of a thread woken through a pty) and sends
+each reply that much earlier per direction, never earlier than the model's own latency allows.
+"""
 
 from __future__ import annotations
 
 import os
 import select
 import threading
+import time
 import tty
 
 from ..timebase import RealClock
@@ -21,12 +29,20 @@ class PtyBus:
         self.master, self._slave = os.openpty()
         tty.setraw(self._slave)  # keep the slave open and raw: no EIO before a client connects
         self.path = os.ttyname(self._slave)
+        self.hop_ns = 0   # measured in start()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name=f"pty-{name}", daemon=True)
 
     def start(self) -> "PtyBus":
+        self.hop_ns = measure_hop_ns()
         self._thread.start()
         return self
+
+    def _compensation_ns(self) -> int:
+        """How much earlier than the model to send a reply: both pty hops, capped by the modelled USB
+        latency of both directions (what the hops stand in for)."""
+        usb = int(self.wire.timing.usb_latency_us * 1000)
+        return min(2 * self.hop_ns, 2 * usb)
 
     def stop(self) -> None:
         self._stop.set()
@@ -66,5 +82,36 @@ class PtyBus:
                     continue
                 if data:
                     replies, _ = self.wire.transmit(data, self.clock.now_ns(), self.baud)
-                    pending.extend(replies)
+                    early = self._compensation_ns()
+                    pending.extend((t - early, b) for t, b in replies)
                     pending.sort()
+
+
+def measure_hop_ns(samples: int = 21) -> int:
+    """One pty hop as this machine performs it: a byte written on one side until a thread waiting on
+    the other side has it (median over ``samples``)."""
+    import statistics
+    master, slave = os.openpty()
+    try:
+        tty.setraw(slave)
+        times: list[int] = []
+        sent = [0]
+
+        def waiter():
+            for _ in range(samples):
+                select.select([master], [], [], 1.0)
+                times.append(time.monotonic_ns() - sent[0])
+                os.read(master, 64)
+        t = threading.Thread(target=waiter, daemon=True)
+        t.start()
+        for i in range(samples):
+            time.sleep(0.002)           # the waiter is asleep in select, as a server between requests
+            sent[0] = time.monotonic_ns()
+            os.write(slave, b"\x00")
+            while len(times) <= i and t.is_alive():
+                time.sleep(0.0005)
+        t.join(timeout=2)
+        return int(statistics.median(times)) if times else 0
+    finally:
+        os.close(master)
+        os.close(slave)
