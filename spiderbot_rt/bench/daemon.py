@@ -17,7 +17,13 @@ The baseline is a naive program on Feetech's official SDK (``scservo_sdk``) doin
 ptys: per tick, per bus, one SYNC_WRITE of the goal positions per family, a SYNC_READ of position and
 speed for the STS servos, a READ for each SCS servo; no IMU, no policy, no logging, no teleop.
 
-The A53 estimate multiplies this machine's figures by a CPU-speed ratio. The default, 7x, is an
+Two figures put the measurement in context: the cold-cache price of this machine (one policy inference
+hot, and right after sleeping one control period: on a VM an idle vCPU's caches are refilled after each
+wake-up, so all work after a sleep costs several times its hot price), and the same tick's work hot (on
+the simulated clock, back to back, the emulator's CPU subtracted, logging and teleop off).
+
+The A53 estimate multiplies this machine's figures by a CPU-speed ratio; a second, lower bound scales
+the hot tick alone. The default, 7x, is an
 assumption: the middle of the 5-9x range the performance issue (#15) quotes for CPython between an x86
 server core and a 1.2-1.5 GHz Cortex-A53; it has not been measured on an UNO Q. Measure it with
 ``tools/cpu_ratio.py`` (the daemon's own tick on the simulated clock) on both machines and pass
@@ -361,6 +367,11 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
     out["load_average_after"] = os.getloadavg()
     out["wakeup_cpu_us"] = wakeup_cpu_us()
     out["cold_start"] = cold_start_us(config, 1.0 / rate_hz)
+    # the same tick's work hot: on the simulated clock, back to back, the emulator's CPU subtracted
+    import dataclasses
+    from .loop import _cpu_by_phase
+    quiet = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
+    out["hot_tick_cpu_ms_p50"] = _cpu_by_phase(quiet, 3.0)["tick_cpu_ms_p50"]
     for r in runs["logging_on"] + runs["logging_off"]:
         # the share of the CPU per tick that is only the machine's price of waking up
         r["wakeup_floor_ms_per_tick"] = r["voluntary_cs_per_s"] / rate_hz * out["wakeup_cpu_us"] / 1e3
@@ -373,6 +384,8 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
         out["cpu_over_sdk"] = _stats([a / b for a, b in zip(ours, sdk)])
     on = out["summary"]["logging_on"]
     out["a53_estimate_pct_of_core"] = {k: v * a53_ratio for k, v in on["cpu_pct"].items()}
+    # the lower bound: if the board paid no cold-cache price, only the work would scale
+    out["a53_estimate_hot_pct_of_core"] = out["hot_tick_cpu_ms_p50"] * rate_hz / 10 * a53_ratio
     return out
 
 
@@ -424,8 +437,13 @@ def report(r: dict) -> str:
         lines.append(f"  cold caches: one policy inference costs {c['policy_hot_us']:.0f} us hot and "
                      f"{c['policy_after_sleep_us']:.0f} us right after a {1e3 / r['rate_hz']:.0f} ms sleep on this machine "
                      f"({c['factor']:.1f}x); the daemon's work after each of its wake-ups pays such a price here")
+    if "hot_tick_cpu_ms_p50" in r:
+        lines.append(f"  the same tick's work hot (simulated clock, back to back, emulator subtracted, logging and "
+                     f"teleop off): {r['hot_tick_cpu_ms_p50']:.2f} ms")
     a = r["a53_estimate_pct_of_core"]
-    lines.append(f"  Cortex-A53 estimate (x{r['a53_ratio']:g}, see tools/cpu_ratio.py): {f(a, '{:.0f}')} % of one core")
+    lines.append(f"  Cortex-A53 estimate (x{r['a53_ratio']:g}, see tools/cpu_ratio.py): {f(a, '{:.0f}')} % of one core "
+                 f"(this machine's figure scaled, its cold-cache price included); "
+                 f"{r.get('a53_estimate_hot_pct_of_core', float('nan')):.0f} % from the hot tick alone (a lower bound)")
     return "\n".join(lines)
 
 

@@ -89,7 +89,7 @@ def _cpu_by_phase(config, seconds: float) -> dict:
     metered(rt.imu, "read", "imu")
     metered(rt.robot, "read", "bus_read")
     metered(rt.policy, "act", "policy")
-    metered(rt.robot, "write", "write")
+    metered(rt.robot, "write_counts", "write")
     phases = {p: [] for p in ("imu", "bus_read", "policy", "observe+safety", "write")}  # CPU, not wall
     totals, io_ns = [], []
     try:
@@ -105,6 +105,8 @@ def _cpu_by_phase(config, seconds: float) -> dict:
             io_ns.append(clock.now_ns() - t_sim)  # simulated time: I2C + bus wire, turnaround, USB
             total = (time.thread_time_ns() - c0) - (meter.ns - s0)
             totals.append(total)
+            if "imu" in marks and "bus_read" in marks:
+                marks["bus_read"] -= marks["imu"]  # the IMU is read inside Robot.read, while the servos answer
             for p in phases:
                 phases[p].append(marks.get(p, total - sum(marks.values())))
     finally:
