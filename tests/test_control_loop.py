@@ -257,3 +257,17 @@ def test_estop_held_while_stopping_does_not_loop(rt, world):
     assert "SHUTDOWN" not in states and "STANDUP" not in states
     assert (rt.clock.now_ns() - t0) / 1e9 < 5.0 + 0.5 + rt.config.imu.bias_seconds
     assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+
+def test_every_tick_times_each_phase_in_its_record_and_summary(rt):
+    """The phases a tick reports (the /timing channel, the exit summary): all of them, every tick, with
+    the sensors' wall time covering the IMU's and the buses' (read at once)."""
+    import math
+    loop = started(rt)
+    r = loop.last_record
+    loop.run_for(0.1)
+    r = loop.last_record
+    assert set(r.phases_ns) == {"imu", "bus_read", "sensors", "policy", "safety", "write", "log"}
+    assert r.phases_ns["bus_read"] > 0 and r.phases_ns["sensors"] >= r.phases_ns["bus_read"]
+    p50 = loop.summary()["phase_ms_p50"]
+    assert set(p50) == set(r.phases_ns) and all(math.isfinite(v) for v in p50.values())

@@ -380,7 +380,8 @@ class ControlLoop:
         self._pending = []
         self.observers.tick(record)
         t6 = clock.now_ns()
-        self._phases = {  # a new dict each tick: the one in the record is never changed"imu": self._imu_ns, "bus_read": rs.io_ns, "sensors": t2 - t0, "policy": t3 - t2,
+        # a new dict each tick: the one in the record is never changed
+        self._phases = {"imu": self._imu_ns, "bus_read": rs.io_ns, "sensors": t2 - t0, "policy": t3 - t2,
                         "safety": t4 - t3, "write": t5 - t4, "log": t6 - t5}
         self.tick += 1
         self.last_record = record
