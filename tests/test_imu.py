@@ -126,14 +126,28 @@ def test_i2c_errors_detected_and_recovered(world, imu, clock, code):
 
 def test_persistent_i2c_errors_reinitialise_boundedly(world, imu, clock):
     world.imu.faults.errno, world.imu.faults.count = errno.EIO, 10**6
-    r = run(imu, clock, 2.0)
+    r = run(imu, clock, 0.5)
     assert not r.healthy
-    assert 1 <= imu.health.reinits <= 5
-    r = run(imu, clock, 5.0)  # errors go on: no more attempts than the bound
-    assert not r.healthy and imu.health.reinits == 5
+    assert imu.health.reinits == 5   # the quick attempts, in the first half second
+    r = run(imu, clock, 5.0)  # errors go on: then one attempt a second, no more
+    assert not r.healthy and 5 + 4 <= imu.health.reinits <= 5 + 6
+    n = imu.health.reinits
     world.imu.faults.count = 0
-    assert run(imu, clock, 0.1).healthy  # the bus is back: reads resume without another re-init
-    assert imu.health.reinits == 5
+    assert run(imu, clock, 1.2).healthy  # the bus is back: healthy again (at most one more re-init)
+    assert imu.health.reinits <= n + 1
+
+
+def test_a_reinit_cut_short_is_retried_until_the_chip_is_back(world, imu, clock):
+    """A link that dies in the middle of a re-initialisation leaves the chip reset and asleep; once the
+    link is back, a later (slow) re-initialisation wakes it, however long the outage was."""
+    run(imu, clock, 0.2)
+    world.imu.faults.errno, world.imu.faults.count = errno.EIO, 10**6
+    run(imu, clock, 3.0)              # long past the quick attempts
+    world.imu.brown_out()             # what a reset cut short leaves: configuration gone, asleep
+    world.imu.faults.count = 0
+    r = run(imu, clock, 2.5)
+    assert r.healthy, r.reason
+    assert imu.health.brownouts >= 1
 
 
 def test_frozen_data_detected(world, imu, clock):

@@ -23,7 +23,8 @@ log = logging.getLogger("spiderbot.imu")
 
 FROZEN_FRAMES = 8           # identical consecutive frames before the data counts as frozen
 MAX_CONSECUTIVE_ERRORS = 3  # I2C errors in a row before the IMU is unhealthy and re-initialised
-MAX_REINITS = 5             # bounded re-initialisation attempts before giving up
+MAX_REINITS = 5             # quick re-initialisation attempts in a row; then one per SLOW_REINIT_NS
+SLOW_REINIT_NS = 1_000_000_000  # a sensor that stays bad is retried at this pace, never given up for good
 HEALTH_CHECK_NS = 1_000_000_000
 _FRAME = struct.Struct(">6h")  # one FIFO frame: accel x y z, gyro x y z, big-endian
 
@@ -90,6 +91,8 @@ class MPU6050:
         self._last_frame = b""
         self._same_frames = 0
         self._next_check_ns = 0
+        self._quick_reinits = 0          # re-initialisations since the last good read
+        self._next_slow_reinit_ns = 0
         self._gyro = np.zeros(3)
         self._accel = np.array([0.0, 0.0, R.G])
         self.temperature_c = float("nan")
@@ -267,7 +270,9 @@ class MPU6050:
             problem = None  # a tick faster than the sample rate can legitimately find nothing new
         if problem and "frozen" in problem:
             h.frozen_frames += 1
-        h.healthy = problem is None and h.reinits <= MAX_REINITS
+        h.healthy = problem is None
+        if h.healthy:
+            self._quick_reinits = 0
         h.reason = problem or ("ok" if h.healthy else h.reason)
         return ImuReading(now, self._gyro.copy(), self._accel.copy(), self.filter.projected_gravity(),
                           self.temperature_c, consumed, h.healthy, h.reason)
@@ -286,13 +291,23 @@ class MPU6050:
         self._burst()  # temperature, once a second
 
     def _reinitialise(self, why: str) -> None:
+        """Re-initialise the chip: up to MAX_REINITS times in a row, then at most once per
+        SLOW_REINIT_NS for as long as the problem lasts (a re-init cut short by a dead link can leave
+        the chip reset and asleep: only another re-init brings it back once the link is)."""
         h = self.health
-        if h.reinits >= MAX_REINITS:
+        now = self.clock.now_ns()
+        if self._quick_reinits >= MAX_REINITS and now < self._next_slow_reinit_ns:
             h.healthy = False
-            h.reason = f"gave up after {h.reinits} re-initialisations ({why})"
+            h.reason = f"{why}; {h.reinits} re-initialisations so far, the next within 1 s"
             return
+        if self._quick_reinits >= MAX_REINITS:
+            self._next_slow_reinit_ns = now + SLOW_REINIT_NS
+        else:
+            self._quick_reinits += 1
+            if self._quick_reinits == MAX_REINITS:
+                self._next_slow_reinit_ns = now + SLOW_REINIT_NS
         h.reinits += 1
-        log.warning("IMU: %s; re-initialising (%d/%d)", why, h.reinits, MAX_REINITS)
+        log.warning("IMU: %s; re-initialising (%d)", why, h.reinits)
         try:
             self.initialise()
             h.consecutive_errors = 0
