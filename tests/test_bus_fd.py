@@ -74,12 +74,12 @@ def test_late_reply_after_a_timeout_is_drained_not_misread(left):
 
 def test_the_pty_hop_is_taken_out_of_the_modelled_usb_latency_never_more(left):
     """The pty stands in for the USB hop the model charges: replies go out earlier by the measured
-    hop per direction, at most by the modelled USB latency itself."""
+    hop per direction, by at most one modelled USB latency in all."""
     world, server, bus = left
     assert server.hop_ns > 0   # measured at start
     usb_ns = int(world.wires["left"].timing.usb_latency_us * 1000)
     server.hop_ns = 50_000
     assert server._compensation_ns() == 100_000
-    server.hop_ns = 10 * usb_ns   # a very slow machine: never earlier than a zero-latency adapter
-    assert server._compensation_ns() == 2 * usb_ns
+    server.hop_ns = 10 * usb_ns   # a loaded start measures slow hops: at most one modelled USB latency
+    assert server._compensation_ns() == usb_ns
     assert not bus.read_group(POSITION_SPEED).missing

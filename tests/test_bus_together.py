@@ -127,3 +127,51 @@ def test_drive_together_throws_a_failed_read_into_its_job(two, config):
     # a dead port is a port error at once, not servo timeouts and retries until the write fails too
     assert sum(s.timeouts for s in left.stats.values()) == timeouts
     assert not results[1].missing and len(results[1].values) == len(config.joints_on("right"))
+
+
+def test_an_interrupt_while_replies_are_on_their_way_cannot_misread_the_next_exchange(two, config,
+                                                                                       monkeypatch):
+    """Something escapes the poll (a Ctrl-C, a signal handler's exit) after the requests went out: the
+    replies still arrive, and the next read must drain them, not take them for its own."""
+    import select
+    import time
+    from spiderbot_rt.feetech import bus as feetech_bus
+    world, _, robot, _ = two
+    left, right = robot.buses["left"], robot.buses["right"]
+
+    class InterruptedPoll:
+        def __init__(self):
+            self.p = select.poll()
+
+        def register(self, *a):
+            self.p.register(*a)
+
+        def unregister(self, *a):
+            self.p.unregister(*a)
+
+        def poll(self, *a):
+            time.sleep(0.01)           # both buses' first replies have arrived by now
+            raise KeyboardInterrupt
+
+    class Select:
+        poll = InterruptedPoll
+        POLLIN = select.POLLIN
+    monkeypatch.setattr(feetech_bus, "select", Select)
+    with pytest.raises(KeyboardInterrupt):
+        drive_together([(left, left.read_group_steps(POSITION_SPEED)),
+                        (right, right.read_group_steps(POSITION_SPEED))])
+    monkeypatch.undo()
+    assert left._stale and right._stale
+    for j in config.joints.values():
+        world.servos[j.name].actual = j.zero + 123
+    state = robot.read()
+    assert state.responded.all()
+    assert (state.counts == [j.zero + 123 for j in config.joints.values()]).all()
+
+
+def test_one_job_per_bus(two):
+    _, _, robot, _ = two
+    left = robot.buses["left"]
+    with pytest.raises(ValueError):
+        drive_together([(left, left.read_group_steps(POSITION_SPEED)),
+                        (left, left.read_group_steps(POSITION_SPEED))])

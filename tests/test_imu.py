@@ -248,3 +248,16 @@ def test_imu_calibrate_cli_rehearsal(tmp_path):
     assert r.exit_code == 0, r.output
     assert (tmp_path / "imu_calibration.yaml").exists()
     assert "scale 1.00" in r.output
+
+
+def test_a_flaky_sensor_is_not_reinitialised_more_than_once_a_second(world, imu, clock):
+    """A connector that fails three reads in four: each re-initialisation (160 ms on the loop's thread)
+    is followed by a good read, which must not buy five more quick attempts."""
+    run(imu, clock, 0.2)
+    t0 = clock.now_ns()
+    for k in range(500):   # 10 s of 50 Hz reads, and the re-initialisations' own sleeps
+        world.imu.faults.errno, world.imu.faults.count = (errno.EIO, 1) if k % 4 else (0, 0)
+        clock.advance_ns(20_000_000)
+        imu.read()
+    elapsed_s = (clock.now_ns() - t0) / 1e9
+    assert 5 < imu.health.reinits <= 5 + elapsed_s + 1

@@ -273,3 +273,26 @@ def test_the_simulated_router_on_a_real_unix_socket_streams_to_the_driver(config
     finally:
         bus.close()
         server.stop()
+
+
+def test_the_simulated_router_never_deletes_what_is_not_its_stale_socket(config, tmp_path):
+    from spiderbot_rt.sim.router_server import UnixRouter
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.timebase import RealClock
+    world = SimWorld(config, RealClock(), register=False)
+    precious = tmp_path / "spiderbot.yaml"
+    precious.write_text("robot: x\n")
+    with pytest.raises(OSError, match="not a socket"):
+        UnixRouter(world.router, str(precious))
+    assert precious.read_text() == "robot: x\n"
+    path = str(tmp_path / "r.sock")
+    live = UnixRouter(world.router, path).start()
+    try:
+        with pytest.raises(OSError, match="served by another process"):   # arduino-router's own, say
+            UnixRouter(world.router, path)
+    finally:
+        live.stop()
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(path)
+    stale.close()                       # a socket file left behind by a server that is gone
+    UnixRouter(world.router, path).stop()

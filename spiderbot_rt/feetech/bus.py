@@ -180,6 +180,7 @@ class FeetechBus:
                 t = self._timeout
                 data = self._read_fd(n, t if t is not None and t >= 0 else (self.port.timeout or 0.0))
         except (serial.SerialException, OSError) as e:
+            self._stale = True  # whatever the line still delivers is not the next exchange's
             raise BusError(f"bus {self.name}: read failed: {e}") from None
         self._arrived(data, n)
         return data
@@ -209,6 +210,9 @@ class FeetechBus:
                 want = steps.send(data)
         except StopIteration as done:
             return done.value
+        except BaseException:
+            self._stale = True  # left mid-exchange (an interrupt, a timeout error): drain before the next
+            raise
 
     @property
     def pollable(self) -> bool:
@@ -580,6 +584,9 @@ def drive_together(jobs, meanwhile=None) -> list:
     Returns the jobs' return values in order. A port that fails gets a BusError thrown into its job (as
     ``FeetechBus._drive`` does); any other exception of a job (or of ``meanwhile``) is raised once every
     other job has ended, so no bus is left in the middle of an exchange."""
+    fds = [bus._fd for bus, _ in jobs]
+    if len(set(fds)) != len(fds) or None in fds:
+        raise ValueError("drive_together: one job per bus, every bus pollable")
     results: list = [None] * len(jobs)
     errors: list[BaseException] = []
     poll = select.poll()
@@ -602,47 +609,55 @@ def drive_together(jobs, meanwhile=None) -> list:
         n, timeout = want
         waiting[bus._fd] = [i, bus, steps, n, b"", time.monotonic() + timeout]
 
-    for i, (bus, steps) in enumerate(jobs):
-        resume(i, bus, steps, first=True)
-    for fd in waiting:
-        poll.register(fd, select.POLLIN)
-    if meanwhile is not None:
-        try:
-            meanwhile()
-        except BaseException as e:
-            errors.append(e)
-    while waiting:
-        left = min(w[5] for w in waiting.values()) - time.monotonic()
-        ready = poll.poll(int(left * 1000.0) + 1) if left > 0 else poll.poll(0)  # ms, rounded up
-        failed = {}
-        for fd, _ in ready:
-            w = waiting.get(fd)
-            if w is None:
-                continue
+    try:
+        for i, (bus, steps) in enumerate(jobs):
+            resume(i, bus, steps, first=True)
+        for fd in waiting:
+            poll.register(fd, select.POLLIN)
+        if meanwhile is not None:
             try:
-                chunk = os.read(fd, w[3] - len(w[4]))
-            except BlockingIOError:
-                continue
-            except OSError as e:
-                failed[fd] = BusError(f"bus {w[1].name}: read failed: {e}")
-                continue
-            if not chunk:
-                failed[fd] = BusError(f"bus {w[1].name}: read failed: port closed")
-                continue
-            w[4] += chunk
-        now = time.monotonic()
-        for fd, w in list(waiting.items()):
-            i, bus, steps, n, buf, deadline = w
-            if fd not in failed and len(buf) < n and now < deadline:
-                continue
-            del waiting[fd]
-            if fd in failed:
-                resume(i, bus, steps, error=failed[fd])
-            else:
-                bus._arrived(buf, n)
-                resume(i, bus, steps, data=buf)
-            if fd not in waiting:
-                poll.unregister(fd)
+                meanwhile()
+            except BaseException as e:
+                errors.append(e)
+        while waiting:
+            left = min(w[5] for w in waiting.values()) - time.monotonic()
+            ready = poll.poll(int(left * 1000.0) + 1) if left > 0 else poll.poll(0)  # ms, rounded up
+            failed = {}
+            for fd, _ in ready:
+                w = waiting.get(fd)
+                if w is None:
+                    continue
+                try:
+                    chunk = os.read(fd, w[3] - len(w[4]))
+                except BlockingIOError:
+                    continue
+                except OSError as e:
+                    failed[fd] = BusError(f"bus {w[1].name}: read failed: {e}")
+                    continue
+                if not chunk:
+                    failed[fd] = BusError(f"bus {w[1].name}: read failed: port closed")
+                    continue
+                w[4] += chunk
+            now = time.monotonic()
+            for fd, w in list(waiting.items()):
+                i, bus, steps, n, buf, deadline = w
+                if fd not in failed and len(buf) < n and now < deadline:
+                    continue
+                del waiting[fd]
+                if fd in failed:
+                    bus._stale = True
+                    resume(i, bus, steps, error=failed[fd])
+                else:
+                    bus._arrived(buf, n)
+                    resume(i, bus, steps, data=buf)
+                if fd not in waiting:
+                    poll.unregister(fd)
+    finally:
+        # anything that escaped (KeyboardInterrupt, SystemExit from a signal handler) leaves requests
+        # answered on the line: the next exchange on those buses drains them first
+        for _, bus, steps, *_ in waiting.values():
+            bus._stale = True
+            steps.close()
     if errors:
         raise errors[0]
     return results

@@ -91,8 +91,9 @@ class MPU6050:
         self._last_frame = b""
         self._same_frames = 0
         self._next_check_ns = 0
-        self._quick_reinits = 0          # re-initialisations since the last good read
+        self._quick_reinits = 0          # re-initialisations since the sensor was last well for a while
         self._next_slow_reinit_ns = 0
+        self._healthy_since_ns: int | None = None
         self._gyro = np.zeros(3)
         self._accel = np.array([0.0, 0.0, R.G])
         self.temperature_c = float("nan")
@@ -271,7 +272,13 @@ class MPU6050:
         if problem and "frozen" in problem:
             h.frozen_frames += 1
         h.healthy = problem is None
-        if h.healthy:
+        if not h.healthy:
+            self._healthy_since_ns = None
+        elif self._healthy_since_ns is None:
+            self._healthy_since_ns = now
+        elif now - self._healthy_since_ns >= SLOW_REINIT_NS:
+            # well again for a while: a new problem gets the quick attempts again (a flaky connector
+            # that is good for one read between failures does not)
             self._quick_reinits = 0
         h.reason = problem or ("ok" if h.healthy else h.reason)
         return ImuReading(now, self._gyro.copy(), self._accel.copy(), self.filter.projected_gravity(),
@@ -298,7 +305,6 @@ class MPU6050:
         now = self.clock.now_ns()
         if self._quick_reinits >= MAX_REINITS and now < self._next_slow_reinit_ns:
             h.healthy = False
-            h.reason = f"{why}; {h.reinits} re-initialisations so far, the next within 1 s"
             return
         if self._quick_reinits >= MAX_REINITS:
             self._next_slow_reinit_ns = now + SLOW_REINIT_NS

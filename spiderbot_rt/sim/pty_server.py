@@ -4,8 +4,8 @@ terminal) can talk to the emulated firmware in real time. One thread per bus.
 The pty hop itself takes time (a write, the kernel's flush to the other side, a wake-up: 100-200 us
 each way on a VM), and it stands in for the USB hop the wire model already charges (``usb_latency_us``
 each way). So that a client sees the modelled round trip and not the model plus the pty twice, the
-server measures the hop when it starts (``hop_ns``: median of a thread woken through a pty) and sends
-each reply that much earlier per direction, never earlier than the model's own latency allows.
+server measures the hop when it starts (``hop_ns``: the lower quartile of a thread woken through a pty)
+and sends each reply that much earlier per direction, by at most one modelled USB latency in all.
 """
 
 from __future__ import annotations
@@ -39,10 +39,10 @@ class PtyBus:
         return self
 
     def _compensation_ns(self) -> int:
-        """How much earlier than the model to send a reply: both pty hops, capped by the modelled USB
-        latency of both directions (what the hops stand in for)."""
+        """How much earlier than the model to send a reply: both pty hops, at most one modelled USB
+        latency (a start on a loaded machine measures slow hops: the simulator then stays pessimistic)."""
         usb = int(self.wire.timing.usb_latency_us * 1000)
-        return min(2 * self.hop_ns, 2 * usb)
+        return min(2 * self.hop_ns, usb)
 
     def stop(self) -> None:
         self._stop.set()
@@ -89,7 +89,7 @@ class PtyBus:
 
 def measure_hop_ns(samples: int = 21) -> int:
     """One pty hop as this machine performs it: a byte written on one side until a thread waiting on
-    the other side has it (median over ``samples``)."""
+    the other side has it (the lower quartile over ``samples``: a busy moment only makes hops slower)."""
     import statistics
     master, slave = os.openpty()
     try:
@@ -111,7 +111,7 @@ def measure_hop_ns(samples: int = 21) -> int:
             while len(times) <= i and t.is_alive():
                 time.sleep(0.0005)
         t.join(timeout=2)
-        return int(statistics.median(times)) if times else 0
+        return int(statistics.quantiles(times, n=4)[0]) if len(times) >= 4 else 0
     finally:
         os.close(master)
         os.close(slave)

@@ -10,9 +10,11 @@ model is due; it forwards client bytes into the simulated router and delivers it
 
 from __future__ import annotations
 
+import errno
 import os
 import select
 import socket
+import stat
 import threading
 
 from .bridge import SimRouter
@@ -21,12 +23,10 @@ from .bridge import SimRouter
 class UnixRouter:
     def __init__(self, router: SimRouter, path: str):
         self.router, self.path = router, path
-        try:
-            os.unlink(path)
-        except FileNotFoundError:
-            pass
+        _remove_stale_socket(path)
         self.listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self.listener.bind(path)
+        self._inode = os.stat(path).st_ino
         self.listener.listen(4)
         self.listener.setblocking(False)
         self.conns: dict[socket.socket, object] = {}   # client socket -> SimRouterSocket
@@ -39,12 +39,14 @@ class UnixRouter:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2)
+        if self._thread.is_alive():
+            self._thread.join(timeout=2)
         for real in list(self.conns):
             self._drop(real)
         self.listener.close()
         try:
-            os.unlink(self.path)
+            if os.stat(self.path).st_ino == self._inode:  # still the socket this server made
+                os.unlink(self.path)
         except OSError:
             pass
 
@@ -112,3 +114,25 @@ class UnixRouter:
                     self.conns[r].sendall(data)
                 except OSError:
                     self._drop(r)
+
+
+def _remove_stale_socket(path: str) -> None:
+    """A socket file nobody serves any more is removed; anything else at ``path`` (a file, a live
+    socket: arduino-router's own on a board) is an error, never deleted."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(st.st_mode):
+        raise OSError(errno.EEXIST, f"{path} exists and is not a socket")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.connect(path)
+    except ConnectionRefusedError:
+        os.unlink(path)   # stale: left by a server that is gone
+        return
+    except OSError:
+        return            # bind will say what is wrong
+    finally:
+        probe.close()
+    raise OSError(errno.EADDRINUSE, f"{path} is served by another process")
