@@ -29,7 +29,7 @@ LISTEN_S = 4.0
 def _start(tmp_path):
     env = {**os.environ, "PYTHONPATH": REPO + os.pathsep + os.environ.get("PYTHONPATH", "")}
     proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--live", "--live-port", "0",
-                             "--duration", "14", "--vx", "0.2", "--no-teleop", "--no-log", "--quiet"],
+                             "--duration", "14", "--vx", "0.2", "--no-teleop", "--log-dir", str(tmp_path / "logs"), "--quiet"],
                             cwd=str(tmp_path), env=env, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     lines = []
     deadline = time.monotonic() + 30
@@ -38,9 +38,9 @@ def _start(tmp_path):
         if not line:
             break
         lines.append(line)
-        m = re.search(r"live view: ws://127\.0\.0\.1:(\d+)", line)
+        m = re.search(r"live view: ws://127\.0\.0\.1:(\d+).*process (\d+)", line)
         if m:
-            return proc, int(m.group(1)), lines
+            return proc, int(m.group(1)), int(m.group(2)), lines
     proc.kill()
     pytest.fail("no live view line:\n" + "".join(lines))
 
@@ -57,13 +57,26 @@ async def _session(port):
         return c, warm, got
 
 
-def test_run_sim_live_serves_every_channel_at_its_rate_with_valid_schemas(tmp_path):
-    proc, port, lines = _start(tmp_path)
+def test_run_sim_live_serves_every_channel_at_its_rate_with_valid_schemas_and_outlives_its_live_process(tmp_path):
+    """The daemon as a user runs it (with its MCAP recorder: the two share each tick's packed blob). After
+    the client's session the live process is SIGKILLed: the robot walks on to the end of the run, and
+    the daemon says so in one line."""
+    import signal
+    proc, port, child, lines = _start(tmp_path)
     try:
         client, warm, got = asyncio.run(_session(port))
+        os.kill(child, signal.SIGKILL)
+        killed_at = time.monotonic()
     finally:
         out, err = proc.communicate(timeout=60)
+    err = "".join(lines) + err
     assert proc.returncode == 0, err[-2000:]
+    assert time.monotonic() - killed_at > 1.0  # the run went on after the kill (14 s in all)
+    assert "RUNNING -> SHUTDOWN: stop requested" in err and "final state SHUTDOWN after" in out, err[-2000:]
+    assert not re.search(r"RUNNING -> (FAULT|ESTOP)", err)
+    died = [ln for ln in err.splitlines() if "live view process" in ln]
+    assert len(died) == 1 and died[0].startswith("ERROR") and f"process {child} failed" in died[0], err[-2000:]
+    assert os.listdir(tmp_path / "logs")  # the recorder wrote its log beside it
     counts = {}
     for ch, log_time, payload in warm + got:
         assert ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema"
@@ -91,24 +104,132 @@ def test_run_sim_live_serves_every_channel_at_its_rate_with_valid_schemas(tmp_pa
     assert any(ch["topic"] == "/log" for ch, _, _ in warm + got)
 
 
-def test_on_tick_only_queues_and_nothing_is_encoded_without_a_subscriber():
+def _session_info():
     from spiderbot_rt.control.record import SessionInfo
+    from spiderbot_rt.robot import geometry as g
+    return SessionInfo(robot="spiderbot", joint_names=g.JOINT_NAMES, rate_hz=50.0, observation_terms={},
+                       policy_metadata={}, policy_file="", policy_sha256="", simulated=True, software_version="")
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")  # a zombie has exited
+    except OSError:
+        return True
+
+
+def test_live_process_gets_only_what_it_can_use_serves_extras_and_its_death_never_reaches_the_loop(caplog):
+    """In process: real records into a real LiveServer, its real child, a real client. Without a
+    subscriber only transitions cross the pipe; with one, every due tick does (with an extra source's
+    value, encoded in the child); a SIGKILLed child is one error line, later records are dropped and
+    counted, and on_tick never raises."""
+    import functools
+    import signal
+    import threading
+    import types
+    from spiderbot_rt.control.record import TransitionRecord
     from spiderbot_rt.live.server import LiveServer
+    from spiderbot_rt.logs import encoding, schemas
     from spiderbot_rt.robot import geometry as g
     from test_foxglove_log import _record
-    session = SessionInfo(robot="spiderbot", joint_names=g.JOINT_NAMES, rate_hz=50.0, observation_terms={},
-                          policy_metadata={}, policy_file="", policy_sha256="", simulated=True, software_version="")
-    live = LiveServer("127.0.0.1", 0, queue_size=8)
+    live = LiveServer("127.0.0.1", 0)
+    contacts = functools.partial(encoding.contact_markers, foot_names=("FL", "FR"))
+    live.extra_source(schemas.CONTACTS_TOPIC, schemas.SCENE_UPDATE, lambda r: types.SimpleNamespace(
+        foot_contact=(r.tick % 2 == 0, True)), contacts)
     live.listen()
+    ticks = iter(range(10**6))
+
+    def feed(n, transitions=()):
+        for _ in range(n):
+            live.on_tick(_record(next(ticks), time.time_ns(), g.JOINT_NAMES, transitions=transitions))
+            time.sleep(0.02)
+
     try:
-        live.on_start(session)
-        live._stop.set()
-        live._thread.join()  # publish by hand below
-        records = [_record(i, 10**9 + i, g.JOINT_NAMES) for i in range(20)]
-        for r in records:
-            live.on_tick(r)
-        assert len(live.queue) == 8 and live.queue[-1] is records[-1]  # bounded, newest kept, by reference
-        live._publish_pending()
-        assert live.received == 8 and set(live.published) <= {"/robot_description"}
+        live.on_start(_session_info())
+        feed(30)
+        assert live.sent == 0 and not live.subscribed  # nobody watches: nothing but transitions is sent
+        feed(1, transitions=[TransitionRecord(30, 0, "STANDUP", "RUNNING", "stood up")])
+        assert live.sent == 1
+
+        async def watch():
+            async with WsClient(f"ws://127.0.0.1:{live.port}") as c:
+                await c.wait_for_channels(["/joint_states", "/sim/contacts"])
+                await c.subscribe(["/joint_states", "/sim/contacts"])
+                feeder = threading.Thread(target=feed, args=(100,))
+                feeder.start()
+                got = await c.messages(2.5)
+                feeder.join()
+                return got
+        got = asyncio.run(watch())
+        assert live.subscribed and live.dropped == 0 and live.sent > 25
+        topics = [ch["topic"] for ch, _, _ in got]
+        assert topics.count("/joint_states") >= 20 and topics.count("/sim/contacts") >= 10, topics
+        for ch, _, payload in got:
+            validate(json.loads(payload), json.loads(ch["schema"]))
+        spheres = [json.loads(p) for ch, _, p in got if ch["topic"] == "/sim/contacts"][-1]["entities"]
+        assert [e["id"] for e in spheres] == ["contact/FL", "contact/FR"]
+
+        caplog.clear()
+        os.kill(live.pid, signal.SIGKILL)
+        deadline = time.monotonic() + 5
+        while not _gone(live.pid) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        sent = live.sent
+        feed(40)  # the loop goes on: no exception, nothing more sent, the due ticks counted as dropped
+        assert live.sent == sent and live.dropped >= 10
+        errors = [r for r in caplog.records if r.levelname == "ERROR" and r.name == "spiderbot.live"]
+        assert len(errors) == 1 and "live view process" in errors[0].getMessage(), caplog.text
     finally:
         live.close()
+
+
+def test_busy_port_is_one_clear_error_before_the_robot_starts(tmp_path):
+    import socket
+    from spiderbot_rt.live.server import LiveError, LiveServer
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(LiveError, match=f"127.0.0.1:{port}.*in use") as e:
+            LiveServer("127.0.0.1", port).listen()
+        assert "\n" not in str(e.value)
+        env = {**os.environ, "PYTHONPATH": REPO + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        r = subprocess.run([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--live", "--live-port",
+                            str(port), "--no-teleop", "--no-log", "--duration", "5"], cwd=str(tmp_path), env=env,
+                           capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"live server on 127.0.0.1:{port}" in lines[0], r.stderr
+
+
+def test_live_process_exits_when_the_daemon_dies():
+    script = ("import sys, time\nfrom spiderbot_rt.live.server import LiveServer\n"
+              "live = LiveServer('127.0.0.1', 0)\nlive.listen()\nprint(live.pid, flush=True)\ntime.sleep(60)\n")
+    env = {**os.environ, "PYTHONPATH": REPO + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    daemon = subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        pid = int(daemon.stdout.readline())
+        assert not _gone(pid)
+        daemon.kill()  # SIGKILL: no close(), no atexit; only the pipe's end tells the child
+        daemon.wait()
+        deadline = time.monotonic() + 5
+        while not _gone(pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(pid), "the live process outlived the daemon"
+    finally:
+        daemon.kill()
+
+
+def test_a_tick_is_packed_once_for_the_recorder_and_the_live_view():
+    from spiderbot_rt.logs import tickpack
+    from spiderbot_rt.robot import geometry as g
+    from test_foxglove_log import _record
+    r = _record(7, 10**9, g.JOINT_NAMES)
+    first = tickpack.packed((5, r))           # the recorder (first among the observers)
+    assert first == tickpack.pack((5, r))     # exactly its blob as before
+    assert tickpack.packed((0, r), any_time=True) is first   # the live view: the same bytes, not packed again
+    again = tickpack.packed((6, r))           # another time stamp: packed anew, never a stale stamp
+    assert again is not first and tickpack.unpack(again[0])[0] == 6
+    other = _record(8, 10**9, g.JOINT_NAMES)
+    assert tickpack.unpack(tickpack.packed((0, other), any_time=True)[0])[1].tick == 8

@@ -1,14 +1,16 @@
 """``spiderbot-rt bench live``: what the live view costs the control loop, in one run. The simulated robot
-walks at 50 Hz in real time with the live server up and a WebSocket client (a separate process, as a
-viewer on another machine would be) subscribed to every channel; the run alternates blocks with the
-records handed to the server ("on") and not ("off": the server idles, nothing is encoded or sent), so
-both sides see the same machine load. Per side: the loop's lateness, the loop thread's CPU per tick,
-and the whole process's CPU per tick (loop + publisher thread + the SDK's threads), the simulator's CPU
-subtracted from both.
+walks at 50 Hz in real time with the live server up (its own process, ``live.child``) and a WebSocket
+client (a separate process, as a viewer on another machine would be) subscribed to every channel; the run
+alternates blocks with the records handed to the server ("on") and not ("off": the live process idles,
+nothing is packed, sent or encoded), so both sides see the same machine load. Per side: the loop's
+lateness, the loop thread's CPU per tick, the daemon process's CPU per tick (the simulator's CPU
+subtracted), and the live process's own CPU per tick (encoding, the SDK's threads, the sockets: off the
+loop's interpreter, but still CPU on the board), and what the client received per channel.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -25,29 +27,41 @@ from ..sim.world import SimWorld
 from ..timebase import RealClock, reduce_timer_slack
 from .common import BenchError, SimCpuMeter, machine, pct
 
-# a viewer: subscribes to every channel and counts what arrives, until the server goes away
+# a viewer: subscribes to every channel and counts what arrives per topic, until the server goes away
 CLIENT = r"""
-import asyncio, json, sys, websockets
+import asyncio, collections, json, sys, websockets
 async def main(port):
-    n = 0
+    n = collections.Counter()
     async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None,
                                   subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"]) as ws:
         chans = {}
-        while len(chans) < 9:
+        while "/robot_description" not in {c["topic"] for c in chans.values()} or len(chans) < 10:
             m = await ws.recv()
             if isinstance(m, str) and json.loads(m)["op"] == "advertise":
                 chans.update({c["id"]: c for c in json.loads(m)["channels"]})
         subs = [{"id": i + 1, "channelId": c} for i, c in enumerate(chans)]
+        topic = {i + 1: chans[c]["topic"] for i, c in enumerate(chans)}
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
         print("subscribed", flush=True)
         try:
             async for m in ws:
-                n += isinstance(m, bytes)
+                if isinstance(m, bytes) and m[0] == 1:
+                    n[topic.get(int.from_bytes(m[1:5], "little"), "?")] += 1
         except websockets.ConnectionClosed:
             pass
-    print(n, flush=True)
+    print(json.dumps(n), flush=True)
 asyncio.run(main(int(sys.argv[1])))
 """
+
+
+def _cpu_ns(pid: int) -> int:
+    """A process's user + system CPU (ns) from /proc (clock ticks: 10 ms resolution at 100 Hz)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0
 
 
 class _Gate:
@@ -83,7 +97,7 @@ def run(config, seconds: float = 40.0, blocks: int = 8) -> dict:
                      daemon=True).start()
     rate = config.control.rate_hz
     block_ticks = max(10, int(seconds / blocks * rate))
-    marks = []   # (tick, on, thread cpu, process cpu, sim cpu)
+    marks = []   # (tick, on, thread cpu, process cpu, sim cpu, live process cpu, client cpu)
     state = {"t0": None}
 
     def on_tick(record):
@@ -92,13 +106,16 @@ def run(config, seconds: float = 40.0, blocks: int = 8) -> dict:
             rt.loop.request_stop()
         if record.state != "RUNNING" or not subscribed.is_set():
             return
+        if state["t0"] is None and not live.subscribed:
+            live.on_tick(record)  # polls the live process until it says the client is subscribed
+            return
         done = record.tick + 1  # ticks finished so far
         if state["t0"] is None:
             state["t0"] = done
         k, phase = divmod(done - state["t0"], block_ticks)
         if phase == 0 and k <= blocks:
             marks.append((done, gate.on, time.thread_time_ns(), time.process_time_ns(), meter.ns,
-                          live.publisher_cpu_ns))
+                          _cpu_ns(live.pid), _cpu_ns(client.pid)))
             gate.on = k % 2 == 0  # on, off, on, off ... after the first mark
             if k == blocks:
                 gate.on = False
@@ -112,30 +129,32 @@ def run(config, seconds: float = 40.0, blocks: int = 8) -> dict:
     if not subscribed.is_set():
         client.kill()
         raise BenchError("bench live: the WebSocket client did not subscribe")
-    received = int(client.communicate(timeout=10)[0].strip() or 0)
-    publisher_ms = live.publisher_cpu_ns / 1e6
+    received = json.loads(client.communicate(timeout=10)[0].strip().splitlines()[-1] or "{}")
     late = np.array(rt.loop.stats.lateness_ns) / 1e6
     work = np.array(rt.loop.stats.work_ns) / 1e6
-    sides = {on: {"late": [], "work": [], "thread_ns": 0, "process_ns": 0, "publisher_ns": 0, "ticks": 0}
+    sides = {on: {"late": [], "work": [], "thread_ns": 0, "process_ns": 0, "child_ns": 0, "client_ns": 0, "ticks": 0}
              for on in (True, False)}
-    for (t_a, _, th_a, pr_a, sim_a, pub_a), (t_b, on, th_b, pr_b, sim_b, pub_b) in zip(marks, marks[1:]):
+    for (t_a, _, th_a, pr_a, sim_a, ch_a, cl_a), (t_b, on, th_b, pr_b, sim_b, ch_b, cl_b) in zip(marks, marks[1:]):
         side = sides[on]
         # stats entry i is tick i; a mark at T comes after tick T-1 finished
         side["late"] += list(late[t_a:t_b])
         side["work"] += list(work[t_a:t_b])
         side["thread_ns"] += (th_b - th_a) - (sim_b - sim_a)
         side["process_ns"] += (pr_b - pr_a) - (sim_b - sim_a)
-        side["publisher_ns"] += pub_b - pub_a
+        side["child_ns"] += ch_b - ch_a
+        side["client_ns"] += cl_b - cl_a
         side["ticks"] += t_b - t_a
-    out = {"machine": machine(), "blocks": len(marks) - 1, "block_s": block_ticks / rate,
-           "client_messages": received, "published": dict(live.published), "publisher_thread_cpu_ms": publisher_ms}
+    out = {"machine": machine(), "load_average": os.getloadavg(), "blocks": len(marks) - 1,
+           "block_s": block_ticks / rate, "client_received": received, "published": dict(live.published),
+           "sent": live.sent, "dropped": live.dropped, "live_process_cpu_ms_total": live.child_cpu_ns / 1e6}
     for on, name in ((False, "off"), (True, "on")):
         s = sides[on]
         n = max(1, s["ticks"])
         out[name] = {"ticks": s["ticks"], "lateness_ms_p50": pct(s["late"], 50), "lateness_ms_p99": pct(s["late"], 99),
                      "work_ms_p50": pct(s["work"], 50), "loop_thread_cpu_us_per_tick": s["thread_ns"] / n / 1e3,
                      "process_cpu_us_per_tick": s["process_ns"] / n / 1e3,
-                     "publisher_thread_cpu_us_per_tick": s["publisher_ns"] / n / 1e3}
+                     "live_process_cpu_us_per_tick": s["child_ns"] / n / 1e3,
+                     "client_cpu_us_per_tick": s["client_ns"] / n / 1e3}
     if len(marks) < blocks + 1:
         raise BenchError(f"bench live: the run left RUNNING before the blocks were done "
                            f"(final state {rt.loop.state.value}; faults: {rt.loop.summary().get('faults')})")
@@ -145,17 +164,21 @@ def run(config, seconds: float = 40.0, blocks: int = 8) -> dict:
 
 
 def report(r: dict) -> str:
-    lines = [f"bench live on {r['machine']}",
+    la = r["load_average"]
+    lines = [f"bench live on {r['machine']}, load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f} at the end",
              f"  {r['blocks']} alternating blocks of {r['block_s']:.0f} s at 50 Hz, real time; a client subscribed to "
-             f"every channel received {r['client_messages']} messages"]
+             f"every channel received: " + ", ".join(f"{t} {n}" for t, n in sorted(r["client_received"].items())),
+             f"  records sent to the live process {r['sent']}, dropped {r['dropped']}"]
     for name in ("off", "on"):
         s = r[name]
         lines.append(f"  live {name:3s}: lateness p50 {s['lateness_ms_p50']:.3f} ms, p99 {s['lateness_ms_p99']:.3f} ms; "
                      f"tick work p50 {s['work_ms_p50']:.3f} ms; CPU per tick: loop thread "
-                     f"{s['loop_thread_cpu_us_per_tick']:.0f} us, process {s['process_cpu_us_per_tick']:.0f} us "
-                     f"({s['ticks']} ticks)")
-    lines.append(f"  process CPU per tick with the live view: {r['process_cpu_increase_pct']:+.1f} % "
-                 f"(simulator CPU subtracted); the publisher thread (encoding, hand-off to the SDK) "
-                 f"{r['on']['publisher_thread_cpu_us_per_tick']:.0f} us per tick on, "
-                 f"{r['off']['publisher_thread_cpu_us_per_tick']:.0f} off")
+                     f"{s['loop_thread_cpu_us_per_tick']:.0f} us, daemon process {s['process_cpu_us_per_tick']:.0f} us, "
+                     f"live process {s['live_process_cpu_us_per_tick']:.0f} us ({s['ticks']} ticks)")
+    lines.append(f"  daemon process CPU per tick with the live view: {r['process_cpu_increase_pct']:+.1f} % "
+                 f"(simulator CPU subtracted); the live process (encoding, the SDK's server) adds "
+                 f"{r['on']['live_process_cpu_us_per_tick']:.0f} us per tick on the board "
+                 f"({r['off']['live_process_cpu_us_per_tick']:.0f} while idle); the client (a viewer's stand-in: on "
+                 f"another machine in use) {r['on']['client_cpu_us_per_tick']:.0f} us per tick on, "
+                 f"{r['off']['client_cpu_us_per_tick']:.0f} off")
     return "\n".join(lines)

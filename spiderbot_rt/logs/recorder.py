@@ -163,7 +163,7 @@ class Recorder:
             if p.put_count - p.acked >= self.queue_size:
                 self.dropped += 1
                 return
-        blob, fast = tickpack.pack(item)
+        blob, fast = tickpack.packed(item)  # a live view among the observers reuses it
         if not fast:
             self.pickled += 1
         try:

@@ -1,4 +1,5 @@
-"""A tick record as one compact bytes blob, for the MCAP writer process (``logs.writer_process``).
+"""A tick record as one compact bytes blob, for the MCAP writer process (``logs.writer_process``) and the
+live view's process (``live.child``).
 
 ``pack(item)`` runs on the control loop's thread: it reads the record's fields into a tuple of plain
 values (arrays as ``dtype, shape, tobytes()``) and ``marshal``s it, C-fast and exact (ints stay ints,
@@ -133,6 +134,26 @@ def pack(item) -> tuple[bytes, bool]:
                                           for x in item)), True
     except (_Unknown, ValueError):
         return PICKLED + pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL), False
+
+
+_last = (None, 0, (b"", True))   # (record, t, pack's result): the last TickRecord item packed
+
+
+def packed(item, *, any_time: bool = False) -> tuple[bytes, bool]:
+    """``pack(item)``, remembered for the last ``(t, TickRecord)`` item, so that two observers handing
+    the same record to their processes (the recorder's writer, the live view) pack it once. A hit needs
+    the same record object (held here, so its id is not reused) and, unless ``any_time`` (a reader that
+    takes its time from the record), the same ``t``: the recorder's blobs are exactly what ``pack``
+    gives."""
+    global _last
+    if len(item) == 2 and type(item[1]) is TickRecord:
+        record, t, result = _last
+        if record is item[1] and (any_time or t == item[0]):
+            return result
+        result = pack(item)
+        _last = (item[1], item[0], result)
+        return result
+    return pack(item)
 
 
 def _rebuild(v):
