@@ -185,6 +185,11 @@ def main(argv) -> int:
     opts = json.loads(argv[1])
     from ..logs.writer_process import placement
     placement(opts.get("cpus", ""), int(opts.get("nice", 0)))
+    if opts.get("idle"):
+        try:  # SCHED_IDLE: any other task that wakes takes the CPU from it at once (see server.LIVE_IDLE)
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (OSError, AttributeError):
+            pass  # refused (a sandbox): the nice value stands
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     import logging

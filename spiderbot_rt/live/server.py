@@ -3,7 +3,7 @@ Foxglove app connects to ``ws://robot:8765`` and shows the robot moving.
 
 A ``TickObserver`` whose server runs in its own process (``live.child``), the way the MCAP writer does:
 the SDK's threads, the channels, the subscriptions and all the encoding stay off the control loop's
-interpreter (no GIL shared with it), at a lower priority (nice ``LIVE_NICE``, SCHED_OTHER) and, where the
+interpreter (no GIL shared with it), at the lowest priority (SCHED_IDLE, ``LIVE_IDLE``) and, where the
 daemon leaves CPUs free, off its cores. ``listen()`` starts the process and waits until it has bound the
 port (before the robot starts, so a busy port is one clear ``LiveError``).
 
@@ -59,8 +59,14 @@ DEFAULT_RATES = {
 # the debugging channels are in every log; live only when asked for (LiveServer(rates={...}))
 OPTIONAL_RATES = {"/targets": 10.0, "/joint_raw": 5.0, "/policy": 5.0}
 ROBOT_DESCRIPTION_EVERY_S = wire.ROBOT_DESCRIPTION_EVERY_S
-LIVE_NICE = 15        # below the MCAP writer's 10: a log is kept, a view is only watched
-POLL_EVERY_TICKS = 10  # the child's status (anyone subscribed?) is read this often (0.2 s at 50 Hz)
+# The live process runs SCHED_IDLE (where allowed; else nice LIVE_NICE): a log is kept, a view is only
+# watched. Under the kernel's EEVDF scheduler a merely niced task that holds a CPU may finish its slice
+# (about a millisecond) before a waking control loop gets that CPU; an idle-policy task is preempted by
+# any other task at once. On a saturated board the view starves instead: its pipe fills, records are
+# dropped (counted), the loop is untouched.
+LIVE_NICE = 15
+LIVE_IDLE = True
+POLL_EVERY_TICKS = 25  # the child's status (anyone subscribed?) is read this often (0.5 s at 50 Hz)
 START_TIMEOUT_S = 30.0
 
 
@@ -122,7 +128,7 @@ class LiveServer:
             return
         from ..logs.recorder import writer_cpus
         cpus = writer_cpus() if self.cpus is None else self.cpus
-        opts = {"host": self.host, "port": self.port, "name": self.name, "nice": LIVE_NICE,
+        opts = {"host": self.host, "port": self.port, "name": self.name, "nice": LIVE_NICE, "idle": LIVE_IDLE,
                 "cpus": ",".join(str(c) for c in cpus)}
         try:  # the child places itself after exec: a preexec_fn is not safe in a process with threads
             proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.live.child", json.dumps(opts)],
