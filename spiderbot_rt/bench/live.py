@@ -60,6 +60,21 @@ asyncio.run(main(int(sys.argv[1])))
 """
 
 
+def _threads_cpu_ns() -> dict:
+    """This process's CPU per thread name (ns, from /proc: 10 ms resolution), summed over same-named threads."""
+    out: dict = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[name] = out.get(name, 0) + (int(fields[11]) + int(fields[12])) * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+    return out
+
+
 def _cpu_ns(pid: int) -> int:
     """A process's user + system CPU (ns) from /proc (clock ticks: 10 ms resolution at 100 Hz)."""
     try:
@@ -115,7 +130,8 @@ def run(config, seconds: float = 40.0, blocks: int = 8, feed: bool = True, recor
                      daemon=True).start()
     rate = config.control.rate_hz
     block_ticks = max(10, int(seconds / blocks * rate))
-    marks = []   # (tick, on, thread cpu, process cpu, sim cpu, live process cpu, client cpu, live on_tick cpu)
+    marks = []   # (tick, on, thread cpu, process cpu, sim cpu, live process cpu, client cpu, live on_tick cpu,
+    #              per-thread cpu)
     state = {"t0": None}
 
     def on_tick(record):
@@ -133,7 +149,7 @@ def run(config, seconds: float = 40.0, blocks: int = 8, feed: bool = True, recor
         k, phase = divmod(done - state["t0"], block_ticks)
         if phase == 0 and k <= blocks + 1:
             marks.append((done, gate.on, time.thread_time_ns(), time.process_time_ns(), meter.ns,
-                          _cpu_ns(live.pid), _cpu_ns(client.pid), gate.ns))
+                          _cpu_ns(live.pid), _cpu_ns(client.pid), gate.ns, _threads_cpu_ns()))
             # block k starts: 0 warms up (fed, not counted: the walk and the viewer settle), then on, off,
             # off, on, ... (ABBA: a drift of the machine's load over the run falls on both sides alike)
             gate.on = k == 0 or (k - 1) % 4 in (0, 3)
@@ -155,9 +171,9 @@ def run(config, seconds: float = 40.0, blocks: int = 8, feed: bool = True, recor
     late = np.array(rt.loop.stats.lateness_ns) / 1e6
     work = np.array(rt.loop.stats.work_ns) / 1e6
     sides = {on: {"late": [], "work": [], "thread_ns": 0, "process_ns": 0, "child_ns": 0, "client_ns": 0, "gate_ns": 0,
-                  "ticks": 0}
+                  "threads_ns": {}, "ticks": 0}
              for on in (True, False)}
-    for (t_a, _, th_a, pr_a, sim_a, ch_a, cl_a, g_a), (t_b, on, th_b, pr_b, sim_b, ch_b, cl_b, g_b) in \
+    for (t_a, _, th_a, pr_a, sim_a, ch_a, cl_a, g_a, thr_a), (t_b, on, th_b, pr_b, sim_b, ch_b, cl_b, g_b, thr_b) in \
             zip(marks[1:], marks[2:]):  # marks[0] -> marks[1]: the warm-up
         side = sides[on]
         # stats entry i is tick i; a mark at T comes after tick T-1 finished
@@ -168,6 +184,8 @@ def run(config, seconds: float = 40.0, blocks: int = 8, feed: bool = True, recor
         side["child_ns"] += ch_b - ch_a
         side["client_ns"] += cl_b - cl_a
         side["gate_ns"] += g_b - g_a
+        for name, ns in thr_b.items():
+            side["threads_ns"][name] = side["threads_ns"].get(name, 0) + ns - thr_a.get(name, 0)
         side["ticks"] += t_b - t_a
     out = {"machine": machine(), "load_average": os.getloadavg(), "blocks": max(0, len(marks) - 2),
            "block_s": block_ticks / rate, "client_received": received, "published": dict(live.published),
@@ -180,7 +198,9 @@ def run(config, seconds: float = 40.0, blocks: int = 8, feed: bool = True, recor
                      "process_cpu_us_per_tick": s["process_ns"] / n / 1e3,
                      "live_process_cpu_us_per_tick": s["child_ns"] / n / 1e3,
                      "client_cpu_us_per_tick": s["client_ns"] / n / 1e3,
-                     "live_on_tick_cpu_us_per_tick": s["gate_ns"] / n / 1e3}
+                     "live_on_tick_cpu_us_per_tick": s["gate_ns"] / n / 1e3,
+                     # per thread name, simulator included (not subtracted): where a difference lives
+                     "threads_cpu_us_per_tick": {k: v / n / 1e3 for k, v in sorted(s["threads_ns"].items())}}
     if len(marks) < blocks + 2:
         raise BenchError(f"bench live: the run left RUNNING before the blocks were done "
                            f"(final state {rt.loop.state.value}; faults: {rt.loop.summary().get('faults')})")
