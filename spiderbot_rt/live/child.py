@@ -149,6 +149,7 @@ def serve(child: LiveChild, fd: int = 0) -> None:
     buf = bytearray()
     size, unpack = FRAME.size, FRAME.unpack_from
     was_subscribed, status_at = None, 0.0
+    failures = 0
     while True:
         try:
             chunk = os.read(fd, 1 << 20)
@@ -166,8 +167,10 @@ def serve(child: LiveChild, fd: int = 0) -> None:
                     break
                 try:
                     child.handle(kind, bytes(buf[pos + size:end]))
-                except Exception:  # one bad record must not end the view; said each time
-                    log.exception("live view: a record could not be served")
+                except Exception:  # one bad record must not end the view; said once per 100
+                    failures += 1
+                    if failures % 100 == 1:
+                        log.exception("live view: a record could not be served (%d so far)", failures)
                 pos = end
             del buf[:pos]
             if len(chunk) == 1 << 20:

@@ -175,7 +175,7 @@ class LiveServer:
 
     # -- observer side (the loop's thread: decide, pack, write; never wait) ---------------------------
     def on_start(self, session) -> None:
-        if self._proc is None:
+        if self.pid is None:  # not started by the daemon (a failed one stays failed)
             self.listen()
         if self.model is None:
             from ..robot.model import model_for
@@ -329,14 +329,15 @@ class LiveServer:
         if self.dropped:
             log.warning("live view: %d records dropped", self.dropped)
 
-    def _end(self, proc) -> None:
-        try:
-            while self._logs:
-                line = marshal.dumps(self._logs.popleft())
-                self._pending += wire.FRAME.pack(wire.LOG, len(line)) + line
-            os.set_blocking(self._fd, True)
-            if self._pending:
-                proc.stdin.write(bytes(self._pending))
+    def _end(self, proc, timeout_s: float = 5.0) -> None:
+        while self._logs:
+            line = marshal.dumps(self._logs.popleft())
+            self._pending += wire.FRAME.pack(wire.LOG, len(line)) + line
+        deadline = time.monotonic() + timeout_s
+        try:  # what is left, for as long as a live child takes it (a hung one does not hold the daemon)
+            while self._pending and time.monotonic() < deadline:
+                if select.select([], [self._fd], [], max(0.0, deadline - time.monotonic()))[1]:
+                    del self._pending[:os.write(self._fd, self._pending)]
             proc.stdin.close()
         except (OSError, ValueError):
             pass  # a dead child: nothing more to say to it
