@@ -233,3 +233,34 @@ def test_a_tick_is_packed_once_for_the_recorder_and_the_live_view():
     assert again is not first and tickpack.unpack(again[0])[0] == 6
     other = _record(8, 10**9, g.JOINT_NAMES)
     assert tickpack.unpack(tickpack.packed((0, other), any_time=True)[0])[1].tick == 8
+
+
+def test_a_stalled_live_process_costs_the_loop_drops_never_a_wait():
+    """SIGSTOP the live process (as a starved or hung one): the pipe and the pending buffer fill, later
+    records are dropped and counted, on_tick stays fast; after SIGCONT it is served again and closes."""
+    import signal
+    from spiderbot_rt.live.server import LiveServer
+    from spiderbot_rt.robot import geometry as g
+    from test_foxglove_log import _record
+    live = LiveServer("127.0.0.1", 0, max_pending_bytes=16 * 1024)
+    live.listen()
+    try:
+        live.on_start(_session_info())
+        time.sleep(0.3)
+        live._poll()  # its first status lines (nobody subscribed) are read now, before it stops
+        os.kill(live.pid, signal.SIGSTOP)
+        live.subscribed = True  # as if a viewer had subscribed just before the stall
+        records = [_record(i * 3, time.time_ns(), g.JOINT_NAMES) for i in range(1500)]  # each one due
+        slowest = 0.0
+        for r in records:
+            t = time.perf_counter()
+            live.on_tick(r)
+            slowest = max(slowest, time.perf_counter() - t)
+        assert live.dropped > 0 and live.sent + live.dropped == len(records), (live.sent, live.dropped)
+        assert slowest < 0.05, f"on_tick took {slowest * 1e3:.1f} ms"  # never waits on the pipe
+        assert live.error is None  # stalled is not dead
+        os.kill(live.pid, signal.SIGCONT)
+    finally:
+        os.kill(live.pid, signal.SIGCONT)
+        live.close()
+    assert live.child_status.get("final") and live.child_status["received"] == live.sent
