@@ -75,6 +75,12 @@ class LiveError(SpiderbotError):
 
 
 class LiveServer:
+    """The live view, as a TickObserver. ``listen()`` (before the robot starts) starts the live process and
+    binds ``host:port`` (``port`` is the bound one afterwards; 0 picks a free one); ``rates`` overrides
+    ``DEFAULT_RATES`` (Hz, None: every event, 0: off); ``cpus``: the live process's CPUs (default: those
+    outside the daemon's current affinity). Counters for the caller: ``sent``, ``dropped``, ``pickled``,
+    ``error``, ``published`` and ``child_cpu_ns`` (the live process's, as it last reported)."""
+
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, rates: dict | None = None,
                  model=None, name: str = "spiderbot", cpus: tuple[int, ...] | None = None,
                  max_pending_bytes: int = 1 << 20):
