@@ -57,7 +57,9 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         recorder = Recorder(config, log_dir or config.resolve(config.logging.dir))
     if live is not None:  # (host, port): the Foxglove WebSocket live view, bound before the robot starts
         from .live.server import LiveServer
-        live = LiveServer(*live)
+        from .logs.recorder import writer_cpus
+        # the view's process off the CPUs the loop will pin itself to, like the log writer
+        live = LiveServer(*live, cpus=writer_cpus(config.control.cpu_affinity))
         live.listen()
     rt = None
     crashed = False
