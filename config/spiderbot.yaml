@@ -76,6 +76,7 @@ control:
   realtime_priority: 0    # the systemd unit sets SCHED_FIFO; set > 0 to request it from the daemon
   cpu_affinity: []
   lock_memory: true
+  cpu_wakeup_latency_us: 0   # PM QoS while running: idle CPUs stay out of deep idle (null: no request)
 
 teleop:
   enabled: true

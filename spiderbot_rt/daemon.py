@@ -73,7 +73,8 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         if recorder:
             recorder.start(rt)
         for w in setup_realtime(config.control.realtime_priority, config.control.cpu_affinity,
-                                config.control.lock_memory and not sim):
+                                config.control.lock_memory and not sim,
+                                None if sim else config.control.cpu_wakeup_latency_us):
             log.warning("%s", w)
         install_signal_handlers(rt.loop)
         rt.loop.run(duration)

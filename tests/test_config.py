@@ -78,3 +78,35 @@ def test_yaml_syntax_and_missing_file():
         load_config("/nonexistent/robot.yaml")
     assert "/nonexistent/robot.yaml: file:" in str(e.value)
     assert "missing required section 'joints'" in _error("buses:\n  left: {port: x}\n")
+
+
+def test_cpu_wakeup_latency_request_is_configurable(config):
+    assert config.control.cpu_wakeup_latency_us == 0       # the shipped robot asks for shallow idle
+    line = "cpu_wakeup_latency_us: 0"
+    assert line in _text()
+    assert load_config("robot.yaml", _text().replace(line, "cpu_wakeup_latency_us: null")
+                       ).control.cpu_wakeup_latency_us is None
+    assert load_config("robot.yaml", _text().replace(line, "cpu_wakeup_latency_us: 20")
+                       ).control.cpu_wakeup_latency_us == 20
+    assert "control.cpu_wakeup_latency_us: 0..1000000 us" in _error(_text().replace(line, "cpu_wakeup_latency_us: -5"))
+    assert "control.cpu_wakeup_latency_us: expected an integer" in _error(
+        _text().replace(line, "cpu_wakeup_latency_us: soon"))
+
+
+def test_the_wakeup_latency_request_is_held_open_and_a_refusal_is_one_warning(tmp_path):
+    """The kernel keeps a PM QoS request while its file descriptor is open: written once (a native
+    int32), kept for the process's life; a device this user may not open is a warning, not a failure."""
+    import os
+    import struct
+    from spiderbot_rt.control import loop
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    before = len(loop._latency_requests)
+    assert loop.request_cpu_wakeup_latency(0, str(dev)) is None
+    assert dev.read_bytes() == struct.pack("i", 0)
+    assert len(loop._latency_requests) == before + 1
+    fd = loop._latency_requests.pop()
+    os.fstat(fd)   # still open
+    os.close(fd)
+    warning = loop.request_cpu_wakeup_latency(0, str(tmp_path / "absent"))
+    assert warning.startswith("CPU wake-up latency request not made") and "udev rule" in warning

@@ -185,3 +185,18 @@ def test_torque_off_all_reaches_every_servo(config):
     r = CliRunner().invoke(main, ["servo", "torque", "off", "--all", "--yes", "--config", CONFIG])
     assert r.exit_code == 0, r.output
     assert "bus left: torque off" in r.output and "bus right: torque off" in r.output
+
+
+def test_doctor_reports_the_wakeup_latency_request(config, clock, world, monkeypatch):
+    import dataclasses
+    from spiderbot_rt.service import doctor
+    cfg = config.with_ports(world.port_urls())
+    row = lambda c: next(x for x in run_checks(c, clock=clock, imu_bus=world.imu, sim=True)  # noqa: E731
+                         if x.name == "cpu wake-up latency")
+    monkeypatch.setattr(doctor.os, "access", lambda p, mode: False)
+    monkeypatch.setattr(doctor.os.path, "exists", lambda p: True)
+    assert row(cfg).status == doctor.WARN and "udev rule" in row(cfg).detail
+    monkeypatch.setattr(doctor.os, "access", lambda p, mode: True)
+    assert row(cfg).status == doctor.PASS
+    off = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, cpu_wakeup_latency_us=None))
+    assert row(off).status == doctor.SKIP

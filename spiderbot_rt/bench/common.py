@@ -80,3 +80,17 @@ def sdk_bus_tick(sdk, ph, joints) -> None:
     pk = sdk.PacketHandler(1)
     for j in scs:
         pk.read4ByteTxRx(ph, j.id, 56)
+
+
+def wakeup_latency(config) -> str | None:
+    """The daemon's PM QoS request (``control.cpu_wakeup_latency_us``) for a benchmark that runs the loop
+    in its own process, so it measures what the daemon would; a refusal is printed, not fatal."""
+    us = config.control.cpu_wakeup_latency_us
+    if us is None:
+        return None
+    from ..control.loop import request_cpu_wakeup_latency
+    problem = request_cpu_wakeup_latency(us)
+    if problem:
+        import sys
+        print(f"note: {problem}", file=sys.stderr)
+    return problem

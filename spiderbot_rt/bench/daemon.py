@@ -135,7 +135,7 @@ def watch(pid: int, seconds: float, rate_hz: float) -> dict:
 
 # -- the pieces ---------------------------------------------------------------------------------------
 def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_port: int, fifo: int = 0,
-                   imu_socket: str | None = None) -> str:
+                   imu_socket: str | None = None, cpus: tuple[int, ...] = ()) -> str:
     """A copy of the config for the benchmark: buses on the ptys, the IMU over the simulated UNO Q bridge
     on ``imu_socket`` (else simulated in the daemon's process), paths absolute, the overrun fault off
     (overruns are counted, not faulted on), teleop on a free loopback port."""
@@ -153,6 +153,8 @@ def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_por
         imu["calibration_file"] = config.resolve(config.imu.calibration_file)
     raw.setdefault("policy", {})["file"] = config.resolve(config.policy.file)
     raw.setdefault("control", {}).update(rate_hz=rate_hz, realtime_priority=max(0, fifo))
+    if cpus:
+        raw["control"]["cpu_affinity"] = list(cpus)
     raw.setdefault("safety", {})["overrun_limit"] = 10**9
     raw.setdefault("teleop", {}).update(enabled=True, bind="", port=teleop_port, key_file="")
     raw.setdefault("logging", {}).update(enabled=True, dir=os.path.join(workdir, "logs"))
@@ -234,12 +236,18 @@ def run_daemon(config_path: str, seconds: float, rate_hz: float, log: bool, work
     return figures
 
 
-def run_sdk_baseline(ports: dict, config_path: str, seconds: float, fifo: int = 0) -> dict:
+def run_sdk_baseline(ports: dict, config_path: str, seconds: float, fifo: int = 0,
+                     cpus: tuple[int, ...] = ()) -> dict:
     from .loop import set_fifo
     proc = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.bench.daemon", "sdk-baseline", config_path,
                              *[f"{b}={p}" for b, p in ports.items()]],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=(lambda: set_fifo(fifo)) if fifo > 0 else None)
+    if cpus:  # on the daemon's CPU, as the daemon is
+        try:
+            os.sched_setaffinity(proc.pid, set(cpus))
+        except OSError:
+            pass
     try:
         if proc.stdout.readline().strip() != "ready":
             raise BenchError("the scservo_sdk baseline did not start: " + proc.stderr.read()[-500:])
@@ -300,18 +308,31 @@ def cold_start_us(config, period_s: float, n: int = 60) -> dict:
     obs = np.zeros(policy.contract.obs_dim, dtype=np.float32)
     for _ in range(200):
         policy.act(obs)
-    hot, cold = [], []
+    hot = []
     for _ in range(n):
         t = time.thread_time_ns()
         policy.act(obs)
         hot.append(time.thread_time_ns() - t)
-    for _ in range(n):
-        time.sleep(period_s)
-        t = time.thread_time_ns()
-        policy.act(obs)
-        cold.append(time.thread_time_ns() - t)
-    h, c = statistics.median(hot) / 1e3, statistics.median(cold) / 1e3
-    return {"policy_hot_us": h, "policy_after_sleep_us": c, "factor": c / h if h else float("nan")}
+    def after_sleeps() -> float:
+        cold = []
+        for _ in range(n):
+            time.sleep(period_s)
+            t = time.thread_time_ns()
+            policy.act(obs)
+            cold.append(time.thread_time_ns() - t)
+        return statistics.median(cold) / 1e3
+    h, c = statistics.median(hot) / 1e3, after_sleeps()
+    out = {"policy_hot_us": h, "policy_after_sleep_us": c, "factor": c / h if h else float("nan")}
+    # the same with the daemon's PM QoS request held (control.cpu_wakeup_latency_us), then released
+    from ..control import loop
+    us = config.control.cpu_wakeup_latency_us
+    if us is not None and loop.request_cpu_wakeup_latency(us) is None:
+        fd = loop._latency_requests.pop()
+        try:
+            out["policy_after_sleep_with_request_us"] = after_sleeps()
+        finally:
+            os.close(fd)
+    return out
 
 
 # -- the benchmark ------------------------------------------------------------------------------------
@@ -328,12 +349,22 @@ SUMMARY_KEYS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_
 
 
 def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, baseline: bool = True,
-        a53_ratio: float = DEFAULT_A53_RATIO, fifo: int = 0) -> dict:
+        a53_ratio: float = DEFAULT_A53_RATIO, fifo: int = 0, pin: bool | None = None) -> dict:
+    """``pin``: the daemon (and the SDK baseline) on the last CPU, the emulators, the bench and the
+    daemon's child processes on the others, as on the robot the servos are hardware and the unit keeps
+    the daemon's cores for it (CPUAffinity=2 3). None: pinned where there are 4 CPUs or more (on two, the
+    emulators share one CPU with everything else and answer late: overruns that are not the daemon's)."""
     from .loop import PtyBuses
+    mine = sorted(os.sched_getaffinity(0))
+    if pin is None:
+        pin = len(mine) >= 4
+    daemon_cpus = (mine[-1],) if pin and len(mine) >= 2 else ()
     out = {"machine": machine(), "load_average_before": os.getloadavg(), "rate_hz": rate_hz,
            "seconds": seconds, "repeat": repeat, "a53_ratio": a53_ratio, "sched_fifo": max(0, fifo),
-           "failed_starts": []}
+           "failed_starts": [], "daemon_cpus": list(daemon_cpus)}
     runs: dict[str, list[dict]] = {"logging_on": [], "logging_off": [], "sdk_baseline": []}
+    if daemon_cpus:
+        os.sched_setaffinity(0, set(mine[:-1]))   # what this process starts inherits it
     with tempfile.TemporaryDirectory(prefix="spiderbot-bench-") as workdir:
         buses = PtyBuses(config.path, list(config.buses), fifo + 10 if fifo > 0 else 0,
                          imu_socket=os.path.join(workdir, "arduino-router.sock"))
@@ -341,7 +372,7 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
             if len(buses.ports) != len(config.buses) or not buses.imu_socket:
                 raise BenchError("sim-bus did not serve every bus and the IMU bridge")
             path = _daemon_config(config, buses.ports, workdir, rate_hz, _free_udp_port(), fifo,
-                                  imu_socket=buses.imu_socket)
+                                  imu_socket=buses.imu_socket, cpus=daemon_cpus)
             for _ in range(repeat):
                 for key, log in (("logging_on", True), ("logging_off", False)):
                     for attempt in range(2):  # a loaded machine can make start-up fail: once more, counted
@@ -358,12 +389,15 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
                             teleop.stop.set()
                 if baseline:
                     try:
-                        runs["sdk_baseline"].append(run_sdk_baseline(buses.ports, config.path, seconds, fifo))
+                        runs["sdk_baseline"].append(run_sdk_baseline(buses.ports, config.path, seconds, fifo,
+                                                                     daemon_cpus))
                     except (ImportError, BenchError) as e:
                         out["sdk_baseline_error"] = str(e)
                         baseline = False
         finally:
             buses.close()
+            if daemon_cpus:
+                os.sched_setaffinity(0, set(mine))
     out["load_average_after"] = os.getloadavg()
     out["wakeup_cpu_us"] = wakeup_cpu_us()
     out["cold_start"] = cold_start_us(config, 1.0 / rate_hz)
@@ -402,7 +436,9 @@ def report(r: dict) -> str:
              f"(other work on this machine shares its cores)",
              f"  {r['rate_hz']:.0f} Hz, {r['seconds']:.0f} s windows once walking, {r['repeat']} run(s); "
              "figures min/median/max; " + (f"SCHED_FIFO {r['sched_fifo']} (emulators +10)" if r["sched_fifo"]
-                                           else "SCHED_OTHER")]
+                                           else "SCHED_OTHER")
+             + (f"; the daemon (and the SDK baseline) pinned to CPU {r['daemon_cpus'][0]}, the emulators and the "
+                "daemon's child processes on the others" if r.get("daemon_cpus") else "; not pinned")]
     if r["failed_starts"]:
         lines.append(f"  {len(r['failed_starts'])} start(s) failed and were retried: {r['failed_starts'][-1]}")
     for key, title in (("logging_on", "daemon, logging + teleop on"), ("logging_off", "daemon, logging off"),
@@ -436,7 +472,10 @@ def report(r: dict) -> str:
     if c:
         lines.append(f"  cold caches: one policy inference costs {c['policy_hot_us']:.0f} us hot and "
                      f"{c['policy_after_sleep_us']:.0f} us right after a {1e3 / r['rate_hz']:.0f} ms sleep on this machine "
-                     f"({c['factor']:.1f}x); the daemon's work after each of its wake-ups pays such a price here")
+                     f"({c['factor']:.1f}x); the daemon's work after each of its wake-ups pays such a price here"
+                     + (f"; {c['policy_after_sleep_with_request_us']:.0f} us with the daemon's CPU wake-up latency "
+                        f"request held (control.cpu_wakeup_latency_us, which the daemon runs above held)"
+                        if "policy_after_sleep_with_request_us" in c else ""))
     if "hot_tick_cpu_ms_p50" in r:
         lines.append(f"  the same tick's work hot (simulated clock, back to back, emulator subtracted, logging and "
                      f"teleop off): {r['hot_tick_cpu_ms_p50']:.2f} ms")

@@ -30,7 +30,7 @@ from ..control.loop import Command, FixedCommand
 from ..live.server import LiveServer
 from ..sim.world import SimWorld
 from ..timebase import RealClock, reduce_timer_slack
-from .common import BenchError, SimCpuMeter, machine, pct
+from .common import BenchError, SimCpuMeter, machine, pct, wakeup_latency
 
 # a viewer: subscribes to every channel and counts what arrives per topic, until the server goes away
 CLIENT = r"""
@@ -110,6 +110,7 @@ def run(config, seconds: float = 40.0, blocks: int = 8, feed: bool = True, recor
     differences is the benchmark's own noise on this machine. ``record``: the MCAP recorder (writer
     process) runs too, on both sides, as under ``run``: the live view then reuses its packed blobs."""
     reduce_timer_slack()
+    wakeup_latency(config)  # and the PM QoS request the daemon holds (control.cpu_wakeup_latency_us)
     clock = RealClock()
     world = SimWorld(config, clock)
     meter = SimCpuMeter(world)

@@ -24,7 +24,7 @@ from ..control.loop import Command, FixedCommand
 from ..sim.world import SimWorld
 from ..timebase import RealClock, SimClock
 from .bus import model_time_s
-from .common import SimCpuMeter, machine, pct
+from .common import SimCpuMeter, machine, pct, wakeup_latency
 
 
 def bus_limit_hz(config) -> tuple[float, dict]:
@@ -211,6 +211,7 @@ def run(config, seconds: float = 10.0, pty: bool = True, sweep_s: float = 5.0, f
     interpreter lock, but two process hops per exchange) instead of in-process sim:// ports."""
     from ..timebase import reduce_timer_slack
     reduce_timer_slack()  # as the daemon does; the sim-bus processes do the same
+    wakeup_latency(config)  # and the PM QoS request the daemon holds (control.cpu_wakeup_latency_us)
     cfg = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
     out = {"machine": machine(), "load_average_before": os.getloadavg()}
     # SCHED_FIFO as the systemd unit gives the daemon (and the emulators above it: they stand in for

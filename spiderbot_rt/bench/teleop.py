@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from .common import machine, pct
+from .common import machine, pct, wakeup_latency
 
 OPERATOR_HZ = 25.0
 TARGETS = {"overruns_points": 0.5, "p90_ms": 1.0, "acked_pct": 95.0}
@@ -70,6 +70,7 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
     from ..teleop.server import TeleopServer
     from ..timebase import RealClock, reduce_timer_slack
     reduce_timer_slack()
+    wakeup_latency(config)  # and the PM QoS request the daemon holds (control.cpu_wakeup_latency_us)
     tmp = tempfile.mkdtemp(prefix="spiderbot-bench-teleop-")
     key = os.urandom(32)
     key_file = os.path.join(tmp, "teleop.key")

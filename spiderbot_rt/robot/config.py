@@ -134,6 +134,10 @@ class ControlConfig:
     realtime_priority: int = 0          # SCHED_FIFO priority when > 0 (systemd usually sets it instead)
     cpu_affinity: tuple[int, ...] = ()
     lock_memory: bool = True
+    # while the daemon runs, ask the kernel (PM QoS, /dev/cpu_dma_latency) to keep idle CPUs in states
+    # they leave within this many us; None: no request. 0 keeps them out of deep idle (power collapse on
+    # an A53, a descheduled vCPU on a VM), where a wake-up costs latency and the caches' contents
+    cpu_wakeup_latency_us: int | None = 0
 
 
 @dataclass(frozen=True)
@@ -438,9 +442,19 @@ def _control(s: Section) -> ControlConfig:
         realtime_priority=s.get("realtime_priority", int, 0, lambda v: None if 0 <= v <= 99 else "0..99"),
         cpu_affinity=tuple(aff),
         lock_memory=s.get("lock_memory", bool, True),
+        cpu_wakeup_latency_us=_wakeup_latency(s),
     )
     s.finish()
     return cfg
+
+
+def _wakeup_latency(s: Section) -> int | None:
+    k = "cpu_wakeup_latency_us"
+    if k in s.node and s.node[k] is None:   # null: make no request
+        s.used.add(k)
+        return None
+    return s.get("cpu_wakeup_latency_us", int, 0,
+                 lambda v: None if 0 <= v <= 1_000_000 else "0..1000000 us, or null for no request")
 
 
 def _teleop(s: Section) -> TeleopConfig:

@@ -213,6 +213,20 @@ def _governor() -> list[Check]:
                                         "consider 'performance'")]
 
 
+def _wakeup_latency(config) -> list[Check]:
+    us = config.control.cpu_wakeup_latency_us
+    if us is None:
+        return [Check("cpu wake-up latency", SKIP, "control.cpu_wakeup_latency_us: null (no PM QoS request)")]
+    path = "/dev/cpu_dma_latency"
+    if not os.path.exists(path):
+        return [Check("cpu wake-up latency", SKIP, f"{path} absent (kernel without PM QoS)")]
+    if os.access(path, os.W_OK):
+        return [Check("cpu wake-up latency", PASS, f"{path} writable: the daemon will ask for {us} us")]
+    return [Check("cpu wake-up latency", WARN, f"{path} not writable by this user: idle cores may sleep deeply "
+                                               "and lose their caches between ticks; the udev rule gives "
+                                               "group spiderbot access")]
+
+
 def run_checks(config, *, clock=None, imu_bus=None, sim: bool = False) -> list[Check]:
     from ..timebase import RealClock
     clock = clock or RealClock()
@@ -227,6 +241,7 @@ def run_checks(config, *, clock=None, imu_bus=None, sim: bool = False) -> list[C
     checks += _log_dir(config.resolve(config.logging.dir))
     checks += _realtime()
     checks += _governor()
+    checks += _wakeup_latency(config)
     return checks
 
 
