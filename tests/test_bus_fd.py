@@ -83,3 +83,15 @@ def test_the_pty_hop_is_taken_out_of_the_modelled_usb_latency_never_more(left):
     server.hop_ns = 10 * usb_ns   # a loaded start measures slow hops: at most one modelled USB latency
     assert server._compensation_ns() == usb_ns
     assert not bus.read_group(POSITION_SPEED).missing
+
+
+def test_bytes_already_there_when_the_deadline_passes_still_count(left):
+    """A reply that is in the port's buffer when the wait's deadline has passed (the thread was late to
+    look) is the reply, not a timeout."""
+    import os
+    import time
+    _, server, bus = left
+    reply = protocol.status_packet(1, 0, bytes(4))
+    os.write(server.master, reply)
+    time.sleep(0.01)
+    assert bus._read_fd(len(reply), 0.0) == reply

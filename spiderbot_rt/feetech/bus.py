@@ -226,6 +226,10 @@ class FeetechBus:
         while len(data) < n:
             left = deadline - time.monotonic()
             if left <= 0 or not poll.poll(int(left * 1000.0) + 1):  # ms, rounded up
+                try:  # the deadline passed: what is already here still counts
+                    data += os.read(fd, n - len(data))
+                except OSError:
+                    pass
                 break
             try:
                 chunk = os.read(fd, n - len(data))
