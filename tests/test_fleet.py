@@ -235,6 +235,15 @@ def test_status_ticks_and_events_come_from_the_records(sessions):
     try:
         link.on_start(SessionInfo("b", (), 50.0, {}, {}, "p.onnx", "abc", True, "9.9"))
         link.on_tick(_record(0))
+        # the view's subscriptions reach the link's session asynchronously (a loaded machine: hundreds
+        # of ms): publish status until one arrives, so the event below is not sent into the void
+        for k in range(1, 49):
+            if view.wait(lambda v: "b" in v.status, 0.1):
+                break
+            clock.t += 10**8
+            link.on_tick(_record(k))
+        assert "b" in view.status
+        time.sleep(0.2)  # the event subscription is declared right after the status one
         clock.t += 10**9
         link.on_tick(_record(50, "ESTOP", (TransitionRecord(50, 0, "RUNNING", "ESTOP", "e-stop from udp:op"),),
                              ("e-stop from udp:op",)))
