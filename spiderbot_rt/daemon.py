@@ -40,7 +40,7 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         server = TeleopServer(config.teleop, config.safety.command_timeout_s, fallback=commands,
                               clock_ns=clock.now_ns, state_dir=config.resolve(config.teleop.state_dir) or None,
                               robot=robot_name(config, in_fleet), fleet=in_fleet)
-        server.start(pump_on_tick=True)   # the loop takes the gate's commands once a tick: no thread
+        server.start()
         commands = server
     link = None
     if fleet and config.fleet.enabled:  # fleet commands go through the same teleop validation

@@ -580,33 +580,3 @@ def test_teleop_cli_with_a_short_key_is_one_line_exit_2(tmp_path):
     os.chmod(k, 0o600)
     r = CliRunner().invoke(main, ["teleop", "--key", str(k), "send"])
     assert r.exit_code == 2 and "4 bytes, at least 16" in r.output and "Traceback" not in r.output
-
-
-def test_pumped_on_the_loops_tick_no_thread_and_a_dead_gate_still_named(clock, caplog):
-    """The daemon's mode: no pump thread; each ``latest()`` (once a tick) takes what the gate forwarded,
-    answers the sender, and every 25 calls checks that the gate lives."""
-    import signal
-    import threading
-    caplog.set_level(logging.INFO, "spiderbot.teleop")
-    before = {t.name for t in threading.enumerate()}
-    srv = TeleopServer(TeleopConfig(port=0), 0.5, clock_ns=clock.now_ns).start(pump_on_tick=True)
-    try:
-        assert "teleop" not in {t.name for t in threading.enumerate()} - before
-        c = client()
-        c.sendto(b'{"v": 2, "seq": 1, "vx": 0.3}', srv.address)
-        end = time.monotonic() + 5
-        cmd = srv.latest(clock.now_ns())
-        while cmd.vx != 0.3 and time.monotonic() < end:   # the gate forwards within milliseconds
-            time.sleep(0.01)
-            cmd = srv.latest(clock.now_ns())
-        assert cmd.vx == 0.3 and cmd.fresh and srv.accepted == 1
-        assert decode_reply(c.recv(65536), None)["ack"] == 1      # answered from the tick
-        os.kill(srv._proc.pid, signal.SIGKILL)
-        srv._proc.wait()
-        for _ in range(25):
-            srv.latest(clock.now_ns())
-        assert srv._gate_lost and any("gate process ended" in r.getMessage() for r in caplog.records)
-        clock.advance_ns(600_000_000)
-        assert not srv.latest(clock.now_ns()).fresh
-    finally:
-        srv.stop()

@@ -83,7 +83,7 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
                                    state_dir=tmp))
     clock = RealClock()
     server = TeleopServer(cfg.teleop, cfg.safety.command_timeout_s, clock_ns=clock.now_ns,
-                          robot=cfg.robot).start(pump_on_tick=True)   # as the daemon runs it
+                          robot=cfg.robot).start()
     port = server.address[1]
     rt = runtime.build(cfg, sim=True, clock=clock, commands=server)
     loop = rt.loop

@@ -121,17 +121,11 @@ class TeleopServer:
         self._proc: subprocess.Popen | None = None
         self._pipe: socket.socket | None = None
         self._gate_lost = False
-        self._pump_on_tick = False
-        self._latest_calls = 0
         self._rejects_logged = (0, 0.0)
 
     # -- the gate process ---------------------------------------------------------------------------
-    def start(self, pump_thread: bool = True, pump_on_tick: bool = False) -> "TeleopServer":
-        """Start the gate process, and the thread that pumps its messages; or with ``pump_on_tick`` no
-        thread: ``latest()`` (the loop, once a tick) takes what the gate has forwarded, without waiting.
-        The daemon does that: the loop reads the command once a tick anyway, and a thread woken per
-        datagram costs the loop's process wake-ups and GIL hand-offs. ``pump_thread=False`` alone: the
-        caller pumps (tests)."""
+    def start(self, pump_thread: bool = True) -> "TeleopServer":
+        """Start the gate process (and, unless told not to, the thread that pumps its messages)."""
         mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
         mine.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         import spiderbot_rt
@@ -156,8 +150,7 @@ class TeleopServer:
         if msg.get("t") != "ready":
             self._end_gate()
             raise TeleopError("the teleop gate process did not start")
-        self._pump_on_tick = pump_on_tick
-        if pump_thread and not pump_on_tick:
+        if pump_thread:
             self._thread = threading.Thread(target=self._run, name="teleop", daemon=True)
             self._thread.start()
         return self
@@ -165,12 +158,9 @@ class TeleopServer:
     def _run(self) -> None:
         while not self._stop.is_set():
             self.pump(0.1)
-            self._check_gate()
-
-    def _check_gate(self) -> None:
-        if self._proc is not None and self._proc.poll() is not None and not self._gate_lost:
-            self._gate_lost = True  # commands go stale and the loop stands: fail safe
-            log.error("the teleop gate process ended (exit %s): teleop is off", self._proc.returncode)
+            if self._proc is not None and self._proc.poll() is not None and not self._gate_lost:
+                self._gate_lost = True  # commands go stale and the loop stands: fail safe
+                log.error("the teleop gate process ended (exit %s): teleop is off", self._proc.returncode)
 
     def pump(self, timeout: float = 0.0, limit: int = 1000) -> int:
         """Handle the gate's pending messages (waiting up to ``timeout`` for the first); returns how many
@@ -262,11 +252,6 @@ class TeleopServer:
     # -- the loop's side ----------------------------------------------------------------------------
     def latest(self, now_ns: int) -> Command:
         """The command the loop uses this tick (read, never waited for)."""
-        if self._pump_on_tick:
-            self.pump(0.0)
-            self._latest_calls += 1
-            if self._latest_calls % 25 == 0:  # twice a second at 50 Hz: a dead gate is named soon
-                self._check_gate()
         with self._lock:
             if self._edges:
                 kind, m = self._edges.popleft()
