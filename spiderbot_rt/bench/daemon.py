@@ -474,7 +474,7 @@ def report(r: dict) -> str:
                      f"{c['policy_after_sleep_us']:.0f} us right after a {1e3 / r['rate_hz']:.0f} ms sleep on this machine "
                      f"({c['factor']:.1f}x); the daemon's work after each of its wake-ups pays such a price here"
                      + (f"; {c['policy_after_sleep_with_request_us']:.0f} us with the daemon's CPU wake-up latency "
-                        f"request held (control.cpu_wakeup_latency_us, which the daemon runs above held)"
+                        f"request held (control.cpu_wakeup_latency_us, which the daemon runs above ask for)"
                         if "policy_after_sleep_with_request_us" in c else ""))
     if "hot_tick_cpu_ms_p50" in r:
         lines.append(f"  the same tick's work hot (simulated clock, back to back, emulator subtracted, logging and "

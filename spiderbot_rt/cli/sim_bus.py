@@ -38,7 +38,10 @@ def sim_bus(config_path, only, imu_socket):
             try:
                 servers.append(UnixRouter(world.router, imu_socket).start())
             except OSError as e:
-                raise click.ClickException(f"--imu-socket {imu_socket}: {e.strerror or e}") from None
+                from ..errors import InputError
+                for srv in servers:
+                    srv.stop()
+                raise InputError(f"--imu-socket {imu_socket}: {e.strerror or e}") from None
             click.echo(f"imu {imu_socket}")
         sys.stdout.flush()
         try:

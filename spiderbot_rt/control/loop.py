@@ -820,7 +820,8 @@ def request_cpu_wakeup_latency(us: int, path: str = CPU_DMA_LATENCY) -> str | No
     for as long as this process lives (the file stays open). With 0, a core waiting for the next tick
     or servo reply idles in WFI / polling instead of a deep state: a wake-up costs no exit latency and
     the caches keep the loop's code and data. On the 2-vCPU development VM one policy inference after a
-    20 ms sleep costs about 420 us without it and 70 us with it (hot: 40 us). Returns a warning, or None."""
+    20 ms sleep cost 300-420 us without it and 80-395 us with it, depending on the host (hot: 24-40 us;
+    ``bench daemon`` prints this machine's). Returns a warning, or None."""
     import struct
     try:
         fd = os.open(path, os.O_WRONLY)

@@ -2,11 +2,11 @@
 (torque on) -> read()/write() each tick -> deactivate (torque off) -> close.
 
 Joints are addressed by name and in radians above this layer; counts, IDs and buses stay below it. The
-two buses are driven in parallel (``clock.parallel``), so a tick's I/O costs the slower bus, not the sum.
+two buses are driven at once (one poll over both ports, or ``clock.parallel`` branches for ``sim://``),
+so a tick's I/O costs the slower bus, not the sum.
 """
 
 from __future__ import annotations
-
 
 import logging
 from dataclasses import dataclass, field
