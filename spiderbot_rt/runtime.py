@@ -100,8 +100,8 @@ class RobotIO:
                     self.closers.append(self._imu_bus.close)
             elif self.config.imu.transport == "sim":
                 # servos on the configured ports (e.g. ``sim-bus`` ptys), the IMU simulated in this process
-                from .sim.world import SimWorld
-                self._imu_bus = SimWorld(self.config, self.clock, register=False).imu
+                from .sim.worlds import create_world
+                self._imu_bus = create_world(self.config, self.clock, register=False).imu
             else:
                 from .imu.transports import open_transport
                 self._imu_bus = open_transport(self.config.imu)
@@ -173,10 +173,10 @@ def open_io(config, *, sim: bool = False, clock: Clock | None = None, world=None
     closers = []
     if world is None:
         from .sim.port import enable_sim_urls
-        from .sim.world import SimWorld
+        from .sim.worlds import create_world
         from .timebase import SimClock
         enable_sim_urls()
-        world = SimWorld(config, clock or (SimClock() if sim_clock else RealClock()))
+        world = create_world(config, clock or (SimClock() if sim_clock else RealClock()))
         closers.append(world.close)
     return RobotIO(config.with_ports(world.port_urls()), world.clock, True, world, closers)
 

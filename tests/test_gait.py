@@ -20,7 +20,7 @@ from spiderbot_rt import runtime  # noqa: E402
 from spiderbot_rt.bench import walk  # noqa: E402
 from spiderbot_rt.control.loop import Command, FixedCommand  # noqa: E402
 from spiderbot_rt.control.safety import State  # noqa: E402
-from spiderbot_rt.sim.world import create_world  # noqa: E402
+from spiderbot_rt.sim.worlds import create_world  # noqa: E402
 from spiderbot_rt.timebase import SimClock  # noqa: E402
 
 from conftest import REPO  # noqa: E402

@@ -236,7 +236,7 @@ def _physics_run(host_stall: bool):
     from spiderbot_rt.control.loop import Command, FixedCommand
     from spiderbot_rt.robot.config import load_config
     from spiderbot_rt.sim import scenario
-    from spiderbot_rt.sim.world import create_world
+    from spiderbot_rt.sim.worlds import create_world
     from spiderbot_rt.timebase import SimClock
     from conftest import CONFIG
     c = load_config(CONFIG)

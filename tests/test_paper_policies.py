@@ -23,7 +23,7 @@ from spiderbot_rt.control.contract import ContractError
 from spiderbot_rt.control.loop import Command, FixedCommand
 from spiderbot_rt.control.safety import State
 from spiderbot_rt.robot.config import load_config
-from spiderbot_rt.sim.world import create_world
+from spiderbot_rt.sim.worlds import create_world
 from spiderbot_rt.timebase import SimClock
 
 from conftest import REPO

@@ -18,7 +18,7 @@ from spiderbot_rt.robot import geometry as G  # noqa: E402
 from spiderbot_rt.robot.config import load_config  # noqa: E402
 from spiderbot_rt.sim.physics.model import PhysicsModelError, spiderbot_mjcf  # noqa: E402
 from spiderbot_rt.sim.physics.parity import ParityCheck  # noqa: E402
-from spiderbot_rt.sim.world import create_world  # noqa: E402
+from spiderbot_rt.sim.worlds import create_world  # noqa: E402
 from spiderbot_rt.timebase import SimClock  # noqa: E402
 
 from conftest import CONFIG  # noqa: E402
@@ -369,14 +369,7 @@ def test_ground_truth_in_the_log_of_a_physics_run(tmp_path):
     assert swing   # walking: the markers show feet in the air
 
 
-@pytest.fixture
-def unforced_world():
-    from spiderbot_rt.sim.world import force_world
-    yield
-    force_world(None)   # `run --physics` in-process forces the world for the rest of the process
-
-
-def test_cli_bad_physics_model_is_one_line(tmp_path, unforced_world):
+def test_cli_bad_physics_model_is_one_line(tmp_path):
     from click.testing import CliRunner
 
     from spiderbot_rt.cli import main
@@ -384,7 +377,8 @@ def test_cli_bad_physics_model_is_one_line(tmp_path, unforced_world):
     cfg = tmp_path / "spiderbot.yaml"
     cfg.write_text(text)
     for args in (["run", "--config", str(cfg), "--physics", "--duration", "1", "--no-log", "--no-teleop",
-                  "--quiet"], ["bench", "walk", "--config", str(cfg)]):
+                  "--quiet"], ["run", "--physics", "--config", str(cfg), "--duration", "1", "--no-log",
+                               "--no-teleop", "--quiet"], ["bench", "walk", "--config", str(cfg)]):
         r = CliRunner().invoke(main, args)
         assert r.exit_code == 2, r.output
         assert "sim.physics_model: " in r.output and "missing.xml: no such file" in r.output
@@ -511,15 +505,25 @@ def test_jammed_servo_holds_its_joint(make_rt):
     assert world.joint_positions()[i] != q0
 
 
-def test_the_config_and_run_physics_choose_the_world(config, unforced_world):
+def test_the_config_chooses_the_world_and_run_physics_leaves_no_process_state(config):
+    from click.testing import CliRunner
+
+    from spiderbot_rt.cli import main
     from spiderbot_rt.sim.physics.world import PhysicsWorld
-    from spiderbot_rt.sim.world import SimWorld, force_world
-    kinematic = SimWorld(config, SimClock(), register=False)
-    assert type(kinematic) is SimWorld
-    physics = SimWorld(physics_config(), SimClock(), register=False)
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.sim.worlds import with_world
+    assert type(create_world(config, SimClock(), register=False)) is SimWorld
+    physics = create_world(physics_config(), SimClock(), register=False)
     assert isinstance(physics, PhysicsWorld)
-    force_world("physics")                      # what `run --sim --physics` does
-    assert isinstance(SimWorld(config, SimClock(), register=False), PhysicsWorld)
+    physics.close()
+    with pytest.raises(ValueError, match="create_world"):   # never a physics config run kinematically
+        SimWorld(physics_config(), SimClock(), register=False)
+    assert isinstance(create_world(with_world(config, "physics"), SimClock(), register=False), PhysicsWorld)
+    r = CliRunner().invoke(main, ["run", "--physics", "--clock", "sim", "--duration", "0.2", "--no-log",
+                                  "--quiet", "--config", CONFIG])
+    assert r.exit_code == 0, r.output
+    # `run --physics` chose the world through its config, not for the rest of the process
+    assert type(create_world(config, SimClock(), register=False)) is SimWorld
 
 
 def test_live_view_of_a_physics_run_serves_the_ground_truth():

@@ -32,13 +32,13 @@ def measure(ticks: int = 1500, repeats: int = 5) -> float:
     from spiderbot_rt.control.loop import Command, FixedCommand
     from spiderbot_rt.robot.config import default_config_path
     from spiderbot_rt.robot.calibration import load_robot_config
-    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.sim.worlds import create_world
     from spiderbot_rt.timebase import SimClock
     import dataclasses
     config = load_robot_config(default_config_path())
     config = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
     clock = SimClock()
-    world = SimWorld(config, clock)
+    world = create_world(config, clock)
     rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
     loop = rt.loop
     try:

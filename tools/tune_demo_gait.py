@@ -101,7 +101,7 @@ def run_gait(params: dict, axis: str, value: float, config=None, seconds: float 
     """One run of the gait in the physics world: hold the default stance ``SETTLE_S``, command
     ``axis = value`` (vx, vy m/s; wz rad/s), measure over ``WINDOW_S`` after ``WARMUP_S``."""
     import onnxruntime as ort
-    from spiderbot_rt.sim.world import create_world
+    from spiderbot_rt.sim.worlds import create_world
     config = config or load_config(CONFIG)
     cfg = _physics_config(config, **sim)
     names = list(cfg.joints)

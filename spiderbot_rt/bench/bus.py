@@ -16,6 +16,7 @@ from ..feetech.tables import STS
 from ..robot.config import Config
 from ..robot.hardware import POSITION_SPEED, Robot
 from ..sim.world import SimWorld
+from ..sim.worlds import create_world
 from ..timebase import RealClock, reduce_timer_slack
 from .common import sdk_bus_tick
 
@@ -105,7 +106,7 @@ def _sdk_ticks(config: Config, world: SimWorld, n: int, meter=None) -> tuple[lis
 def run(config: Config, ticks: int = 300) -> dict:
     reduce_timer_slack()  # as the daemon does (setup_realtime): wake-ups on time, for both clients
     clock = RealClock()
-    world = SimWorld(config, clock)
+    world = create_world(config, clock)
     robot = Robot(config.with_ports(world.port_urls()), clock)
     try:
         robot.configure()

@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 from ..imu.mpu6050 import MPU6050
-from ..sim.world import SimWorld
+from ..sim.worlds import create_world
 from ..timebase import SimClock
 from .common import SimCpuMeter, machine, pct
 
@@ -21,7 +21,7 @@ def _bridge(world, clock, meter):
 
 def run(config, ticks: int = 2000, transport: str = "smbus") -> dict:
     clock = SimClock()
-    world = SimWorld(config, clock, register=False)
+    world = create_world(config, clock, register=False)
     meter = SimCpuMeter(world)
     bus = _bridge(world, clock, meter) if transport == "bridge" else world.imu
     dev = MPU6050(bus, config.imu, clock)

@@ -28,7 +28,7 @@ import numpy as np
 from .. import runtime
 from ..control.loop import Command, FixedCommand
 from ..live.server import LiveServer
-from ..sim.world import SimWorld
+from ..sim.worlds import create_world
 from ..timebase import RealClock, reduce_timer_slack
 from .common import BenchError, SimCpuMeter, machine, pct, wakeup_latency
 
@@ -112,7 +112,7 @@ def run(config, seconds: float = 40.0, blocks: int = 8, feed: bool = True, recor
     reduce_timer_slack()
     wakeup_latency(config)  # and the PM QoS request the daemon holds (control.cpu_wakeup_latency_us)
     clock = RealClock()
-    world = SimWorld(config, clock)
+    world = create_world(config, clock)
     meter = SimCpuMeter(world)
     live = LiveServer("127.0.0.1", 0)
     live.listen()

@@ -11,14 +11,14 @@ import numpy as np
 from .. import runtime
 from ..control.loop import Command, FixedCommand
 from ..logs.recorder import Recorder
-from ..sim.world import SimWorld
+from ..sim.worlds import create_world
 from ..timebase import RealClock
 from .common import machine, pct
 
 
 def run(config, seconds: float = 20.0) -> dict:
     clock = RealClock()
-    world = SimWorld(config, clock)
+    world = create_world(config, clock)
     with tempfile.TemporaryDirectory() as d:
         rec = Recorder(config, d, clock_ns=clock.now_ns)
         rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)),

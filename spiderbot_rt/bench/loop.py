@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import runtime
 from ..control.loop import Command, FixedCommand
-from ..sim.world import SimWorld
+from ..sim.worlds import create_world
 from ..timebase import RealClock, SimClock
 from .bus import model_time_s
 from .common import SimCpuMeter, machine, pct, wakeup_latency
@@ -46,7 +46,7 @@ def _simulated_io_ms(config, rate_hz: float, seconds: float = 2.0) -> float:
     """p99 simulated I/O time per RUNNING tick (I2C + bus wire, turnaround, USB) at ``rate_hz``."""
     cfg = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz))
     clock = SimClock()
-    world = SimWorld(cfg, clock)
+    world = create_world(cfg, clock)
     rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
     loop = rt.loop
     io = []
@@ -66,7 +66,7 @@ def _cpu_by_phase(config, seconds: float) -> dict:
     subtracted. The phases that are not wrapped (observation, command handling, safety checks, target
     shaping) are the remainder, "observe+safety"."""
     clock = SimClock()
-    world = SimWorld(config, clock)
+    world = create_world(config, clock)
     meter = SimCpuMeter(world)
     rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
     loop = rt.loop
@@ -161,9 +161,9 @@ def _realtime(config, rate_hz: float, seconds: float, ports: dict) -> dict:
     clock = RealClock()
     if ports:  # servos in sim-bus processes; only the world's IMU is used here
         cfg = cfg.with_ports(ports)
-        world = SimWorld(cfg, clock, register=False)
+        world = create_world(cfg, clock, register=False)
     else:      # servos emulated in this process, on sim:// ports, as `run --sim` does
-        world = SimWorld(cfg, clock)
+        world = create_world(cfg, clock)
         cfg = cfg.with_ports(world.port_urls())
     from ..control.loop import ControlLoop
     from ..imu.mpu6050 import MPU6050
@@ -260,7 +260,7 @@ def run(config, seconds: float = 10.0, pty: bool = True, sweep_s: float = 5.0, f
     out["estimated_over_limit"] = best / limit
     t0 = time.perf_counter()
     clock = SimClock()
-    world = SimWorld(cfg, clock)
+    world = create_world(cfg, clock)
     rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
     try:
         rt.loop.run(duration_s=60)

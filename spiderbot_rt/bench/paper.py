@@ -54,7 +54,7 @@ def _paper_terrain(name: str) -> dict:
 
 
 def run(config, seconds: float = 8.0, settle_s: float = 2.0) -> dict:
-    from ..sim.world import check_world
+    from ..sim.worlds import check_world
     from .walk import sim_config
     check_world(sim_config(config))
     flat = [trial(config, vx, settle_s, seconds, parity=False) for vx in PAPER_SIM]

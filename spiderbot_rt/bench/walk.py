@@ -48,7 +48,7 @@ def trial(config, vx: float, settle_s: float, seconds: float, vy: float = 0.0, w
     """One run: standup, settle, a measuring window; ``sim`` overrides config.sim fields (spring,
     payload_kg, terrain, randomize, seed)."""
     from ..sim.physics.terrain import ground_height
-    from ..sim.world import create_world
+    from ..sim.worlds import create_world
     import tempfile
     cfg = sim_config(config, **sim)
     # each trial its own safety state: a fall latched in one trial must not fault the next (a bench is
@@ -161,7 +161,7 @@ def _stats(xs) -> dict:
 
 def run(config, seconds: float = 10.0, settle_s: float = 2.0, speeds=(0.2, 0.35, 0.5), trials: int = 1,
         randomize: bool = False) -> dict:
-    from ..sim.world import check_world
+    from ..sim.worlds import check_world
     check_world(sim_config(config))
     rows = []
     spread = {}

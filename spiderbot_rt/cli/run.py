@@ -53,11 +53,8 @@ class StatusLine:
 def _physics_option(ctx, param, value):
     """``--physics``: the MuJoCo world for this run (sim.world: physics); implies --sim."""
     if value:
-        from ..sim.world import check_world, force_world
-        force_world("physics")
+        ctx.meta["sim.world"] = "physics"   # run() applies it to the config it loads
         ctx.default_map = {**(ctx.default_map or {}), "sim": True}
-        if "config_path" in ctx.params:   # --config came first: check the model now, before anything starts
-            check_world(_load(ctx.params["config_path"]))
     return value
 
 
@@ -108,6 +105,10 @@ def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no
     from ..control.loop import exit_code
     from .. import runtime
     config = _load(config_path)
+    if click.get_current_context().meta.get("sim.world"):   # --physics
+        from ..sim.worlds import check_world, with_world
+        config = with_world(config, click.get_current_context().meta["sim.world"])
+        check_world(config)   # the model's one-line error now, before anything starts
     scenario = None
     clock = None
     if clock_kind == "sim" or seed is not None:

@@ -4,9 +4,9 @@ The servos, the IMU and the battery share one clock, so a test can script a tilt
 time and see it in the observation. The world registers its buses as ``sim://<bus name>`` and exposes
 the IMU as an smbus2-compatible bus object. Nothing above ``sim/`` knows it exists.
 
-``SimWorld(config)`` gives the world ``sim.world`` selects: this kinematic one (scripted attitude, servos
-that move their own registers), or with ``physics`` a ``sim.physics.world.PhysicsWorld`` (MuJoCo behind
-the same servos and IMU); ``force_world`` overrides the config for a process (``run --sim --physics``).
+``SimWorld`` is the kinematic world (scripted attitude, servos that move their own registers);
+``sim.physics.world.PhysicsWorld`` puts MuJoCo behind the same servos and IMU. ``sim.worlds.create_world``
+builds the one ``sim.world`` selects.
 """
 
 from __future__ import annotations
@@ -65,17 +65,12 @@ class Battery:
 
 
 class SimWorld:
-    def __new__(cls, config: Config | None = None, *args, **kwargs):
-        # SimWorld(config) is the world ``sim.world`` selects (or ``force_world``): every caller of the
-        # simulator (run, sim-bus, imu --sim, replay sim, benches) gets the physics world when asked
-        if cls is SimWorld and config is not None and world_kind(config) == "physics":
-            check_world(config)
-            from .physics.world import PhysicsWorld
-            return super().__new__(PhysicsWorld)
-        return super().__new__(cls)
-
     def __init__(self, config: Config, clock: Clock | None = None, *, register: bool = True,
                  servo_positions: dict[str, float] | None = None):
+        if type(self) is SimWorld and config.sim.world != "kinematic":
+            # a physics config given to the kinematic world would run without its physics, unnoticed
+            raise ValueError("SimWorld is the kinematic world; sim.worlds.create_world builds the one "
+                             f"sim.world selects ({config.sim.world!r})")
         self.config = config
         self.clock = clock or SimClock()
         self.body = Body()
@@ -183,37 +178,3 @@ class SimWorld:
         for name in self._registered:
             unregister_bus(name)
         self._registered.clear()
-
-
-_forced_world: str | None = None
-
-
-def force_world(kind: str | None) -> None:
-    """Override ``sim.world`` for this process (``run --sim --physics``); None: back to the config."""
-    global _forced_world
-    _forced_world = kind
-
-
-def world_kind(config: Config) -> str:
-    return _forced_world or config.sim.world
-
-
-def create_world(config: Config, clock: Clock | None = None, **kwargs) -> SimWorld:
-    """The world ``sim.world`` selects: ``kinematic`` (SimWorld, no dependencies) or ``physics``
-    (MuJoCo, the ``physics`` extra). Same as ``SimWorld(config, ...)``."""
-    return SimWorld(config, clock, **kwargs)
-
-
-def check_world(config: Config) -> None:
-    """Raise the one-line error a physics world of this config would fail with, before anything starts:
-    MuJoCo missing, a model that does not load, a joint map or IMU site that does not fit."""
-    if world_kind(config) != "physics":
-        return
-    from .physics.model import PhysicsModelError
-    try:
-        import mujoco  # noqa: F401
-    except ImportError:
-        raise PhysicsModelError(config.path, None, "sim.world",
-                                "physics needs MuJoCo: pip install 'spiderbot-rt[physics]'") from None
-    from .physics.model import load
-    load(config)
