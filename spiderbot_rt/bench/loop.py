@@ -44,15 +44,15 @@ def imu_i2c_s(config, rate_hz: float) -> float:
 
 def _simulated_io_ms(config, rate_hz: float, seconds: float = 2.0) -> float:
     """p99 simulated I/O time per RUNNING tick (I2C + bus wire, turnaround, USB) at ``rate_hz``."""
-    cfg = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz))
+    config = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz))
     clock = SimClock()
-    world = create_world(cfg, clock)
-    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
+    world = create_world(config, clock)
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
     loop = rt.loop
     io = []
     try:
         loop.start()
-        for _ in range(int((seconds + cfg.safety.standup_s) * rate_hz)):
+        for _ in range(int((seconds + config.safety.standup_s) * rate_hz)):
             r = loop.next_tick()   # the scheduler's wait, then one tick; its record says when it began
             if loop.state.value == "RUNNING":
                 io.append(clock.now_ns() - r.t_ns)
@@ -156,27 +156,27 @@ class PtyBuses:
 
 def _realtime(config, rate_hz: float, seconds: float, ports: dict) -> dict:
     # the sweep measures overruns instead of faulting on them
-    cfg = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz),
+    config = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz),
                               safety=dataclasses.replace(config.safety, overrun_limit=10**9))
     clock = RealClock()
     if ports:  # servos in sim-bus processes; only the world's IMU is used here
-        cfg = cfg.with_ports(ports)
-        world = create_world(cfg, clock, register=False)
+        config = config.with_ports(ports)
+        world = create_world(config, clock, register=False)
     else:      # servos emulated in this process, on sim:// ports, as `run --sim` does
-        world = create_world(cfg, clock)
-        cfg = cfg.with_ports(world.port_urls())
+        world = create_world(config, clock)
+        config = config.with_ports(world.port_urls())
     from ..control.loop import ControlLoop
     from ..imu.mpu6050 import MPU6050
     from ..robot.hardware import Robot
-    robot = Robot(cfg, clock)
+    robot = Robot(config, clock)
     robot.configure()
-    imu = MPU6050(world.imu, cfg.imu, clock)
+    imu = MPU6050(world.imu, config.imu, clock)
     imu.start()
-    loop = ControlLoop(cfg, robot, imu, runtime.load_policy(cfg), clock,
+    loop = ControlLoop(config, robot, imu, runtime.load_policy(config), clock,
                        commands=FixedCommand(Command(vx=0.3)))
     try:
         loop.start()
-        end = clock.now_ns() + int((seconds + cfg.safety.standup_s) * 1e9)
+        end = clock.now_ns() + int((seconds + config.safety.standup_s) * 1e9)
         while clock.now_ns() < end:
             if loop.state.value != "RUNNING":
                 loop.stats = type(loop.stats)()  # count only the RUNNING ticks
@@ -205,17 +205,17 @@ def run(config, seconds: float = 10.0, pty: bool = True, sweep_s: float = 5.0, f
     from ..timebase import reduce_timer_slack
     reduce_timer_slack()  # as the daemon does; the sim-bus processes do the same
     wakeup_latency(config)  # and the PM QoS request the daemon holds (control.cpu_wakeup_latency_us)
-    cfg = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
+    config = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
     out = {"machine": machine(), "load_average_before": os.getloadavg()}
     # SCHED_FIFO as the systemd unit gives the daemon (and the emulators above it: they stand in for
     # hardware); the CPU-by-phase pass below runs before it, on the simulated clock
     out["sched_fifo"] = fifo if fifo > 0 else 0
-    out.update(_cpu_by_phase(cfg, seconds))
-    limit, per_bus = bus_limit_hz(cfg)
+    out.update(_cpu_by_phase(config, seconds))
+    limit, per_bus = bus_limit_hz(config)
     out["bus_model_limit_hz"] = limit
     out["bus_model_tick_ms"] = {b: v * 1e3 for b, v in per_bus.items()}
     # the IMU drain runs in parallel with the bus reads; it only matters if it were the slower one
-    out["imu_i2c_ms_at_limit"] = imu_i2c_s(cfg, limit) * 1e3
+    out["imu_i2c_ms_at_limit"] = imu_i2c_s(config, limit) * 1e3
     sustained = 0.0
     sweep = []
     buses = PtyBuses(config.path, list(config.buses), fifo + 10 if fifo > 0 else 0) if pty else None
@@ -224,10 +224,10 @@ def run(config, seconds: float = 10.0, pty: bool = True, sweep_s: float = 5.0, f
     out["emulator"] = "sim-bus processes over ptys" if pty else "in-process sim:// ports"
     try:
         ports = buses.ports if buses else None
-        out["realtime_50hz"] = _realtime(cfg, 50.0, seconds, ports)
+        out["realtime_50hz"] = _realtime(config, 50.0, seconds, ports)
         rates = sorted({50.0, 100.0} | {round(limit * f, 1) for f in (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)})
         for rate in rates:
-            r = _realtime(cfg, rate, sweep_s, ports)
+            r = _realtime(config, rate, sweep_s, ports)
             r["sustained"] = sustains(r)
             sweep.append(r)
             if r["sustained"]:
@@ -250,7 +250,7 @@ def run(config, seconds: float = 10.0, pty: bool = True, sweep_s: float = 5.0, f
     best, sim_sweep = 0.0, []
     for frac in (0.7, 0.8, 0.85, 0.9, 0.92, 0.94, 0.96, 0.98, 1.0):
         rate = round(limit * frac, 1)
-        io_ms = _simulated_io_ms(cfg, rate)
+        io_ms = _simulated_io_ms(config, rate)
         fits = io_ms + out["tick_cpu_ms_p99"] <= 1e3 / rate
         sim_sweep.append({"rate_hz": rate, "io_ms": io_ms, "fits_with_cpu_p99": fits})
         if fits:
@@ -260,8 +260,8 @@ def run(config, seconds: float = 10.0, pty: bool = True, sweep_s: float = 5.0, f
     out["estimated_over_limit"] = best / limit
     t0 = time.perf_counter()
     clock = SimClock()
-    world = create_world(cfg, clock)
-    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
+    world = create_world(config, clock)
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
     try:
         rt.loop.run(duration_s=60)
     finally:

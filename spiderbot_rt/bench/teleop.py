@@ -76,16 +76,16 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
     # per-operator keys, as the hardware config: the operator signs with Ed25519, the robot has the table
     key_file, table = os.path.join(tmp, "operator.key"), os.path.join(tmp, "teleop-keys")
     add_to_table(table, "operator", "operator", write_operator_key(key_file, "operator"))
-    cfg = dataclasses.replace(
+    config = dataclasses.replace(
         config, logging=dataclasses.replace(config.logging, enabled=False),
         safety=dataclasses.replace(config.safety, overrun_limit=10**9),  # measure overruns, don't fault
         teleop=dataclasses.replace(config.teleop, port=0, bind="127.0.0.1", key_file="", keys_file=table,
                                    state_dir=tmp))
     clock = RealClock()
-    server = TeleopServer(cfg.teleop, cfg.safety.command_timeout_s, clock_ns=clock.now_ns,
-                          robot=cfg.robot).start()
+    server = TeleopServer(config.teleop, config.safety.command_timeout_s, clock_ns=clock.now_ns,
+                          robot=config.robot).start()
     port = server.address[1]
-    rt = runtime.build(cfg, sim=True, clock=clock, commands=server)
+    rt = runtime.build(config, sim=True, clock=clock, commands=server)
     loop = rt.loop
     scheduling = "SCHED_OTHER"
     if fifo:
@@ -107,8 +107,8 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
     try:
         loop.start()
         nxt[0] = clock.now_ns()
-        warmup = cfg.safety.standup_s + 1.5
-        operator = _helper("operator", {"port": port, "key_file": key_file, "robot": cfg.robot, "seconds": warmup})
+        warmup = config.safety.standup_s + 1.5
+        operator = _helper("operator", {"port": port, "key_file": key_file, "robot": config.robot, "seconds": warmup})
         tick_for(warmup)  # standing up, the operator's commands arriving
         _result(operator, 5)  # each phase gets its own operator
         for name, sources in (("no flood", 0), ("CPU hogs, no datagrams", -1), ("flood from 1 address", 1),
@@ -124,7 +124,7 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
                                                "seed": i}))
             _HELPER_NICE[0] = 0
             tick_for(1.0)  # the flood builds up (its sockets bind) before the measurement starts
-            op = _helper("operator", {"port": port, "key_file": key_file, "robot": cfg.robot, "seconds": seconds})
+            op = _helper("operator", {"port": port, "key_file": key_file, "robot": config.robot, "seconds": seconds})
             before = dict(server.gate_stats)
             loop.stats = type(loop.stats)()
             t0 = time.monotonic()

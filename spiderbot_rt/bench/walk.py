@@ -50,20 +50,20 @@ def trial(config, vx: float, settle_s: float, seconds: float, vy: float = 0.0, w
     from ..sim.physics.terrain import ground_height
     from ..sim.worlds import create_world
     import tempfile
-    cfg = sim_config(config, **sim)
+    config = sim_config(config, **sim)
     # each trial its own safety state: a fall latched in one trial must not fault the next (a bench is
     # a set of independent experiments, not one robot's life)
     state = tempfile.mkdtemp(prefix="spiderbot-bench-")
-    cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, state_dir=state))
+    config = dataclasses.replace(config, safety=dataclasses.replace(config.safety, state_dir=state))
     clock = SimClock()
-    world = create_world(cfg, clock)
+    world = create_world(config, clock)
     physics_ns = [0]
 
     def count(ns: int) -> None:
         physics_ns[0] += ns
 
     world.step_meter = count   # the physics world's hook: wall ns of each physics step
-    rt = runtime.build(cfg, clock=clock, world=world,
+    rt = runtime.build(config, clock=clock, world=world,
                        commands=FixedCommand(Command(vx=vx, vy=vy, wz=wz, source="bench")))
     try:
         loop = rt.loop
@@ -77,9 +77,9 @@ def trial(config, vx: float, settle_s: float, seconds: float, vy: float = 0.0, w
             last[:] = [record]
 
         # the loop's public API only: ticks on the simulated clock, each tick's record
-        loop.run_for(cfg.safety.standup_s + settle_s, keep)
+        loop.run_for(config.safety.standup_s + settle_s, keep)
         from ..sim.physics.parity import ParityCheck
-        check = ParityCheck(world, rt.policy.contract, cfg) if parity else None
+        check = ParityCheck(world, rt.policy.contract, config) if parity else None
         g0 = world.ground_truth()
         sat0 = world.saturated_steps.copy()
         tau2_0 = world.tau2_int
@@ -92,7 +92,7 @@ def trial(config, vx: float, settle_s: float, seconds: float, vy: float = 0.0, w
                 check.feed(record)
             pos, q = world.base_pose()
             worst["tilt"] = max(worst["tilt"], world.tilt_deg())
-            worst["height"] = min(worst["height"], pos[2] - ground_height(cfg.sim.terrain, pos[0]))
+            worst["height"] = min(worst["height"], pos[2] - ground_height(config.sim.terrain, pos[0]))
             y = _yaw(q)
             yaw_turned[0] += (y - yaw_turned[1] + math.pi) % (2 * math.pi) - math.pi
             yaw_turned[1] = y
@@ -125,7 +125,7 @@ def trial(config, vx: float, settle_s: float, seconds: float, vy: float = 0.0, w
                 "mass_kg": mass, "upright": upright, "fell": fell,
                 "fault": "" if running else ("; ".join(last[0].faults) or last[0].state) if last else "no tick",
                 "randomization": _draw_summary(world), "tau2": tau2, "femur_torque_nm": float(np.mean(
-                    [abs(x) for n, x in zip(cfg.joints, g1.joint_torque) if n.endswith("femur")])), "running": running, "max_tilt_deg": worst["tilt"],
+                    [abs(x) for n, x in zip(config.joints, g1.joint_torque) if n.endswith("femur")])), "running": running, "max_tilt_deg": worst["tilt"],
                 "min_height_m": float(worst["height"]), "distance_m": float(d[0]), "saturation": float(sat.max()),
                 "sim_s": sim_s, "wall_s": wall, "cpu_s": cpu,
                 "physics_wall_s": physics_ns[0] / 1e9, "battery_a": g1.battery_current_a,

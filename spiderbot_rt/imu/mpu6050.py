@@ -97,7 +97,7 @@ class MPU6050:
     def __init__(self, bus, config, clock: Clock):
         """``config`` has the fields of the robot description's ``imu`` section (robot.config.ImuConfig)."""
         self.bus = bus
-        self.cfg = config
+        self.settings = config   # the imu section
         self.clock = clock
         self.addr = config.address
         self.whoami = 0
@@ -153,13 +153,13 @@ class MPU6050:
         b.write_byte_data(a, R.PWR_MGMT_1, R.CLK_PLL_X)
         b.write_byte_data(a, R.SIGNAL_PATH_RESET, 0x07)
         self.clock.sleep_ns(60_000_000)  # gyro start-up
-        gyro_out = 8000 if self.cfg.dlpf in (0, 7) else 1000
-        b.write_byte_data(a, R.SMPLRT_DIV, max(0, round(gyro_out / self.cfg.sample_rate_hz) - 1))
-        b.write_byte_data(a, R.CONFIG, self.cfg.dlpf)
-        b.write_byte_data(a, R.GYRO_CONFIG, R.GYRO_FS_SEL[self.cfg.gyro_range_dps] << 3)
-        b.write_byte_data(a, R.ACCEL_CONFIG, R.ACCEL_AFS_SEL[self.cfg.accel_range_g] << 3)
+        gyro_out = 8000 if self.settings.dlpf in (0, 7) else 1000
+        b.write_byte_data(a, R.SMPLRT_DIV, max(0, round(gyro_out / self.settings.sample_rate_hz) - 1))
+        b.write_byte_data(a, R.CONFIG, self.settings.dlpf)
+        b.write_byte_data(a, R.GYRO_CONFIG, R.GYRO_FS_SEL[self.settings.gyro_range_dps] << 3)
+        b.write_byte_data(a, R.ACCEL_CONFIG, R.ACCEL_AFS_SEL[self.settings.accel_range_g] << 3)
         if self.whoami in R.MPU6500_FAMILY:
-            b.write_byte_data(a, R.ACCEL_CONFIG2, self.cfg.dlpf)  # separate accel DLPF on 6500 parts
+            b.write_byte_data(a, R.ACCEL_CONFIG2, self.settings.dlpf)  # separate accel DLPF on 6500 parts
         b.write_byte_data(a, R.INT_ENABLE, R.INT_FIFO_OFLOW)
         if self.fifo_mode:
             self._reset_fifo()
@@ -447,9 +447,9 @@ class MPU6050:
         returned (a stop request during calibration must not wait for it). An I2C error that leaves too
         few samples is reported as such, with its errno, not as motion."""
         last_error: OSError | None = None
-        for attempt in range(self.cfg.bias_retries + 1):
+        for attempt in range(self.settings.bias_retries + 1):
             gyros, accels = [], []
-            end = self.clock.now_ns() + int(self.cfg.bias_seconds * 1e9)
+            end = self.clock.now_ns() + int(self.settings.bias_seconds * 1e9)
             saved = self.cal.gyro_bias.copy()
             self.cal.gyro_bias = np.zeros(3)
             errors = 0
@@ -468,7 +468,7 @@ class MPU6050:
                     last_error = e
                     continue
                 if progress:
-                    progress(attempt, 1.0 - (end - self.clock.now_ns()) / (self.cfg.bias_seconds * 1e9))
+                    progress(attempt, 1.0 - (end - self.clock.now_ns()) / (self.settings.bias_seconds * 1e9))
             self.cal.gyro_bias = saved
             if len(gyros) < 10:
                 if errors and last_error is not None:
@@ -487,7 +487,7 @@ class MPU6050:
                 self._last_fresh_ns, self._reseed_left = self.clock.now_ns(), 0  # seeded: no gap
                 return self.cal.gyro_bias
             log.warning("IMU: robot moving during gyro bias estimation; waiting (%d/%d)", attempt + 1,
-                        self.cfg.bias_retries + 1)
+                        self.settings.bias_retries + 1)
             self.clock.sleep_ns(500_000_000)
         raise ImuError("gyro bias: the robot never stood still "
-                       f"({self.cfg.bias_retries + 1} attempts of {self.cfg.bias_seconds} s)")
+                       f"({self.settings.bias_retries + 1} attempts of {self.settings.bias_seconds} s)")

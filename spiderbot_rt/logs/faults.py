@@ -154,8 +154,8 @@ def safety_config(meta: dict) -> dict:
     """The ``safety`` section of the config a log carries (empty if it carries none)."""
     import yaml
     try:
-        cfg = yaml.safe_load(meta.get("config", {}).get("yaml", "")) or {}
+        logged = yaml.safe_load(meta.get("config", {}).get("yaml", "")) or {}
     except yaml.YAMLError:
         return {}
-    s = cfg.get("safety", {}) if isinstance(cfg, dict) else {}
+    s = logged.get("safety", {}) if isinstance(logged, dict) else {}
     return s if isinstance(s, dict) else {}

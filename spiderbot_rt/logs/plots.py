@@ -79,14 +79,14 @@ def _limits(path: str, names: list[str]) -> tuple[dict[str, tuple[float, float]]
     """Joint limits, battery cutoff and rate from the config the run logged."""
     import yaml
     try:
-        cfg = yaml.safe_load(metadata(path).get("config", {}).get("yaml", "")) or {}
+        logged = yaml.safe_load(metadata(path).get("config", {}).get("yaml", "")) or {}
     except yaml.YAMLError:
-        cfg = {}
-    joints = cfg.get("joints", {}) if isinstance(cfg, dict) else {}
+        logged = {}
+    joints = logged.get("joints", {}) if isinstance(logged, dict) else {}
     limits = {n: tuple(joints[n]["limits"]) for n in names if isinstance(joints.get(n), dict) and
               joints[n].get("limits")}
-    safety = cfg.get("safety", {}) if isinstance(cfg, dict) else {}
-    control = cfg.get("control", {}) if isinstance(cfg, dict) else {}
+    safety = logged.get("safety", {}) if isinstance(logged, dict) else {}
+    control = logged.get("control", {}) if isinstance(logged, dict) else {}
     return limits, float(safety.get("battery_cutoff_v", 6.6)), float(control.get("rate_hz", 50.0))
 
 
