@@ -1,6 +1,7 @@
 """Teleop over real UDP sockets on loopback, through the real gate process. The command timeout and the
 loop are judged on a simulated clock; the gate's pipe is pumped by the test (no server thread)."""
 
+import collections
 import json
 import logging
 import os
@@ -53,6 +54,40 @@ def link(clock, tmp_path):
     for srv in opened:
         if srv._pipe is not None:
             srv.stop()
+
+
+class _Console:
+    """A client of an unkeyed robot's console socket (unkeyed UDP takes only e-stops): ``sendto`` goes
+    to the console whatever address it is given."""
+
+    def __init__(self, srv):
+        assert srv.console_path, "no console"
+        self.path = srv.console_path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind("")
+        self.sock.settimeout(3.0)
+
+        self.held = collections.deque()
+
+    def _drain(self):  # an AF_UNIX datagram queue holds 10 (net.unix.max_dgram_qlen): keep the replies here
+        import select
+        while select.select([self.sock], [], [], 0)[0]:
+            self.held.append(self.sock.recv(4096))
+
+    def sendto(self, data, _addr):
+        self._drain()
+        return self.sock.sendto(data, self.path)
+
+    def recv(self, n):
+        self._drain()
+        return self.held.popleft() if self.held else self.sock.recv(n)
+
+    def __getattr__(self, name):
+        return getattr(self.sock, name)
+
+
+def console(srv):
+    return _Console(srv)
 
 
 def client(host="127.0.0.1"):
@@ -113,7 +148,8 @@ def session(robot="spiderbot"):
 
 # -- accepting, answering ----------------------------------------------------------------------------
 def test_first_reply_carries_every_field_then_the_records_values(clock, link):
-    srv, c = link(), client()
+    srv = link()
+    c = console(srv)
     send(srv, c, b'{"v": 2, "seq": 1, "vx": 1.9, "wz": -0.2}')
     first = reply(c)
     assert set(first) == STATUS_FIELDS and first["state"] == "INIT" and first["tick"] is None
@@ -130,7 +166,8 @@ def test_first_reply_carries_every_field_then_the_records_values(clock, link):
 
 
 def test_timeout_zeroes_the_command(clock, link):
-    srv, c = link(), client()
+    srv = link()
+    c = console(srv)
     send(srv, c, b'{"v": 2, "seq": 1, "vx": 0.3}')
     clock.advance_ns(400_000_000)
     assert srv.latest(clock.now_ns()).vx == 0.3
@@ -140,7 +177,8 @@ def test_timeout_zeroes_the_command(clock, link):
 
 
 def test_old_and_duplicate_sequence_rejected_per_sender(clock, link):
-    srv, c = link(), client()
+    srv = link()
+    c = console(srv)
     send(srv, c, b'{"v": 2, "seq": 5, "vx": 0.1}')
     send(srv, c, b'{"v": 2, "seq": 5, "vx": 0.4}', expect=False)
     send(srv, c, b'{"v": 2, "seq": 3, "vx": 0.4}', expect=False)
@@ -247,7 +285,8 @@ def test_a_keyed_robot_needs_a_target_and_takes_the_fleet_one_only_in_a_fleet(cl
 
 
 def test_without_a_key_the_target_is_optional_but_still_checked(clock, link):
-    srv, c = link(robot="r1"), client()
+    srv = link(robot="r1")
+    c = console(srv)
     send(srv, c, b'{"v": 2, "seq": 1, "vx": 0.2}')
     send(srv, c, b'{"v": 2, "seq": 2, "to": "r1", "vx": 0.2}')
     send(srv, c, b'{"v": 2, "seq": 3, "to": "r2", "vx": 0.2}', expect=False)
@@ -323,7 +362,8 @@ def test_hostile_datagrams_are_counted_rejects_never_exceptions(link, key_file, 
         with pytest.raises(Reject):
             parse(seal(p, KEY), KEY, 1 << 20, "127.0.0.1:1")  # signed garbage: after authentication
     caplog.set_level(logging.INFO, "spiderbot.teleop")
-    srv, c = link(max_packet_bytes=8192), client()
+    srv = link(max_packet_bytes=8192)
+    c = console(srv)
     for p in HOSTILE:
         c.sendto(p, srv.address)
     send(srv, c, b'{"v": 2, "seq": 99}')  # still alive and in order
@@ -340,7 +380,8 @@ def test_hostile_datagrams_are_counted_rejects_never_exceptions(link, key_file, 
 def test_reset_then_a_command_in_one_tick_still_resets_the_loop(config, clock, world, link):
     from spiderbot_rt import runtime
     from spiderbot_rt.control.safety import State
-    srv, c = link(max_rate_hz=1e5), client()  # the test sends faster than an operator
+    srv = link(max_rate_hz=1e5)  # the test sends faster than an operator
+    c = console(srv)
     rt = runtime.build(config, clock=clock, world=world, commands=srv)
     loop = rt.loop
     try:
@@ -370,7 +411,8 @@ def test_reset_then_a_command_in_one_tick_still_resets_the_loop(config, clock, w
 
 
 def test_estop_wins_over_a_reset_queued_before_it_and_a_later_reset_comes_after_it(clock, link):
-    srv, c = link(), client()
+    srv = link()
+    c = console(srv)
     send(srv, c, b'{"v": 2, "seq": 1, "reset": true}')
     send(srv, c, b'{"v": 2, "seq": 2, "estop": true}')
     send(srv, c, b'{"v": 2, "seq": 3, "vx": 0.3}')
@@ -392,7 +434,8 @@ def test_estop_wins_over_a_reset_queued_before_it_and_a_later_reset_comes_after_
 
 def test_estop_and_reset_are_logged_with_a_sanitised_identity(clock, link, caplog):
     caplog.set_level(logging.INFO, "spiderbot.teleop")
-    srv, c = link(), client()
+    srv = link()
+    c = console(srv)
     send(srv, c, b'{"v": 2, "seq": 1, "id": "laptop-1", "estop": true}')
     send(srv, c, b'{"v": 2, "seq": 1, "id": "bad\\nid", "reset": true}', expect=False)
     msgs = [r.getMessage() for r in caplog.records]
@@ -462,7 +505,8 @@ def test_default_bind_is_loopback_without_key_and_all_interfaces_with_one(key_fi
 def test_command_reaches_the_observation(config, clock, world, link):
     from spiderbot_rt import runtime
     from spiderbot_rt.control.safety import State
-    srv, c = link(max_rate_hz=1e5), client()  # the test sends faster than an operator
+    srv = link(max_rate_hz=1e5)  # the test sends faster than an operator
+    c = console(srv)
     rt = runtime.build(config, clock=clock, world=world, commands=srv)
     try:
         loop = rt.loop
@@ -488,7 +532,8 @@ def test_command_reaches_the_observation(config, clock, world, link):
 def test_rejects_reach_the_status_the_summary_and_the_log(clock, link, caplog):
     from spiderbot_rt.daemon import format_summary
     caplog.set_level(logging.INFO, "spiderbot.teleop")
-    srv, c = link(), client()
+    srv = link()
+    c = console(srv)
     send(srv, c, b"junk", expect=False)
     send(srv, c, b'{"v": 2, "seq": 1}')
     assert reply(c)["rejects"] == {"malformed": 1}
@@ -563,7 +608,7 @@ def test_a_dead_gate_is_logged_and_the_command_goes_stale(clock, caplog):
     caplog.set_level(logging.INFO, "spiderbot.teleop")
     srv = TeleopServer(TeleopConfig(port=0), 0.5, clock_ns=clock.now_ns).start()
     try:
-        c = client()
+        c = console(srv)
         c.sendto(b'{"v": 2, "seq": 1, "vx": 0.3}', srv.address)
         end = time.monotonic() + 5
         while srv.accepted < 1 and time.monotonic() < end:

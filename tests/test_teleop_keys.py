@@ -169,48 +169,82 @@ def test_an_estop_is_never_refused_for_its_sequence_or_the_rate(clock, keys, ser
 
 
 def test_an_unkeyed_robot_takes_drive_and_reset_only_from_its_console(clock, server):
-    """Without a key: an e-stop from anyone on loopback; a reset (or a drive command) only from the
-    daemon's own user or root. The other user here is a real process running as nobody."""
+    """Without a key: an e-stop from anyone on loopback UDP, and nothing else from UDP (root's datagrams
+    included); drive and reset only through the console socket, from the daemon's own user or root as
+    the kernel attached it to the datagram (SCM_CREDENTIALS). The other user here is a real process
+    running as nobody; the socket is opened to it (chmod 666) so its datagrams reach the uid check."""
     if os.geteuid() != 0:
         pytest.skip("needs root to run a sender as another user")
-    srv = server()
+    import tempfile
+    from spiderbot_rt.teleop.client import Sender
+    where = tempfile.mkdtemp(prefix="console-", dir="/tmp")  # pytest's tmp_path is 700: nobody can reach it
+    srv = server(console_socket=os.path.join(where, "teleop.sock"))
+    assert srv.console_path and os.stat(srv.console_path).st_mode & 0o777 == 0o600
     c = udp()
-    other = subprocess.Popen([sys.executable, "-c", OTHER_USER, str(srv.address[1])], stdout=subprocess.PIPE,
-                             stdin=subprocess.PIPE, text=True)
-    try:
+
+    def other_user(target: str, lines):
+        proc = subprocess.Popen([sys.executable, "-c", OTHER_USER, target], stdout=subprocess.PIPE,
+                                stdin=subprocess.PIPE, text=True)
         out = []
-        for line in ('{"v": 2, "seq": 1, "vx": 0.3}', '{"v": 2, "seq": 2, "estop": true}',
-                     '{"v": 2, "seq": 3, "reset": true}'):
-            other.stdin.write(line + "\n")
-            other.stdin.flush()
-            end = time.monotonic() + 5
-            while True:  # the gate looks the sender's socket up while the sender waits for the answer
-                srv.pump(0.05)
-                import select
-                if select.select([other.stdout], [], [], 0)[0]:
-                    out.append(json.loads(other.stdout.readline()))
-                    break
-                assert time.monotonic() < end, "no answer to the other user"
-        drive, estop, reset = out
-        assert (drive["type"], drive["reason"]) == ("nack", "not_console")
-        assert estop["type"] == "status"
-        assert (reset["type"], reset["reason"]) == ("nack", "not_console")
-        assert srv.latest(clock.now_ns()).estop and srv.latest(clock.now_ns()).estop  # still latched
-        # the console (this process: root) resets it
-        r = answer(srv, c, b'{"v": 2, "seq": 4, "reset": true}', 4)
-        assert r["type"] == "status" and srv.latest(clock.now_ns()).reset
-        assert srv.gate_stats["rejects"] == {"not_console": 2}
-    finally:
-        other.stdin.close()
-        other.wait(timeout=10)
+        try:
+            for line in lines:
+                proc.stdin.write(line + "\n")
+                proc.stdin.flush()
+                end = time.monotonic() + 5
+                while True:
+                    srv.pump(0.05)
+                    import select
+                    if select.select([proc.stdout], [], [], 0)[0]:
+                        out.append(json.loads(proc.stdout.readline()))
+                        break
+                    assert time.monotonic() < end, "no answer to the other user"
+        finally:
+            proc.stdin.close()
+            proc.wait(timeout=10)
+        return out
+    drive, estop, reset = other_user(str(srv.address[1]), ['{"v": 2, "seq": 1, "vx": 0.3}',
+                                                           '{"v": 2, "seq": 2, "estop": true}',
+                                                           '{"v": 2, "seq": 3, "reset": true}'])
+    assert (drive["type"], drive["reason"]) == ("nack", "not_console")
+    assert estop["type"] == "status"
+    assert (reset["type"], reset["reason"]) == ("nack", "not_console")
+    assert srv.latest(clock.now_ns()).estop and srv.latest(clock.now_ns()).estop  # still latched
+    r = answer(srv, c, b'{"v": 2, "seq": 4, "reset": true}', 4)     # root, but over UDP: not the console
+    assert (r["type"], r["reason"]) == ("nack", "not_console") and srv.latest(clock.now_ns()).estop
+    os.chmod(srv.console_path, 0o666)
+    os.chmod(where, 0o755)
+    (r,) = other_user(srv.console_path, ['{"v": 2, "seq": 5, "reset": true}'])
+    assert (r["type"], r["reason"]) == ("nack", "not_console")     # nobody, on the console: refused
+    assert srv.latest(clock.now_ns()).estop
+    console = Sender("", 0, console=srv.console_path)              # the console (this process: root)
+    console.send(reset=True, mode="stand")
+    end = time.monotonic() + 5
+    while srv.accepted < 2 and time.monotonic() < end:
+        srv.pump(0.05)
+    r = srv.latest(clock.now_ns())
+    assert r.reset and r.source.startswith("console:")
+    assert console.poll_status(2.0)["type"] == "status"             # the reply comes back on the console
+    console.send(vx=0.3)
+    while srv.accepted < 3 and time.monotonic() < end:
+        srv.pump(0.05)
+    assert srv.latest(clock.now_ns()).vx == pytest.approx(0.3)
+    assert srv.gate_stats["rejects"] == {"not_console": 4}
+    srv.stop()
+    assert not os.path.exists(srv.console_path)                     # removed at the end
+    os.rmdir(where)
 
 
 OTHER_USER = """
 import os, socket, sys
 os.setgid(65534); os.setuid(65534)
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", 0)); s.settimeout(5)
+target = sys.argv[1]
+if target.isdigit():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", 0)); to = ("127.0.0.1", int(target))
+else:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM); s.bind(""); to = target
+s.settimeout(5)
 for line in sys.stdin:
-    s.sendto(line.strip().encode(), ("127.0.0.1", int(sys.argv[1])))
+    s.sendto(line.strip().encode(), to)
     print(s.recv(4096).decode(), flush=True)
 """
 
@@ -445,3 +479,44 @@ def _wait_stopped(pid: int, timeout: float = 10.0) -> None:
                 return
         time.sleep(0.005)
     raise AssertionError("the gate did not stop")
+
+
+RACER = """
+import json, os, socket, sys, time
+port, shared = int(sys.argv[1]), int(sys.argv[2])
+os.setgid(65534); os.setuid(65534)
+junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+for i in range(10):
+    for _ in range(200):   # keep the gate busy, so it reads the reset after the sender has gone
+        junk.sendto(b'{"v":2,"seq":1,"vx":"x"}', ("127.0.0.1", port))
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.bind(("127.0.0.1", shared))   # beside root's 0.0.0.0:shared (SO_REUSEADDR: any user may)
+    s.sendto(json.dumps({"v": 2, "seq": 100 + i, "reset": True}).encode(), ("127.0.0.1", port))
+    s.close()
+    time.sleep(0.05)
+"""
+
+
+def test_another_user_cannot_pass_for_the_console_by_sharing_a_roots_port(clock, server):
+    """The console rule must not guess the sender from who owns its source port: a root socket bound to
+    0.0.0.0:P with SO_REUSEADDR (dhclient-style) lets user nobody bind 127.0.0.1:P too, send a reset and
+    close before the gate looks /proc/net/udp up, which then finds only root's socket. Unkeyed UDP now
+    takes only e-stops; none of nobody's resets is taken."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to run a sender as another user")
+    srv = server()
+    svc = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    svc.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    svc.bind(("0.0.0.0", 0))
+    try:
+        subprocess.run([sys.executable, "-c", RACER, str(srv.address[1]), str(svc.getsockname()[1])],
+                       timeout=60, check=True)
+        end = time.monotonic() + 10
+        while srv.gate_stats.get("received", 0) < 2010 and time.monotonic() < end:
+            srv.pump(0.05)
+        assert srv.gate_stats["received"] >= 2000
+        assert srv.accepted == 0 and not srv._edges, (srv.accepted, srv.gate_stats["rejects"])
+        assert srv.gate_stats["rejects"].get("not_console") == 10
+    finally:
+        svc.close()

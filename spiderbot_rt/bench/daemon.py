@@ -157,12 +157,16 @@ def _daemon_config(config, ports: dict, workdir: str, rate_hz: float, teleop_por
         raw["control"]["cpu_affinity"] = list(cpus)
     # measure overruns, don't fault on them (null: the trigger off); the watchdog at its widest (1 s)
     raw.setdefault("safety", {}).update(overrun_limit=None, watchdog_periods=int(rate_hz))
-    raw.setdefault("teleop", {}).update(enabled=True, bind="", port=teleop_port, key_file="")
+    raw.setdefault("teleop", {}).update(enabled=True, bind="", port=teleop_port, key_file="",
+                                        console_socket=os.path.join(workdir, CONSOLE))
     raw.setdefault("logging", {}).update(enabled=True, dir=os.path.join(workdir, "logs"))
     path = os.path.join(workdir, "bench-daemon.yaml")
     with open(path, "w") as f:
         yaml.safe_dump(raw, f, sort_keys=False)
     return path
+
+
+CONSOLE = "teleop.sock"   # the bench daemon's console socket, in the work directory
 
 
 def _free_udp_port() -> int:
@@ -175,10 +179,11 @@ def _free_udp_port() -> int:
 class _Teleop(threading.Thread):
     """A teleop client at 20 Hz: walk forward."""
 
-    def __init__(self, port: int):
+    def __init__(self, port: int, console: str):
         super().__init__(daemon=True)
         from ..teleop.client import Sender
-        self.sender = Sender("127.0.0.1", port, sender="bench")
+        # unkeyed: the console drives (unkeyed UDP takes only e-stops)
+        self.sender = Sender("127.0.0.1", port, sender="bench", console=console)
         self.stop = threading.Event()
 
     def run(self) -> None:
@@ -375,7 +380,7 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
             for _ in range(repeat):
                 for key, log in (("logging_on", True), ("logging_off", False)):
                     for attempt in range(2):  # a loaded machine can make start-up fail: once more, counted
-                        teleop = _Teleop(_port_of(path))
+                        teleop = _Teleop(_port_of(path), os.path.join(workdir, CONSOLE))
                         teleop.start()
                         try:
                             runs[key].append(run_daemon(path, seconds, rate_hz, log, workdir))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 import click
@@ -34,8 +35,12 @@ def _robot_name(cfg) -> str:
 @click.option("--rate", type=float, default=25.0, help="send rate, 20..50 Hz")
 @click.option("--hold", "hold_s", type=float, default=1.0, show_default=True,
               help="hold-to-drive: back to zero and stand after this many seconds without a key (0: sticky keys)")
+@click.option("--console/--no-console", "console", default=None,
+              help="through the robot's console socket (a daemon without a key: the way to drive and reset "
+                   "on the robot itself); default: when there is no key, the host is this machine and this "
+                   "user may write to the socket")
 @click.pass_context
-def teleop(ctx, config_path, host, port, key_file, sender_id, robot, rate, hold_s):
+def teleop(ctx, config_path, host, port, key_file, sender_id, robot, rate, hold_s, console):
     """Keyboard teleop: WASD vx/vy, Q/E wz, space stand, c sit, x e-stop, r reset."""
     if ctx.invoked_subcommand == "keygen":
         return  # needs neither a robot nor a config
@@ -52,7 +57,21 @@ def teleop(ctx, config_path, host, port, key_file, sender_id, robot, rate, hold_
     from ..teleop.wire import TO_RE
     if not TO_RE.match(robot):
         raise click.BadParameter("1..64 characters of A-Z a-z 0-9 _ -", param_hint="--robot")
-    ctx.obj = _Link(Sender(host, port, load_key(key_file) if key_file else None, sender_id, robot), robot)
+    from ..teleop.server import LOOPBACK, console_path
+    sock_path = console_path(cfg.teleop)
+    if console is None:  # unkeyed UDP takes only e-stops: on the robot itself, the console drives
+        console = not key_file and host in LOOPBACK and os.access(sock_path, os.W_OK)
+    elif console and not os.path.exists(sock_path):
+        click.echo(f"error: no console socket at {sock_path} (is the daemon of this config running, without "
+                   "a key? teleop.console_socket sets where)", err=True)
+        sys.exit(2)
+    try:
+        sender = Sender(host, port, load_key(key_file) if key_file else None, sender_id, robot,
+                        console=sock_path if console else None)
+    except OSError as e:
+        click.echo(f"error: {sock_path}: {e.strerror or e}", err=True)
+        sys.exit(2)
+    ctx.obj = _Link(sender, robot)
     if ctx.invoked_subcommand is None:
         if not 20 <= rate <= 50:
             raise click.BadParameter("rate must be 20..50 Hz", param_hint="--rate")

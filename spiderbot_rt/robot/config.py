@@ -522,6 +522,8 @@ class TeleopConfig:
     keys_file: str = setting("", doc="per-operator Ed25519 public keys with roles (a key table; not with key_file)")
     reset_by: str = setting("latcher", _one_of("latcher", "operator"),
                             doc="who clears an e-stop: latcher (the key that latched it, or a supervisor) | operator")
+    console_socket: str = setting("", doc='without a key: the console (AF_UNIX, mode 600) that may drive and '
+                                  'reset; "": <state_dir>/teleop.sock')
 
 
 @dataclass(frozen=True)

@@ -36,12 +36,17 @@ class Sender:
     None: learnt from the first reply that names one (a status, or the NACK of an unaddressed datagram)."""
 
     def __init__(self, host: str, port: int, key: bytes | None = None, sender: str = "",
-                 robot: str | None = None):
+                 robot: str | None = None, console: str | None = None):
         self.addr = (host, port)
         self.key = key
         self.sender = sender or default_sender_id()
         self.robot = robot
-        self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
+        if console:  # the robot's console socket (unkeyed: the way to drive and reset; the kernel says who)
+            self.addr = console
+            self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self.sock.bind("")  # an autobound name: where the replies come back
+        else:
+            self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self.seq = 0
         self.last_status: dict | None = None
@@ -53,7 +58,12 @@ class Sender:
         # the sequence number is this host's clock in microseconds (the robot checks it against its own)
         self.seq = max(time.time_ns() // 1000, self.seq + 1)
         cmd = TeleopCommand(self.seq, sender=self.sender, to=self.robot or "", **fields)
-        self.sock.sendto(encode(cmd, self.key), self.addr)
+        try:
+            self.sock.sendto(encode(cmd, self.key), self.addr)
+        except OSError:
+            if self.sock.family != socket.AF_UNIX:
+                raise
+            # the console: no daemon behind it (or its queue full) is a lost datagram, as over UDP
         return self.seq
 
     def poll_status(self, timeout: float = 0.0) -> dict | None:

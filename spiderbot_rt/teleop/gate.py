@@ -30,6 +30,7 @@ import json
 import os
 import select
 import socket
+import struct
 import sys
 import time
 
@@ -38,7 +39,7 @@ from .wire import (MAC_HEX, REASONS, Auth, KeyTable, Reject, SharedKey, TeleopCo
 
 SAVE_INTERVAL_S = 1.0
 STATS_INTERVAL_S = 0.25
-ROUNDS = 16           # round-robin rounds (one datagram of each lane, door and the shared socket) per poll
+ROUNDS = 16           # round-robin rounds (a datagram of each lane, door, the console, the shared socket) per poll
 BURST = 10            # token bucket depth per sender
 NACK_BURST = 5        # NACKs: a burst of 5, then 5 a second: at most 10 in any one second
 NACK_RATE_HZ = 5.0
@@ -68,43 +69,6 @@ def _refill(tokens: float, t_ns: int, now_ns: int, rate: float, depth: float) ->
     return min(depth, tokens + (now_ns - t_ns) * 1e-9 * rate)
 
 
-def peer_uid(addr) -> set[int]:
-    """The owners of the local UDP sockets a loopback datagram from ``addr`` can have come from (its
-    source address:port, or the wildcard address on that port), from /proc/net/udp{,6}; empty if none
-    (the sender closed its socket: it is then nobody's console). Another user cannot send from a port
-    bound by this one (SO_REUSEPORT sharing needs the same user), and spoofing a loopback source needs
-    CAP_NET_RAW, so this is the sender's user."""
-    host, port = addr[0], int(addr[1])
-    want4 = set()
-    want6 = set()
-    try:
-        if ":" in host:
-            b = socket.inet_pton(socket.AF_INET6, host)
-        else:
-            b4 = socket.inet_aton(host)
-            want4 |= {f"{int.from_bytes(b4, sys.byteorder):08X}", "00000000"}
-            b = bytes(10) + b"\xff\xff" + b4  # a dual-stack socket's view of it
-        want6 |= {"".join(f"{int.from_bytes(b[i:i + 4], sys.byteorder):08X}" for i in range(0, 16, 4)),
-                  "0" * 32}
-    except OSError:
-        return set()
-    uids = set()
-    for path, want in (("/proc/net/udp", want4), ("/proc/net/udp6", want6)):
-        if not want:
-            continue
-        try:
-            with open(path) as f:
-                next(f)
-                for line in f:
-                    parts = line.split()
-                    a, _, p = parts[1].partition(":")
-                    if int(p, 16) == port and a in want:
-                        uids.add(int(parts[7]))
-        except (OSError, ValueError, IndexError, StopIteration):
-            continue
-    return uids
-
-
 _synced_cache = [None, 0.0]
 
 
@@ -130,13 +94,14 @@ def robot_clock_synced() -> bool | None:
 class Gate:
     """The checks, without I/O: ``handle(data, addr)`` -> an accepted TeleopCommand, or None (and a
     NACK to send, in ``self.nacks``). ``key``: an ``Auth`` (a key table), a shared key (bytes) or None.
-    ``console_uids``: without a key, the users whose loopback datagrams may drive and reset (None: no
-    such rule, anyone's may: ``allow_unauthenticated``)."""
+    ``console_uids``: without a key, the users whose datagrams on the console socket may drive and reset
+    (the kernel's SCM_CREDENTIALS of each, ``uid`` in ``handle``); unkeyed UDP takes only e-stops (None:
+    no such rule, anyone's may: ``allow_unauthenticated``)."""
 
     def __init__(self, key, *, max_packet_bytes: int = 512, max_rate_hz: float = 200.0,
                  max_senders: int = 64, clock_window_s: float = 60.0, state_path: str = "",
                  robot: str = "spiderbot", fleet: bool = False, console_uids=None, nack_unkeyed: bool = False,
-                 clock_ns=time.monotonic_ns, wall_us=lambda: time.time_ns() // 1000, uid_of=peer_uid):
+                 clock_ns=time.monotonic_ns, wall_us=lambda: time.time_ns() // 1000):
         self.auth: Auth = key if isinstance(key, Auth) else make_auth(key)
         self.keyed = self.auth.keyed
         self.reply_key = self.auth.key if isinstance(self.auth, SharedKey) else None
@@ -150,7 +115,6 @@ class Gate:
         self.state_path = state_path if self.keyed else ""
         self.console_uids = None if console_uids is None else set(console_uids)
         self.nack_unkeyed = nack_unkeyed  # loopback only: an unkeyed NACK cannot reflect to the network
-        self.uid_of = uid_of
         self.clock_ns = clock_ns
         self.wall_us = wall_us
         self.senders: collections.OrderedDict[str, _Sender] = collections.OrderedDict()
@@ -228,8 +192,9 @@ class Gate:
         self.reject_count += 1
         self.last_reason = reason
 
-    def handle(self, data: bytes, addr, door: bool = False) -> TeleopCommand | None:
-        """``door``: it came through the fleet link's door (not a UDP address)."""
+    def handle(self, data: bytes, addr, door: bool = False, uid: int | None = None) -> TeleopCommand | None:
+        """``door``: it came through the fleet link's door (not a UDP address); ``uid``: the sender's user
+        as the kernel attached it to a console datagram (None: not from the console)."""
         self.received += 1
         self.last_reason = None
         auth = self.auth
@@ -248,12 +213,13 @@ class Gate:
         default = "fleet" if door else f"{addr[0]}:{addr[1]}"
         try:
             cmd = parse(data, auth, self.max_bytes, default, self.robot, self.fleet)
-            if not self._admit(cmd, addr, door):
+            if not self._admit(cmd, addr, door, uid):
                 return None
         except Reject as r:
             self._count(r.reason)
             nack_to = r.sender
-            if nack_to is None and not self.keyed and self.nack_unkeyed and r.reason not in PRE_AUTH:
+            if nack_to is None and not self.keyed and (self.nack_unkeyed or uid is not None) and \
+                    r.reason not in PRE_AUTH:
                 nack_to = default
             if nack_to is not None:
                 self._nack(r, nack_to, addr)
@@ -264,7 +230,7 @@ class Gate:
         self.accepted += 1
         return cmd
 
-    def _admit(self, cmd: TeleopCommand, addr, door: bool) -> bool:
+    def _admit(self, cmd: TeleopCommand, addr, door: bool, uid: int | None = None) -> bool:
         ident = cmd.ident
         who = ident
         now = self.clock_ns()
@@ -302,8 +268,9 @@ class Gate:
             self._total = (tokens, now)
             raise Reject("rate_total", who, cmd.seq)
         if not self.keyed and not door and self.console_uids is not None:
-            uids = self.uid_of(addr)
-            if not uids or not uids <= self.console_uids:
+            # the console's credentials were attached by the kernel when the datagram was sent; a UDP
+            # source port's owner is a guess taken later (and SO_REUSEADDR lets users share a port)
+            if uid is None or uid not in self.console_uids:
                 self._total = (tokens - 1.0, now)
                 s.tokens -= 1.0
                 raise Reject("not_console", who, cmd.seq)
@@ -418,12 +385,24 @@ def _recv(sock, bufsize: int):
     return data, addr, drops
 
 
+def _recv_console(sock, bufsize: int):
+    """One console datagram, its sender's address (for the reply; None when unbound) and the sender's
+    (pid, uid) from SCM_CREDENTIALS (None if the kernel attached none)."""
+    data, anc, _, addr = sock.recvmsg(bufsize, socket.CMSG_SPACE(12))
+    cred = None
+    for level, kind, value in anc:
+        if level == socket.SOL_SOCKET and kind == socket.SCM_CREDENTIALS and len(value) >= 12:
+            pid, uid, _gid = struct.unpack("3i", value[:12])
+            cred = (pid, uid)
+    return data, addr, cred
+
+
 def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session: dict,
-          doors: list[tuple[str, socket.socket]] = ()) -> None:
+          doors: list[tuple[str, socket.socket]] = (), console: socket.socket | None = None) -> None:
     """The gate's main loop: after each poll, up to ``ROUNDS`` rounds of one datagram from each ready
-    lane, each fleet door and the shared socket in turn (true round-robin: a flood in one costs every
-    other one check per round), then housekeeping; ends when ``control`` (the daemon's end of a pipe)
-    closes, i.e. when the daemon stops or dies."""
+    lane, each fleet door, the console and the shared socket in turn (true round-robin: a flood in one
+    costs every other one check per round), then housekeeping; ends when ``control`` (the daemon's end
+    of a pipe) closes, i.e. when the daemon stops or dies."""
     udp.setblocking(False)
     try:
         udp.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
@@ -438,6 +417,9 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
     for _, d in doors:
         d.setblocking(False)
         poller.register(d.fileno(), select.POLLIN)
+    if console is not None:
+        console.setblocking(False)
+        poller.register(console.fileno(), select.POLLIN)
     lanes = Lanes(udp, poller) if gate.keyed else None
     bufsize = max(2048, gate.max_bytes + 1)  # a larger datagram is cut to this, and still too large
     door_counts = {name: [0, 0] for name, _ in doors}   # name -> [received, rejected]
@@ -466,8 +448,10 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
             sent_stats = full_stats()
             send(sent_stats)
 
-    def one(data, addr, shared: bool, door: tuple | None = None) -> TeleopCommand | None:
-        cmd = gate.handle(data, addr, door=door is not None)
+    def one(data, addr, shared: bool, door: tuple | None = None,
+            cons: tuple | None = None) -> TeleopCommand | None:
+        """``cons``: a console datagram's (reply address, uid)."""
+        cmd = gate.handle(data, addr, door=door is not None, uid=cons[1] if cons else None)
         if cmd is not None or gate.nacks:
             sync_stats()
         if cmd is not None:
@@ -476,6 +460,8 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
                    "reset": cmd.reset, "to": cmd.to}
             if door is not None:
                 msg["door"], msg["via"] = door[1], door[0]
+            elif cons is not None:
+                msg["console"], msg["uid"] = _enc_addr(cons[0]), cons[1]
             else:
                 msg["addr"] = list(addr[:2])
             send(msg)
@@ -485,6 +471,12 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
             reply.update(session)
             if door is not None:
                 send({"t": "nack", "door": door[1], "via": door[0], "reply": reply})
+            elif cons is not None:
+                if cons[0] is not None:
+                    try:
+                        console.sendto(encode_reply(reply, None), cons[0])
+                    except OSError:
+                        pass
             else:
                 try:
                     udp.sendto(encode_reply(reply, gate.reply_key), to)
@@ -507,6 +499,13 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
                     c[0] += 1
             if drops is not None and ident in lanes.counts:
                 lanes.counts[ident][1] = drops
+        elif kind == "console":
+            try:
+                data, addr, cred = _recv_console(console, bufsize)
+            except OSError:
+                return False
+            pid, uid = cred if cred is not None else (0, None)
+            one(data, ("console", pid), False, cons=(addr or None, uid))
         elif kind == "door":
             name, d = entry
             try:
@@ -535,12 +534,15 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
             if not os.read(control.fileno(), 4096):
                 break
         busy = False
-        # true round-robin: one datagram from each ready lane, each door and the shared socket in turn,
-        # so junk in one (an Ed25519 check each) costs the others one check per round, never a batch
+        # true round-robin: one datagram from each ready lane, each door, the console and the shared
+        # socket in turn, so junk in one (an Ed25519 check each) costs the others one check per round,
+        # never a batch
         ready = []
         if lanes is not None:
             ready += [("lane", lanes.by_fd[fd]) for fd in events if fd in lanes.by_fd]
         ready += [("door", d) for d in doors]
+        if console is not None:
+            ready.append(("console", None))
         ready.append(("shared", None))
         for _ in range(ROUNDS):
             if not ready:
@@ -565,6 +567,13 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
     send(full_stats())
 
 
+def _enc_addr(addr):
+    """A console sender's address for the JSON pipe (see ``server.console_addr``)."""
+    if isinstance(addr, bytes):
+        return ["b", addr.hex()]
+    return ["s", addr] if addr else None
+
+
 def _save(gate: Gate, pipe) -> None:
     try:
         gate.save()
@@ -576,13 +585,15 @@ def _save(gate: Gate, pipe) -> None:
 
 
 def main() -> None:
-    """The child process: ``python -m spiderbot_rt.teleop.gate UDP_FD PIPE_FD [NAME=DOOR_FD ...]``; its
-    settings (key included, never in argv) arrive as one JSON line on stdin, which then stays open until
-    the end."""
+    """The child process: ``python -m spiderbot_rt.teleop.gate UDP_FD PIPE_FD [NAME=DOOR_FD ...]
+    [console=FD]``; its settings (key included, never in argv) arrive as one JSON line on stdin, which
+    then stays open until the end."""
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon decides when the gate ends
     udp_fd, pipe_fd = int(sys.argv[1]), int(sys.argv[2])
     doors = [(a.split("=")[0], socket.socket(fileno=int(a.split("=")[1]))) for a in sys.argv[3:]]
+    console = next((d for name, d in doors if name == "console"), None)
+    doors = [(name, d) for name, d in doors if name != "console"]
     line = sys.stdin.buffer.readline()
     cfg = json.loads(line)
     try:
@@ -609,7 +620,7 @@ def main() -> None:
                 state_path=cfg.get("state_path", ""), robot=cfg.get("robot", "spiderbot"),
                 fleet=bool(cfg.get("fleet", False)), console_uids=cfg.get("console_uids"),
                 nack_unkeyed=bool(cfg.get("nack_unkeyed", False)))
-    serve(gate, udp, pipe, sys.stdin, cfg.get("session", {}), doors)
+    serve(gate, udp, pipe, sys.stdin, cfg.get("session", {}), doors, console)
 
 
 if __name__ == "__main__":

@@ -51,6 +51,7 @@ log = logging.getLogger("spiderbot.teleop")
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
 DOORS = ("own", "fleet")   # the fleet link's ways in: spiderbot/<name>/cmd and spiderbot/fleet/cmd
 REJECT_LOG_INTERVAL_S = 10.0
+CONSOLE_FILE = "teleop.sock"       # without a key: the console socket, in the state directory
 LATCH_FILE = "teleop_latch.json"   # who latched the e-stop (teleop.state_dir, beside teleop_seq.json)
 
 
@@ -64,6 +65,50 @@ def default_state_dir() -> str:
     if os.access("/var/lib/spiderbot", os.W_OK):
         return "/var/lib/spiderbot"
     return os.path.join(os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state"), "spiderbot")
+
+
+def console_path(config, state_dir: str | None = None) -> str:
+    """Where the console socket of a daemon with this teleop config is (``teleop.console_socket``, else
+    ``teleop.sock`` in its state directory): the server binds it, the CLI client finds it."""
+    if getattr(config, "console_socket", ""):
+        return config.console_socket
+    d = state_dir if state_dir is not None else (config.state_dir or default_state_dir())
+    return os.path.join(d, CONSOLE_FILE)
+
+
+def open_console(path: str) -> socket.socket:
+    """The console: an AF_UNIX datagram socket at ``path`` (its directory made mode 700, the socket mode
+    600), with SO_PASSCRED, so the kernel attaches each sender's credentials to its datagram when it is
+    sent: who sent it is known, never guessed afterwards. A stale socket file (no daemon behind it) is
+    replaced; a live one is an error."""
+    d = os.path.dirname(path) or "."
+    os.makedirs(d, mode=0o700, exist_ok=True)
+    if os.path.lexists(path):
+        import stat
+        if not stat.S_ISSOCK(os.lstat(path).st_mode):
+            raise OSError(errno.EEXIST, f"{path} exists and is not a socket")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        try:
+            probe.connect(path)
+            raise OSError(errno.EADDRINUSE, "another daemon's console is there")
+        except ConnectionRefusedError:
+            os.unlink(path)  # nobody behind it: left by a daemon that died
+        finally:
+            probe.close()
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        old = os.umask(0o177)
+        try:
+            s.bind(path)
+        finally:
+            os.umask(old)
+        os.chmod(path, 0o600)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 18)
+    except OSError:
+        s.close()
+        raise
+    return s
 
 
 class TeleopServer:
@@ -125,6 +170,19 @@ class TeleopServer:
             raise TeleopError(f"teleop cannot listen on {bind or '127.0.0.1'}:{config.port}: "
                               f"{e.strerror or e}{hint}") from None
         self.address = self.sock.getsockname()
+        # without a key, drive and reset come only from the console: an AF_UNIX socket whose datagrams
+        # carry their sender's credentials (SCM_CREDENTIALS); unkeyed UDP takes e-stops only
+        self.console: socket.socket | None = None
+        self.console_path = ""
+        if self.key is None and not config.allow_unauthenticated:
+            path = console_path(config, state_dir)
+            try:
+                self.console = open_console(path)
+                self.console_path = path
+                self._console_ino = os.stat(path).st_ino
+            except OSError as e:
+                log.warning("teleop: no console at %s (%s): without a key only e-stops are taken; set "
+                            "teleop.console_socket", path, e.strerror or e)
         self.session_id = secrets.token_hex(4)  # tells a client that the daemon restarted
         self.robot = robot      # the name in every status reply, and the "to" the gate takes
         self.fleet = fleet      # in a fleet: "to": "*" is taken too
@@ -209,6 +267,9 @@ class TeleopServer:
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         fds = [self.sock.fileno(), theirs.fileno()]
         door_args, door_ends = [], []
+        if self.console is not None:
+            door_args.append(f"console={self.console.fileno()}")
+            fds.append(self.console.fileno())
         if self.fleet:  # one bounded kernel queue per zenoh key: junk on one never fills the other's
             for name in DOORS:
                 ours, gates = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -327,6 +388,11 @@ class TeleopServer:
             self._to_fleet(msg["door"], obj)
             return
         try:
+            if "console" in msg:
+                to = console_addr(msg["console"])
+                if to is not None and self.console is not None:
+                    self.console.sendto(encode_reply(obj, None), to)
+                return
             self.sock.sendto(encode_reply(obj, self.reply_key), tuple(msg["addr"]))
         except OSError:
             pass
@@ -352,7 +418,11 @@ class TeleopServer:
             self._save_owners()
 
     def _where(self, msg: dict) -> str:
-        return f"{msg['via']} door" if "door" in msg else "udp %s:%s" % tuple(msg["addr"])
+        if "door" in msg:
+            return f"{msg['via']} door"
+        if "console" in msg:
+            return f"console, uid {msg.get('uid')}"
+        return "udp %s:%s" % tuple(msg["addr"])
 
     def _reset_refusal(self, msg: dict, ident: str) -> str | None:
         """Why this (authentic) reset may not clear the latch, or None. Called under the lock."""
@@ -375,7 +445,7 @@ class TeleopServer:
         # without a key table the id
         owner = msg.get("kid") or msg["id"]
         who = printable(ident)
-        via = msg.get("via") and "fleet" or "udp"
+        via = msg.get("via") and "fleet" or ("console" if "console" in msg else "udp")
         msg["source"] = f"{via}:{who}"
         edge = refused = None
         with self._lock:
@@ -518,12 +588,28 @@ class TeleopServer:
                 pass
         self._wake_r = self._wake_w = -1
         self.sock.close()
+        if self.console is not None:
+            self.console.close()
+            self.console = None
+            try:
+                if os.stat(self.console_path).st_ino == self._console_ino:  # still ours
+                    os.unlink(self.console_path)
+            except OSError:
+                pass
         out = {"accepted": self.accepted, "received": self.gate_stats.get("received", 0),
                "rejects": self._all_rejects()}
         if out["received"]:
             log.info("teleop: %d datagrams, %d accepted, rejected: %s", out["received"], out["accepted"],
                      _reasons(self.gate_stats) or "none")
         return out
+
+
+def console_addr(enc):
+    """A console sender's address from the gate's message (``["b", hex]``: an abstract or autobound
+    name; ``["s", path]``), or None (an unbound sender: no reply can reach it)."""
+    if not isinstance(enc, list) or len(enc) != 2:
+        return None
+    return bytes.fromhex(enc[1]) if enc[0] == "b" else enc[1]
 
 
 def _daemon_cpus() -> list[int]:

@@ -14,8 +14,9 @@ Three ways a robot can take datagrams (``Auth``):
   can forge an operator, and a compromised robot cannot command its peers.
 * a **shared key** (``teleop.key_file``, legacy): HMAC-SHA256 with 64 hex digits instead; every holder is
   an operator and can forge every other.
-* **no key**: loopback only, unsigned; anything but an e-stop only from the robot's console (the
-  daemon's own user or root, see ``teleop.gate.peer_uid``).
+* **no key**: loopback only, unsigned; anything but an e-stop only from the robot's console (an AF_UNIX
+  socket whose datagrams carry the sender's uid, SCM_CREDENTIALS: the daemon's own user or root; see
+  ``teleop.server.open_console``).
 
 With a key the sender's identity (``id``, and ``kid``) is inside what is signed, and ``seq`` is the
 sender's clock in microseconds since the Unix epoch (MAVLink 2 signing's timestamp idea): it must
