@@ -381,3 +381,45 @@ def test_fleet_estop_without_a_key_says_why_it_is_not_confirmed(gated, router):
     line = [ln for ln in r.output.splitlines() if ln.startswith("a ")][0]
     assert "NOT CONFIRMED:" in line and "unsigned" in line and "--key" in line, r.output
     assert not server._latched
+
+
+def test_fleet_estop_confirmation_is_the_key_s_robot_never_the_payload_s(router, sessions):
+    """An ESTOP event counts for the robot whose key it came on: a payload naming robot a on another
+    robot's key (any robot certificate may publish spiderbot/*/event) is dropped, so is one on a
+    wildcard key, and an event without "robot" does not abort the confirmation (review2 finding 6)."""
+    import threading
+    forger = sessions()
+    stop = threading.Event()
+
+    def publish(puts):
+        def run():
+            while not stop.is_set():
+                for k, payload in puts:
+                    forger.put(k, json.dumps(payload))
+                time.sleep(0.02)
+        stop.clear()
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        return t
+
+    t = publish([("spiderbot/x/event", {"robot": "a", "new": "ESTOP"}),
+                 ("spiderbot/*/event", {"new": "ESTOP"}),
+                 ("spiderbot/x/ack", {"robot": "a", "accepted": False, "reason": "bad_sig", "seq": None})])
+    r = CliRunner().invoke(main, ["fleet", "--connect", router, "estop", "--robots", "a", "--wait", "0.5"])
+    stop.set()
+    t.join(2)
+    assert r.exit_code == 1, r.output
+    assert "a " in r.output and "NOT CONFIRMED" in r.output and "bad signature" not in r.output, r.output
+    # the robot's own key, a payload without "robot": confirmed, no KeyError
+    t = publish([("spiderbot/z/event", {"new": "STAND"}), ("spiderbot/a/event", {"new": "ESTOP"})])
+    r = CliRunner().invoke(main, ["fleet", "--connect", router, "estop", "--robots", "a", "--wait", "2"])
+    stop.set()
+    t.join(2)
+    assert r.exit_code == 0 and "ESTOP confirmed" in r.output, (r.output, r.exception)
+    view = FleetView(sessions())
+    t = publish([("spiderbot/x/event", {"robot": "a", "new": "ESTOP"}), ("spiderbot/a/event", {"new": "SIT"})])
+    assert view.wait(lambda v: v.forged > 0 and any(e.get("new") == "SIT" for _, e in v.events), 5)
+    stop.set()
+    t.join(2)
+    assert {e["robot"] for _, e in list(view.events)} == {"a"}
+    view.close()

@@ -6,11 +6,14 @@ from __future__ import annotations
 import collections
 import json
 import os
+import re
 import socket
 import threading
 import time
 
 from . import FLEET_CMD, PREFIX, key, name_of
+
+_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")   # a robot's name (fleet.name); not a wildcard chunk
 
 
 class FleetView:
@@ -24,6 +27,7 @@ class FleetView:
         self.status: dict[str, tuple[dict, float]] = {}   # name -> (status, monotonic receive time)
         self.events: collections.deque = collections.deque(maxlen=4096)  # (recv_ns wall, event)
         self.acks: collections.deque = collections.deque(maxlen=4096)
+        self.forged = 0   # events/acks whose payload named another robot than their key: dropped
         self._changed = threading.Condition(self._lock)
         self._subs = [
             session.liveliness().declare_subscriber(f"{PREFIX}/*/alive", self._on_alive, history=True),
@@ -58,16 +62,31 @@ class FleetView:
                 self.status[name_of(sample.key_expr)] = (st, time.monotonic())
                 self._changed.notify_all()
 
+    def _from_key(self, sample) -> dict | None:
+        """An event or ack, its ``robot`` the name in the key it came on (``spiderbot/<name>/...``): the
+        router's ACL decides who may publish on that key, nobody checks the payload. A payload naming
+        another robot is dropped and counted (``forged``); so is a key that names no robot (``*``)."""
+        obj = self._json(sample)
+        name = name_of(sample.key_expr)
+        if not isinstance(obj, dict) or not _NAME.fullmatch(name) or name == "fleet":  # a wildcard key too
+            return None
+        if obj.get("robot", name) != name:
+            with self._lock:
+                self.forged += 1
+            return None
+        obj["robot"] = name
+        return obj
+
     def _on_event(self, sample) -> None:
-        ev = self._json(sample)
-        if isinstance(ev, dict):
+        ev = self._from_key(sample)
+        if ev is not None:
             with self._changed:
                 self.events.append((time.time_ns(), ev))
                 self._changed.notify_all()
 
     def _on_ack(self, sample) -> None:
-        ack = self._json(sample)
-        if isinstance(ack, dict):
+        ack = self._from_key(sample)
+        if ack is not None:
             with self._changed:
                 self.acks.append((time.time_ns(), ack))
                 self._changed.notify_all()
