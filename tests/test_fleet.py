@@ -65,7 +65,7 @@ def _config_text(extra: str, robot: str = "spiderbot") -> str:
 
 def test_fleet_config_defaults_to_off_and_to_the_robot_name():
     cfg = load_config(CONFIG, _config_text("", robot="rover_3"))
-    assert cfg.fleet.enabled is False and cfg.fleet.name == "rover_3" and cfg.fleet.mode == "peer"
+    assert cfg.fleet.enabled is False and cfg.fleet.name == "rover_3" and cfg.fleet.mode == ""  # peer
     cfg = load_config(CONFIG, _config_text("fleet: {enabled: true, name: r9, mode: client, "
                                            "connect: [tcp/10.0.0.1:7447]}"))
     assert cfg.fleet.name == "r9" and cfg.fleet.connect == ("tcp/10.0.0.1:7447",)
@@ -423,3 +423,30 @@ def test_fleet_estop_confirmation_is_the_key_s_robot_never_the_payload_s(router,
     t.join(2)
     assert {e["robot"] for _, e in list(view.events)} == {"a"}
     view.close()
+
+
+def test_the_zenoh_config_file_s_mode_is_kept_and_a_conflicting_one_refused(tmp_path):
+    """robot.json5 says client: a robot configured with only zenoh_config runs as a client of the router
+    (before, fleet.mode's default peer was written over it: a peer outside the router's access control);
+    a fleet.mode that differs from the file's is refused; without a file the default is peer (review2
+    finding 7)."""
+    from spiderbot_rt.fleet import FleetError
+    from spiderbot_rt.fleet.session import from_config
+    import spiderbot_rt
+    shipped = os.path.join(os.path.dirname(spiderbot_rt.__file__), "data", "zenoh", "robot.json5")
+    cfg = load_config(CONFIG, _config_text(f"fleet: {{zenoh_config: {shipped}}}"))
+    assert json.loads(from_config(cfg.fleet, check_only=True).get_json("mode")) == "client"
+    cfg = load_config(CONFIG, _config_text(f"fleet: {{mode: client, zenoh_config: {shipped}}}"))
+    assert json.loads(from_config(cfg.fleet, check_only=True).get_json("mode")) == "client"
+    cfg = load_config(CONFIG, _config_text(f"fleet: {{mode: peer, zenoh_config: {shipped}}}"))
+    with pytest.raises(FleetError, match="conflicts with mode client"):
+        from_config(cfg.fleet, check_only=True)
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{ scouting: { multicast: { enabled: false } } }")
+    cfg = load_config(CONFIG, _config_text(f"fleet: {{zenoh_config: {bare}}}"))
+    assert json.loads(from_config(cfg.fleet, check_only=True).get_json("mode")) == "peer"
+    cfg = load_config(CONFIG, _config_text(""))
+    assert json.loads(from_config(cfg.fleet, check_only=True).get_json("mode")) == "peer"
+    # the CLI's --mode is refused the same way
+    r = CliRunner().invoke(main, ["fleet", "--zenoh-config", shipped, "--mode", "peer", "status"])
+    assert r.exit_code == 2 and r.output.startswith("error: fleet mode peer conflicts"), r.output

@@ -40,8 +40,10 @@ class _Ctx:
                 zcfg = zcfg or fc.zenoh_config
             if not connect and not listen and not self.scout:
                 connect = ["tcp/127.0.0.1:7447"]  # a router on this machine
-            self._session = open_session(mode=mode or ("peer" if self.scout else "client"), connect=connect, listen=listen,
-                                         multicast_scouting=self.scout, zenoh_config=zcfg)
+            # no --mode: the zenoh config file's, else client (peer with --scout)
+            self._session = open_session(mode=mode or "", default_mode="peer" if self.scout else "client",
+                                         connect=connect, listen=listen, multicast_scouting=self.scout,
+                                         zenoh_config=zcfg)
         return self._session
 
     def key(self) -> bytes | None:

@@ -408,7 +408,7 @@ def attach(config, server, fallback, clock_ns):
         server = validation_only_server(config.teleop, config.safety.command_timeout_s, fallback=fallback,
                                         clock_ns=clock_ns, robot=fc.name).start()
     try:
-        from_config(fc, check_only=True)  # a bad endpoint or zenoh config file stops the daemon here
+        zcfg = from_config(fc, check_only=True)  # a bad endpoint or zenoh config file stops the daemon here
     except BaseException:
         if created:
             server.stop()
@@ -418,5 +418,6 @@ def attach(config, server, fallback, clock_ns):
     link.closers = [server.stop] if created else []
     if created:
         link.observers.append(server)  # the daemon registers only its UDP server as an observer
-    log.info("fleet: %s on zenoh (%s), commands %s", fc.name, fc.mode, "on" if commands_on else "off")
+    log.info("fleet: %s on zenoh (%s), commands %s", fc.name, json.loads(zcfg.get_json("mode")),
+             "on" if commands_on else "off")
     return link, server or fallback

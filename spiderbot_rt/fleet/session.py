@@ -15,9 +15,13 @@ def _zenoh():
     return zenoh
 
 
-def make_config(*, mode: str = "peer", listen=(), connect=(), multicast_scouting: bool = False,
-                zenoh_config: str = "", keep_trying: bool = False):
+def make_config(*, mode: str = "", listen=(), connect=(), multicast_scouting: bool = False,
+                zenoh_config: str = "", keep_trying: bool = False, default_mode: str = "peer"):
     """The zenoh.Config, checked here so that a bad endpoint or config file fails before anything opens.
+
+    ``mode`` "": the ``zenoh_config`` file's mode, else ``default_mode``; a mode given that differs from
+    the file's is refused (a robot whose robot.json5 says client must not quietly run as a peer, outside
+    the router's access control).
 
     Multicast scouting is off unless asked for: peers find each other through the listed endpoints (and
     zenoh's gossip over them), so a test or a lab network sees only what it names. ``keep_trying``: keep
@@ -26,6 +30,10 @@ def make_config(*, mode: str = "peer", listen=(), connect=(), multicast_scouting
     zenoh = _zenoh()
     try:
         cfg = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
+        in_file = json.loads(cfg.get_json("mode"))  # None: the file sets none
+        if mode and in_file and mode != in_file:
+            raise FleetError(f"fleet mode {mode} conflicts with mode {in_file} in {zenoh_config}: drop one")
+        mode = mode or in_file or default_mode
         cfg.insert_json5("mode", json.dumps(mode))
         if listen:
             cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))

@@ -532,7 +532,8 @@ class FleetConfig:
 
     enabled: bool = setting(False, doc="the Zenoh fleet link (extra fleet)")
     name: str = setting("", parse=_fleet_name, doc="key chunk under spiderbot/<name>/...; default: robot")
-    mode: str = setting("peer", _one_of("peer", "client"), doc="peer (LAN mesh) or client (through a router)")
+    mode: str = setting("", _one_of("", "peer", "client"),
+                        doc='peer (LAN mesh) or client (through a router); "": zenoh_config\'s, else peer')
     listen: tuple[str, ...] = setting((), parse=_endpoints, doc="zenoh endpoints, e.g. tcp/0.0.0.0:7447")
     connect: tuple[str, ...] = setting((), parse=_endpoints, doc="e.g. tcp/192.168.1.10:7447 (the router)")
     multicast_scouting: bool = setting(False, doc="zenoh's UDP multicast discovery")
