@@ -340,8 +340,36 @@ def test_service_install_makes_the_table_and_an_operator_key_with_the_right_mode
     assert KeyTable.load(table).public["operator"].hex() == signer.public_hex()
     out = capsys.readouterr().out
     assert "scp" in out and "shred" in out and key in out
-    with pytest.raises(TeleopError, match="exists"):
+    before = open(key, "rb").read()
+    with pytest.raises(TeleopError, match="already in the table"):
         _make_keys(table, key)  # never overwrites a key
+    assert open(key, "rb").read() == before
+
+
+def test_service_install_keeps_an_operator_key_left_when_the_table_is_gone(tmp_path):
+    """An earlier install's /root/spiderbot-operator.key survives, the table does not: the key step
+    puts that key's public half into a new table (before: the O_EXCL write raised an uncaught
+    TeleopError after the venv and the config were installed); a step's error is one line, exit 1
+    (review2 finding 8)."""
+    from spiderbot_rt.service.install import Step, _make_keys, execute
+    table, key = str(tmp_path / "etc" / "teleop-keys"), str(tmp_path / "operator.key")
+    _make_keys(table, key, echo=lambda *_: None)
+    before = open(key, "rb").read()
+    os.unlink(table)
+    out = []
+    _make_keys(table, key, echo=out.append)
+    assert open(key, "rb").read() == before and "kept the operator key 'operator'" in out[0]
+    assert KeyTable.load(table).public["operator"].hex() == load_key(key).public_hex()
+    if os.geteuid() != 0:
+        return  # execute() refuses to run its steps without root
+    os.unlink(table)
+    with open(key, "wb") as f:
+        f.write(b"s" * 32)   # a shared key where the operator key was: refused in one line
+    out = []
+    rc = execute([Step("keys", action=lambda: _make_keys(table, key, echo=out.append)),
+                  Step("never reached", action=lambda: out.append("reached"))], False, out.append)
+    assert rc == 1 and out[-1].startswith("error: step 1 failed:") and "not an operator key" in out[-1], out
+    assert not os.path.exists(table)
 
 
 def test_an_estop_after_a_reset_the_loop_has_not_taken_yet_is_not_lost(clock, keys, server):

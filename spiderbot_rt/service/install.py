@@ -66,9 +66,20 @@ def _write(path: str, text: str, mode: int = 0o644) -> Callable[[], None]:
 
 
 def _make_keys(table: str = KEYS, operator_key: str = OPERATOR_KEY, kid: str = "operator", echo=print):
-    """The robot's key table with one operator key (root-owned 644), the private key beside root (600)."""
+    """The robot's key table with one operator key (root-owned 644), the private key beside root (600).
+    An operator key left by an earlier install (the table since removed) is kept, never overwritten: its
+    public key goes into the new table (it may already be handed over)."""
     from ..teleop.keys import add_to_table, write_operator_key
-    pub = write_operator_key(operator_key, kid)
+    from ..teleop.wire import Signer, TeleopError, load_key
+    if os.path.exists(operator_key):
+        old = load_key(operator_key)
+        if not isinstance(old, Signer):
+            raise TeleopError(f"{operator_key} exists and is not an operator key: move it away and run the "
+                              "install again")
+        kid, pub = old.kid, old.public_hex()
+        echo(f"    kept the operator key {kid!r} an earlier install left in {operator_key}")
+    else:
+        pub = write_operator_key(operator_key, kid)
     add_to_table(table, kid, "operator", pub, owner=(0, 0) if os.geteuid() == 0 else None)
     echo(HANDOVER.format(key=operator_key, table=table, kid=kid))
 
@@ -120,7 +131,7 @@ def install_steps(config_src: str | None = None, source: str | None = None) -> l
              action=_write(os.path.join(ETC, "spiderbot.yaml"), _installed_config(config_src)),
              skip_if=lambda: os.path.exists(os.path.join(ETC, "spiderbot.yaml"))),
         Step(f"create the teleop key table {KEYS} (root, mode 644) and an operator key {OPERATOR_KEY} "
-             "(root, mode 600) to hand over (kept if the table exists)",
+             "(root, mode 600) to hand over (kept if the table exists; a key left there is reused)",
              action=_make_keys, skip_if=lambda: os.path.exists(KEYS)),
         Step(f"install the unit {UNIT}", action=lambda: shutil.copyfile(unit, UNIT)),
         Step(f"install the udev rules {RULES} (edit the serial numbers in it)",
@@ -158,5 +169,10 @@ def execute(steps: list[Step], dry_run: bool, echo=print) -> int:
                 echo(f"error: step {i} failed with exit code {r.returncode}")
                 return 1
         elif step.action:
-            step.action()
+            from ..errors import SpiderbotError
+            try:
+                step.action()
+            except (SpiderbotError, OSError) as e:  # one line, never a traceback halfway through
+                echo(f"error: step {i} failed: {e}")
+                return 1
     return 0
