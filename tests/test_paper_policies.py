@@ -50,18 +50,21 @@ SINGLE = [(n, 1, s, None) for n, _, s, _ in ROUGH]
 IMU_FREE_27 = [("joint_pos", 1, 1.0, None), ("actions", 1, 1.0, None), ("command", 1, 1.0, None)]
 IMU_FREE_39 = [("joint_pos", 1, 1.0, None), ("joint_vel", 1, 1.0, None), ("actions", 1, 1.0, None),
                ("command", 1, 1.0, None)]
+# training: raw clip 2 (rl_cfg.py 6b37196 clip_actions; env_cfgs.py 2beb57e), scale 0.25, processed clip;
 # sim2sim processing (test.py): raw clip 3, scale 0.25, processed clip; the deploy: scale 0.5, clip +-1
 HIP_TRAIN, FEMUR_TRAIN = (-0.75, 0.75), (-0.4, 0.625)     # env_cfgs.py JointPositionActionCfg.clip
 HIP_SIM, FEMUR_SIM = (-0.65, 0.65), (-0.35, 0.55)         # sim2sim/test.py PROCESSED_ACTION_CLIP
+RAW_TRAIN, RAW_SIM = 2.0, 3.0
 
 
-def rough_processing(hip, femur):
+def rough_processing(hip, femur, raw_clip):
     def f(raw):
-        a = np.clip(np.asarray(raw, np.float64), -3.0, 3.0)
+        a = np.clip(np.asarray(raw, np.float64), -raw_clip, raw_clip)
         t = a * 0.25
         lo = np.array([hip[0], femur[0]] * 6)
         hi = np.array([hip[1], femur[1]] * 6)
         return a, np.clip(t, lo, hi)       # (what `actions` observes, the joint delta)
+    f.raw_clip = raw_clip
     return f
 
 
@@ -72,10 +75,10 @@ def deploy_processing(raw):
 
 VARIANTS = {
     # file: (term list, rate Hz, processing, command ranges x, y, yaw)
-    "rough_mjlab": (ROUGH, 40, rough_processing(HIP_TRAIN, FEMUR_TRAIN), (0.5, 0.5, 0.7)),
-    "rough_sim2sim_mjlab": (SIM2SIM, 40, rough_processing(HIP_SIM, FEMUR_SIM), (0.5, 0.5, 0.7)),
-    "rough_nometa": (ROUGH, 40, rough_processing(HIP_TRAIN, FEMUR_TRAIN), (0.5, 0.5, 0.7)),
-    "single_frame": (SINGLE, 40, rough_processing(HIP_SIM, FEMUR_SIM), (0.5, 0.5, 0.7)),
+    "rough_mjlab": (ROUGH, 40, rough_processing(HIP_TRAIN, FEMUR_TRAIN, RAW_TRAIN), (0.5, 0.5, 0.7)),
+    "rough_sim2sim_mjlab": (SIM2SIM, 40, rough_processing(HIP_SIM, FEMUR_SIM, RAW_SIM), (0.5, 0.5, 0.7)),
+    "rough_nometa": (ROUGH, 40, rough_processing(HIP_TRAIN, FEMUR_TRAIN, RAW_TRAIN), (0.5, 0.5, 0.7)),
+    "single_frame": (SINGLE, 40, rough_processing(HIP_SIM, FEMUR_SIM, RAW_SIM), (0.5, 0.5, 0.7)),
     "imu_free_27": (IMU_FREE_27, 50, deploy_processing, (0.5, 0.5, 1.0)),
     "imu_free_39": (IMU_FREE_39, 50, deploy_processing, (0.5, 0.5, 1.0)),
 }
@@ -220,11 +223,15 @@ def test_observation_and_servo_counts_match_the_papers_construction(files, name)
             tid = ID_ST[k]
             ticks[tid] = max(ticks[tid], MIDDLE_ST[tid] + round(-0.4 * TICKS_ST))
         assert sent == {sid: int(t) for sid, t in ticks.items()}, f"{name} tick {r.tick}"
-        clipped["raw"] += int(np.any(np.abs(r.action) > 3.0))
+        clipped["raw"] += int(np.any(np.abs(r.action) > RAW_TRAIN))   # where the 2 and 3 clips differ
         clipped["target"] += int(np.any(np.abs(np.asarray(r.action) * (0.25 if rate == 40 else 0.5)) > 0.65))
         clipped["ticks"] += int(any(abs(sent[sid] - MIDDLE_SC[sid]) == LIMIT_SC for sid in ID_SC))
         prev_raw = r.action
-    assert clipped["target"] and clipped["ticks"], clipped   # the clips were exercised, not just passed through
+    # the clips were exercised, not just passed through: the raw one where it is training's 2 (a delta of
+    # at most 0.5 rad then, inside the SC tick limit of 175/300 rad, which only sim2sim's 3 reaches)
+    raw_clip = getattr(process, "raw_clip", None)
+    assert clipped["target"] and (clipped["ticks"] or raw_clip == RAW_TRAIN), clipped
+    assert clipped["raw"] or raw_clip != RAW_TRAIN, clipped
     # through the servos: the last goal counts are in their registers, with the deploy's speeds
     last = running[-1]
     for n, c in zip(cfg.joints, last.sent_counts):
@@ -389,6 +396,10 @@ def test_contract_files_state_their_sizes_and_the_family_picks_by_size(files):
                      "paper-rough-1frame": 45, "paper-rough-sim2sim": 129}
     for n, size in sizes.items():
         assert choose_contract("paper", size, 12)[0] == n
+    # the raw action clip: training's (the runner's clip_actions 2.0) for the training layout, the sim2sim
+    # script's 3.0 only for that script's layouts
+    raw = {n: s.get("action_raw_clip") for n, s in family("paper")}
+    assert (raw["paper-rough"], raw["paper-rough-sim2sim"], raw["paper-rough-1frame"]) == (2.0, 3.0, 3.0)
     with pytest.raises(ContractError, match="matches none of the paper's layouts"):
         choose_contract("paper", 118, 12)
 

@@ -31,7 +31,7 @@ joint_names:
   - parallel_link_top_joint_leg_6
 default_joint_pos: 0.0   # spiderbot_constants.py INIT_STATE: every joint 0
 action_scale: 0.25       # SPIDERBOT_ACTION_SCALE
-action_raw_clip: 3.0     # sim2sim/test.py RAW_ACTION_CLIP
+action_raw_clip: 3.0     # sim2sim/test.py RAW_ACTION_CLIP (this contract is that script's; training clipped at 2)
 actions_observed: raw    # history_obs.py: the raw action after the clip, before the scale
 action_clip:             # sim2sim/test.py PROCESSED_ACTION_CLIP (training at 2beb57e: +-0.75 / -0.4..0.625)
   "calf_motor_link_joint_leg_\\d+": [-0.65, 0.65]

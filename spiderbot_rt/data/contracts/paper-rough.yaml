@@ -32,7 +32,7 @@ joint_names:
   - parallel_link_top_joint_leg_6
 default_joint_pos: 0.0   # spiderbot_constants.py INIT_STATE: every joint 0
 action_scale: 0.25       # SPIDERBOT_ACTION_SCALE
-action_raw_clip: 3.0     # sim2sim/test.py RAW_ACTION_CLIP
+action_raw_clip: 2.0     # training: the runner's clip_actions 2.0 (rl_cfg.py 6b37196; env_cfgs.py 2beb57e); sim2sim's 3 is not it
 actions_observed: raw    # history_obs.py: the raw action after the clip, before the scale
 action_clip:             # env_cfgs.py (2beb57e) JointPositionActionCfg.clip; sim2sim uses +-0.65 / -0.35..0.55
   "calf_motor_link_joint_leg_\\d+": [-0.75, 0.75]
