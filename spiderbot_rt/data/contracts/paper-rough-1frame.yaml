@@ -12,7 +12,10 @@
 #                      scale, clip ([min, max], applied before the scale, as mjlab does)
 #   control_rate_hz, command_ranges (lin_vel_x, lin_vel_y, ang_vel_z: [min, max]),
 #   command_map        the operator's forward/left/turn -> the policy's command axes
-# Sources: ERC-BPGC/SpiderBot 2beb57e src/mjlab/tasks/velocity/config/spiderbot/env_cfgs.py, src/mjlab/asset_zoo/robots/spiderbot/spiderbot_constants.py, sim2sim/test.py and history_obs.py; mujocolab/mjlab 008c69c tasks/velocity/velocity_env_cfg.py (term defaults: no history, scale or clip), 5c8e09f managers/observation_manager.py and utils/buffers/circular_buffer.py (stacking)
+# Sources: ERC-BPGC/SpiderBot 2beb57e src/mjlab/tasks/velocity/config/spiderbot/env_cfgs.py, src/mjlab/asset_zoo/robots/spiderbot/spiderbot_constants.py, sim2sim/test.py and history_obs.py; mujocolab/mjlab 008c69c tasks/velocity/velocity_env_cfg.py (term defaults: no history, scale or clip), 5c8e09f managers/observation_manager.py and utils/buffers/circular_buffer.py (stacking), b42f7ff utils/buffers/delay_buffer.py (DelayBuffer)
+# The mjlab that trained them has observation delays (env_cfgs.py sets joint_pos delay_min_lag 1 / delay_max_lag 6; 5c8e09f has no
+# delay support, so it is not that version): per term compute -> noise -> clip -> scale -> delay -> history, so the
+# stacking order above holds; the runtime adds no delay of its own (the robot has its own)
 name: paper-rough-1frame
 control_rate_hz: 40   # 0.005 s physics step x decimation 5 (env_cfgs.py; sim2sim/test.py CONTROL_FREQ = 40)
 joint_names:
