@@ -46,7 +46,7 @@ LIMIT_SC, LIMIT_ST = 175, 400
 ROUGH = [("base_ang_vel", 1, 1.0, None), ("projected_gravity", 1, 1.0, None), ("joint_pos", 3, 1.0, 5.0),
          ("joint_vel", 3, 0.05, 5.0), ("actions", 3, 1.0, None), ("command", 1, 1.0, None)]
 SIM2SIM = [(n, 3 if n != "command" else 1, s, c) for n, _, s, c in ROUGH]
-SINGLE = [(n, 1, s, None) for n, _, s, _ in ROUGH]
+SINGLE = [(n, 1, s, c) for n, _, s, c in ROUGH]   # the training clips +-5 too (sim2sim/test.py omits them)
 IMU_FREE_27 = [("joint_pos", 1, 1.0, None), ("actions", 1, 1.0, None), ("command", 1, 1.0, None)]
 IMU_FREE_39 = [("joint_pos", 1, 1.0, None), ("joint_vel", 1, 1.0, None), ("actions", 1, 1.0, None),
                ("command", 1, 1.0, None)]
@@ -400,6 +400,10 @@ def test_contract_files_state_their_sizes_and_the_family_picks_by_size(files):
     # script's 3.0 only for that script's layouts
     raw = {n: s.get("action_raw_clip") for n, s in family("paper")}
     assert (raw["paper-rough"], raw["paper-rough-sim2sim"], raw["paper-rough-1frame"]) == (2.0, 3.0, 3.0)
+    # every rough layout clips joint_pos and joint_vel to +-5 before the scale, as training did
+    for n in ("paper-rough", "paper-rough-sim2sim", "paper-rough-1frame"):
+        clips = {t["name"]: t.get("clip") for t in dict(family("paper"))[n]["observation"]}
+        assert clips["joint_pos"] == clips["joint_vel"] == [-5.0, 5.0], (n, clips)
     with pytest.raises(ContractError, match="matches none of the paper's layouts"):
         choose_contract("paper", 118, 12)
 

@@ -1,5 +1,8 @@
 # The authors' older single-frame actor (sim2sim/test.py --history-length 1): 45 inputs.
-# 3 + 3 + 12 + 12 + 12 + 3 = 45; action processing as sim2sim's.
+# 3 + 3 + 12 + 12 + 12 + 3 = 45; action processing as sim2sim's (the training config of those policies is
+# not among the commits checked). joint_pos and joint_vel are clipped to +-5 before the scale, as in every
+# training config checked (env_cfgs.py 2beb57e; the 117 and 129 contracts); sim2sim/test.py 2beb57e leaves
+# that clip out (it matters only beyond 5 rad or 5 rad/s, where training saw the clipped value).
 #
 # A contract: what a policy's ONNX input means and what its output drives, for a file whose mjlab metadata
 # is missing (or lacks these facts: rate, clips, command ranges and frame). Keys (control/contract.py):
@@ -45,9 +48,11 @@ observation:
     history: 1
   - name: joint_pos           # rad, relative to the default pose
     history: 1
+    clip: [-5.0, 5.0]
   - name: joint_vel           # rad/s, clipped then x 0.05
     history: 1
     scale: 0.05
+    clip: [-5.0, 5.0]
   - name: actions             # the previous (clipped) raw action
     history: 1
   - name: command             # lin_vel_x, lin_vel_y, ang_vel_z: never stacked
