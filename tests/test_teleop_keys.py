@@ -360,14 +360,13 @@ def test_service_install_keeps_an_operator_key_left_when_the_table_is_gone(tmp_p
     _make_keys(table, key, echo=out.append)
     assert open(key, "rb").read() == before and "kept the operator key 'operator'" in out[0]
     assert KeyTable.load(table).public["operator"].hex() == load_key(key).public_hex()
-    if os.geteuid() != 0:
-        return  # execute() refuses to run its steps without root
     os.unlink(table)
     with open(key, "wb") as f:
         f.write(b"s" * 32)   # a shared key where the operator key was: refused in one line
     out = []
     rc = execute([Step("keys", action=lambda: _make_keys(table, key, echo=out.append)),
-                  Step("never reached", action=lambda: out.append("reached"))], False, out.append)
+                  Step("never reached", action=lambda: out.append("reached"))], False, out.append,
+                 need_root=False)
     assert rc == 1 and out[-1].startswith("error: step 1 failed:") and "not an operator key" in out[-1], out
     assert not os.path.exists(table)
 

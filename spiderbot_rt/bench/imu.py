@@ -1,12 +1,13 @@
 """``spiderbot-rt bench imu``: IMU read + attitude filter per control tick in FIFO mode (4 samples
-at 200 Hz per 20 ms tick), thread CPU with the simulated sensor's own CPU subtracted."""
+at 200 Hz per 20 ms tick at 50 Hz; the config's rates), thread CPU with the simulated sensor's own CPU
+subtracted."""
 
 from __future__ import annotations
 
 import time
 
 from ..imu.mpu6050 import MPU6050
-from ..sim.world import SimWorld
+from ..sim.worlds import create_world
 from ..timebase import SimClock
 from .common import SimCpuMeter, machine, pct
 
@@ -20,14 +21,15 @@ def _bridge(world, clock, meter):
 
 def run(config, ticks: int = 2000, transport: str = "smbus") -> dict:
     clock = SimClock()
-    world = SimWorld(config, clock, register=False)
+    world = create_world(config, clock, register=False)
     meter = SimCpuMeter(world)
     bus = _bridge(world, clock, meter) if transport == "bridge" else world.imu
     dev = MPU6050(bus, config.imu, clock)
     dev.start()
     cpu, sim_io = [], []
+    period_ns = int(round(1e9 / config.control.rate_hz))   # one control tick (20 ms at 50 Hz)
     for _ in range(ticks):
-        clock.advance_ns(20_000_000)
+        clock.advance_ns(period_ns)
         c0, s0, t0 = time.thread_time_ns(), meter.ns, clock.now_ns()
         r = dev.read()
         cpu.append((time.thread_time_ns() - c0) - (meter.ns - s0))
