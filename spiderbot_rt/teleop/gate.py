@@ -39,7 +39,6 @@ from .wire import (MAC_HEX, REASONS, Auth, KeyTable, Reject, SharedKey, TeleopCo
 
 SAVE_INTERVAL_S = 1.0
 STATS_INTERVAL_S = 0.25
-ROUNDS = 16           # round-robin rounds (a datagram of each lane, door, the console, the shared socket) per poll
 BURST = 10            # token bucket depth per sender
 NACK_BURST = 5        # NACKs: a burst of 5, then 5 a second: at most 10 in any one second
 NACK_RATE_HZ = 5.0
@@ -399,9 +398,9 @@ def _recv_console(sock, bufsize: int):
 
 def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session: dict,
           doors: list[tuple[str, socket.socket]] = (), console: socket.socket | None = None) -> None:
-    """The gate's main loop: after each poll, up to ``ROUNDS`` rounds of one datagram from each ready
-    lane, each fleet door, the console and the shared socket in turn (true round-robin: a flood in one
-    costs every other one check per round), then housekeeping; ends when ``control`` (the daemon's end
+    """The gate's main loop: after each poll, one datagram from each ready lane, fleet door, the console
+    and the shared socket in turn (true round-robin: a flood in one costs every other one check per
+    round; the next poll adds what became ready meanwhile), then housekeeping; ends when ``control`` (the daemon's end
     of a pipe) closes, i.e. when the daemon stops or dies."""
     udp.setblocking(False)
     try:
@@ -526,6 +525,10 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
             one(data, addr, True)
         return True
 
+    sources = {udp.fileno(): ("shared", None)}
+    sources.update({d.fileno(): ("door", (name, d)) for name, d in doors})
+    if console is not None:
+        sources[console.fileno()] = ("console", None)
     send({"t": "ready", "pid": os.getpid()})
     busy = False
     while True:
@@ -533,25 +536,16 @@ def serve(gate: Gate, udp: socket.socket, pipe: socket.socket, control, session:
         if control.fileno() in events:
             if not os.read(control.fileno(), 4096):
                 break
+        # true round-robin: one datagram from each ready lane, door, the console and the shared socket in
+        # turn, then poll again, so junk in one (an Ed25519 check each) costs every other one check per
+        # round, never a batch, and a source that becomes ready meanwhile waits at most one round
         busy = False
-        # true round-robin: one datagram from each ready lane, each door, the console and the shared
-        # socket in turn, so junk in one (an Ed25519 check each) costs the others one check per round,
-        # never a batch
-        ready = []
-        if lanes is not None:
-            ready += [("lane", lanes.by_fd[fd]) for fd in events if fd in lanes.by_fd]
-        ready += [("door", d) for d in doors]
-        if console is not None:
-            ready.append(("console", None))
-        ready.append(("shared", None))
-        for _ in range(ROUNDS):
-            if not ready:
-                break
-            for entry in list(ready):
-                if not take(*entry):
-                    ready.remove(entry)
-        else:
-            busy = bool(ready)  # more may be waiting: poll again at once (a lane that became ready too)
+        for fd in events:
+            entry = sources.get(fd)
+            if entry is None and lanes is not None and fd in lanes.by_fd:
+                entry = ("lane", lanes.by_fd[fd])
+            if entry is not None and take(*entry):
+                busy = True  # more may be waiting: poll again without waiting
         now = time.monotonic()
         if now - last_stats >= STATS_INTERVAL_S:
             last_stats = now
