@@ -65,7 +65,7 @@ def _config_text(extra: str, robot: str = "spiderbot") -> str:
 
 def test_fleet_config_defaults_to_off_and_to_the_robot_name():
     cfg = load_config(CONFIG, _config_text("", robot="rover_3"))
-    assert cfg.fleet.enabled is False and cfg.fleet.name == "rover_3" and cfg.fleet.mode == "peer"
+    assert cfg.fleet.enabled is False and cfg.fleet.name == "rover_3" and cfg.fleet.mode == ""  # peer
     cfg = load_config(CONFIG, _config_text("fleet: {enabled: true, name: r9, mode: client, "
                                            "connect: [tcp/10.0.0.1:7447]}"))
     assert cfg.fleet.name == "r9" and cfg.fleet.connect == ("tcp/10.0.0.1:7447",)
@@ -381,3 +381,72 @@ def test_fleet_estop_without_a_key_says_why_it_is_not_confirmed(gated, router):
     line = [ln for ln in r.output.splitlines() if ln.startswith("a ")][0]
     assert "NOT CONFIRMED:" in line and "unsigned" in line and "--key" in line, r.output
     assert not server._latched
+
+
+def test_fleet_estop_confirmation_is_the_key_s_robot_never_the_payload_s(router, sessions):
+    """An ESTOP event counts for the robot whose key it came on: a payload naming robot a on another
+    robot's key (any robot certificate may publish spiderbot/*/event) is dropped, so is one on a
+    wildcard key, and an event without "robot" does not abort the confirmation (review2 finding 6)."""
+    import threading
+    forger = sessions()
+    stop = threading.Event()
+
+    def publish(puts):
+        def run():
+            while not stop.is_set():
+                for k, payload in puts:
+                    forger.put(k, json.dumps(payload))
+                time.sleep(0.02)
+        stop.clear()
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        return t
+
+    t = publish([("spiderbot/x/event", {"robot": "a", "new": "ESTOP"}),
+                 ("spiderbot/*/event", {"new": "ESTOP"}),
+                 ("spiderbot/x/ack", {"robot": "a", "accepted": False, "reason": "bad_sig", "seq": None})])
+    r = CliRunner().invoke(main, ["fleet", "--connect", router, "estop", "--robots", "a", "--wait", "0.5"])
+    stop.set()
+    t.join(2)
+    assert r.exit_code == 1, r.output
+    assert "a " in r.output and "NOT CONFIRMED" in r.output and "bad signature" not in r.output, r.output
+    # the robot's own key, a payload without "robot": confirmed, no KeyError
+    t = publish([("spiderbot/z/event", {"new": "STAND"}), ("spiderbot/a/event", {"new": "ESTOP"})])
+    r = CliRunner().invoke(main, ["fleet", "--connect", router, "estop", "--robots", "a", "--wait", "2"])
+    stop.set()
+    t.join(2)
+    assert r.exit_code == 0 and "ESTOP confirmed" in r.output, (r.output, r.exception)
+    view = FleetView(sessions())
+    t = publish([("spiderbot/x/event", {"robot": "a", "new": "ESTOP"}), ("spiderbot/a/event", {"new": "SIT"})])
+    assert view.wait(lambda v: v.forged > 0 and any(e.get("new") == "SIT" for _, e in v.events), 5)
+    stop.set()
+    t.join(2)
+    assert {e["robot"] for _, e in list(view.events)} == {"a"}
+    view.close()
+
+
+def test_the_zenoh_config_file_s_mode_is_kept_and_a_conflicting_one_refused(tmp_path):
+    """robot.json5 says client: a robot configured with only zenoh_config runs as a client of the router
+    (before, fleet.mode's default peer was written over it: a peer outside the router's access control);
+    a fleet.mode that differs from the file's is refused; without a file the default is peer (review2
+    finding 7)."""
+    from spiderbot_rt.fleet import FleetError
+    from spiderbot_rt.fleet.session import from_config
+    import spiderbot_rt
+    shipped = os.path.join(os.path.dirname(spiderbot_rt.__file__), "data", "zenoh", "robot.json5")
+    cfg = load_config(CONFIG, _config_text(f"fleet: {{zenoh_config: {shipped}}}"))
+    assert json.loads(from_config(cfg.fleet, check_only=True).get_json("mode")) == "client"
+    cfg = load_config(CONFIG, _config_text(f"fleet: {{mode: client, zenoh_config: {shipped}}}"))
+    assert json.loads(from_config(cfg.fleet, check_only=True).get_json("mode")) == "client"
+    cfg = load_config(CONFIG, _config_text(f"fleet: {{mode: peer, zenoh_config: {shipped}}}"))
+    with pytest.raises(FleetError, match="conflicts with mode client"):
+        from_config(cfg.fleet, check_only=True)
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{ scouting: { multicast: { enabled: false } } }")
+    cfg = load_config(CONFIG, _config_text(f"fleet: {{zenoh_config: {bare}}}"))
+    assert json.loads(from_config(cfg.fleet, check_only=True).get_json("mode")) == "peer"
+    cfg = load_config(CONFIG, _config_text(""))
+    assert json.loads(from_config(cfg.fleet, check_only=True).get_json("mode")) == "peer"
+    # the CLI's --mode is refused the same way
+    r = CliRunner().invoke(main, ["fleet", "--zenoh-config", shipped, "--mode", "peer", "status"])
+    assert r.exit_code == 2 and r.output.startswith("error: fleet mode peer conflicts"), r.output

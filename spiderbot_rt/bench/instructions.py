@@ -63,10 +63,11 @@ TICK_BOUNDS_S = {"tilt_ticks": 1.0, "unresponsive_ticks": 1.0, "battery_ticks": 
 class _Teleop(threading.Thread):
     """A teleop client: walk forward, one command every ``period_s``."""
 
-    def __init__(self, port: int, period_s: float):
+    def __init__(self, port: int, period_s: float, console: str):
         super().__init__(daemon=True)
         from ..teleop.client import Sender
-        self.sender = Sender("127.0.0.1", port, sender="bench")
+        # unkeyed: the daemon's console drives (unkeyed UDP takes only e-stops)
+        self.sender = Sender("127.0.0.1", port, sender="bench", console=console)
         self.period_s = period_s
         self.stop = threading.Event()
 
@@ -270,7 +271,7 @@ def a53_range(instructions_per_tick: float, syscalls_per_tick: float, rate_hz: f
 
 def run(config, rate_hz: float = 50.0, scale: float = DEFAULT_SCALE, ticks: int = 300, repeat: int = 1,
         fifo: int = 50, logging_off: bool = True, syscall_seconds: float = 10.0, tool: str = "cachegrind") -> dict:
-    from .daemon import _daemon_config, _free_udp_port, _port_of
+    from .daemon import CONSOLE, _daemon_config, _free_udp_port, _port_of
     from .loop import PtyBuses
     if not shutil.which("valgrind"):
         raise BenchError("valgrind is not installed (apt install valgrind): no instruction count")
@@ -299,7 +300,7 @@ def run(config, rate_hz: float = 50.0, scale: float = DEFAULT_SCALE, ticks: int 
                     pair = {}
                     for which, duration in (("short", short_s), ("long", long_s)):
                         # the teleop client starts with the walk: the same datagrams in both runs' start-up
-                        tel = _Teleop(teleop_port, 0.05 * scale)
+                        tel = _Teleop(teleop_port, 0.05 * scale, os.path.join(workdir, CONSOLE))
                         try:
                             pair[which] = count_run(path, duration, log, workdir, tool, fifo=max(0, fifo - 1),
                                                     on_running=tel.start)
@@ -321,7 +322,7 @@ def run(config, rate_hz: float = 50.0, scale: float = DEFAULT_SCALE, ticks: int 
             for key, log in cases:
                 runs = []
                 for _ in range(repeat):
-                    tel = _Teleop(_port_of(path), 0.05)
+                    tel = _Teleop(_port_of(path), 0.05, os.path.join(rt_dir, CONSOLE))
                     tel.start()
                     try:
                         runs.append(syscall_run(path, syscall_seconds, rate_hz, log, rt_dir))

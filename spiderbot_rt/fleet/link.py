@@ -174,7 +174,18 @@ class FleetLink:
         now = time.monotonic()
         try:
             data, key_expr = sample.payload.to_bytes(), str(sample.key_expr)
-            door = self.gate.door_for(key_expr)
+            door = self.gate.door_for(key_expr, self.name)
+            if door is None:  # a wildcard put that matched our subscription: not a command to us
+                door = "fleet" if key_expr.split("/")[1:2] == ["fleet"] else "own"
+                with self._cmd_lock:
+                    k = self.keys[door]
+                    k.received += 1
+                    k.dropped["wrong_key"] += 1
+                    ack = self._budgeted(k, now, {"accepted": False, "reason": "wrong_key", "seq": None,
+                                                  "on": key_expr[:80]})
+                if ack is not None:
+                    self._ack(ack)
+                return
 
             def expect(tag, going=True):  # registered before it goes in: the answer may beat submit()
                 with self._cmd_lock:
@@ -397,7 +408,7 @@ def attach(config, server, fallback, clock_ns):
         server = validation_only_server(config.teleop, config.safety.command_timeout_s, fallback=fallback,
                                         clock_ns=clock_ns, robot=fc.name).start()
     try:
-        from_config(fc, check_only=True)  # a bad endpoint or zenoh config file stops the daemon here
+        zcfg = from_config(fc, check_only=True)  # a bad endpoint or zenoh config file stops the daemon here
     except BaseException:
         if created:
             server.stop()
@@ -407,5 +418,6 @@ def attach(config, server, fallback, clock_ns):
     link.closers = [server.stop] if created else []
     if created:
         link.observers.append(server)  # the daemon registers only its UDP server as an observer
-    log.info("fleet: %s on zenoh (%s), commands %s", fc.name, fc.mode, "on" if commands_on else "off")
+    log.info("fleet: %s on zenoh (%s), commands %s", fc.name, json.loads(zcfg.get_json("mode")),
+             "on" if commands_on else "off")
     return link, server or fallback

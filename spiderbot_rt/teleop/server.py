@@ -6,9 +6,10 @@ sees only accepted commands, over a Unix socket, in a small thread that also sen
 with zero velocity, and the loop stands.
 
 E-stop and reset are edge events the loop cannot miss: each is queued until a ``latest()`` call has
-returned it (an e-stop drops any reset queued before it; a reset that comes after an e-stop is
-delivered on the call after the e-stop's), and the e-stop stays latched in every command until a reset
-has been delivered. The moment the loop takes one, its sender gets a second status (``last_estop`` /
+returned it (an e-stop drops any reset queued before it, and is an edge of its own then even while
+latched; a reset that comes after an e-stop is delivered on the call after the e-stop's), and the
+e-stop stays latched in every command until a reset has been delivered. An e-stop datagram's
+velocities are never a command: it reads as zero and stand. The moment the loop takes one, its sender gets a second status (``last_estop`` /
 ``last_reset`` = its seq), sent from the teleop thread. Status replies are built from the newest
 TickRecord (``on_tick`` only keeps the reference) and the SessionInfo, and carry every documented field
 from the first reply on.
@@ -50,6 +51,8 @@ log = logging.getLogger("spiderbot.teleop")
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
 DOORS = ("own", "fleet")   # the fleet link's ways in: spiderbot/<name>/cmd and spiderbot/fleet/cmd
 REJECT_LOG_INTERVAL_S = 10.0
+CONSOLE_FILE = "teleop.sock"       # without a key: the console socket, in the state directory
+LATCH_FILE = "teleop_latch.json"   # who latched the e-stop (teleop.state_dir, beside teleop_seq.json)
 
 
 def default_state_dir() -> str:
@@ -62,6 +65,50 @@ def default_state_dir() -> str:
     if os.access("/var/lib/spiderbot", os.W_OK):
         return "/var/lib/spiderbot"
     return os.path.join(os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state"), "spiderbot")
+
+
+def console_path(config, state_dir: str | None = None) -> str:
+    """Where the console socket of a daemon with this teleop config is (``teleop.console_socket``, else
+    ``teleop.sock`` in its state directory): the server binds it, the CLI client finds it."""
+    if getattr(config, "console_socket", ""):
+        return config.console_socket
+    d = state_dir if state_dir is not None else (config.state_dir or default_state_dir())
+    return os.path.join(d, CONSOLE_FILE)
+
+
+def open_console(path: str) -> socket.socket:
+    """The console: an AF_UNIX datagram socket at ``path`` (its directory made mode 700, the socket mode
+    600), with SO_PASSCRED, so the kernel attaches each sender's credentials to its datagram when it is
+    sent: who sent it is known, never guessed afterwards. A stale socket file (no daemon behind it) is
+    replaced; a live one is an error."""
+    d = os.path.dirname(path) or "."
+    os.makedirs(d, mode=0o700, exist_ok=True)
+    if os.path.lexists(path):
+        import stat
+        if not stat.S_ISSOCK(os.lstat(path).st_mode):
+            raise OSError(errno.EEXIST, f"{path} exists and is not a socket")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        try:
+            probe.connect(path)
+            raise OSError(errno.EADDRINUSE, "another daemon's console is there")
+        except ConnectionRefusedError:
+            os.unlink(path)  # nobody behind it: left by a daemon that died
+        finally:
+            probe.close()
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        old = os.umask(0o177)
+        try:
+            s.bind(path)
+        finally:
+            os.umask(old)
+        os.chmod(path, 0o600)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 18)
+    except OSError:
+        s.close()
+        raise
+    return s
 
 
 class TeleopServer:
@@ -89,6 +136,7 @@ class TeleopServer:
                                   "allow_unauthenticated: true to accept anyone on the network")
             log.warning("teleop listening on %s WITHOUT authentication", bind)
         self.state_path = ""
+        self.latch_path = ""   # who latched the e-stop: the latch itself survives a restart, so must they
         if self.key is not None:
             d = state_dir if state_dir is not None else (config.state_dir or default_state_dir())
             try:
@@ -98,6 +146,7 @@ class TeleopServer:
             if not os.access(d, os.W_OK):
                 raise TeleopError(f"teleop.state_dir {d} is not writable (the replay state lives there)")
             self.state_path = os.path.join(d, "teleop_seq.json")
+            self.latch_path = os.path.join(d, LATCH_FILE)
         family = socket.AF_INET6 if ":" in bind else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
@@ -121,6 +170,19 @@ class TeleopServer:
             raise TeleopError(f"teleop cannot listen on {bind or '127.0.0.1'}:{config.port}: "
                               f"{e.strerror or e}{hint}") from None
         self.address = self.sock.getsockname()
+        # without a key, drive and reset come only from the console: an AF_UNIX socket whose datagrams
+        # carry their sender's credentials (SCM_CREDENTIALS); unkeyed UDP takes e-stops only
+        self.console: socket.socket | None = None
+        self.console_path = ""
+        if self.key is None and not config.allow_unauthenticated:
+            path = console_path(config, state_dir)
+            try:
+                self.console = open_console(path)
+                self.console_path = path
+                self._console_ino = os.stat(path).st_ino
+            except OSError as e:
+                log.warning("teleop: no console at %s (%s): without a key only e-stops are taken; set "
+                            "teleop.console_socket", path, e.strerror or e)
         self.session_id = secrets.token_hex(4)  # tells a client that the daemon restarted
         self.robot = robot      # the name in every status reply, and the "to" the gate takes
         self.fleet = fleet      # in a fleet: "to": "*" is taken too
@@ -131,6 +193,9 @@ class TeleopServer:
         self.gate_stats: dict = {"received": 0, "accepted": 0, "rejects": {}}
         self.rejects = collections.Counter()   # the server's own (a reset's authority)
         self._owners: set[str] = set()         # who latched the current e-stop
+        self._saved_owners: set[str] = set()   # what latch_path holds
+        self._restored = False                 # owners from before a restart, before the loop's first tick
+        self._load_owners()
         self._taken: collections.deque = collections.deque()  # edges the loop took: acked by the thread
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
@@ -148,6 +213,49 @@ class TeleopServer:
         self._gate_lost = False
         self._rejects_logged = (0, 0.0)
 
+    # -- who latched, across a restart -------------------------------------------------------------
+    def _load_owners(self) -> None:
+        if not self.latch_path:
+            return
+        try:
+            with open(self.latch_path, encoding="utf-8") as f:
+                owners = json.load(f).get("owners", [])
+            if not isinstance(owners, list) or not all(isinstance(o, str) for o in owners):
+                raise ValueError("owners is not a list of names")
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError, AttributeError) as e:
+            log.warning("teleop: %s unreadable (%s): who latched an e-stop from before the restart is not "
+                        "known, any operator may reset it", self.latch_path, e)
+            return
+        self._owners = self._saved_owners = set(owners)
+        self._restored = bool(owners)
+
+    def _save_owners(self) -> None:
+        """Write who latched (the teleop thread, after the e-stop is queued: never in its way)."""
+        with self._lock:
+            owners = set(self._owners)
+        if not self.latch_path or owners == self._saved_owners:
+            return
+        tmp = self.latch_path + ".tmp"
+        try:
+            with open(tmp, "w", encoding="utf-8") as f:
+                json.dump({"v": 1, "owners": sorted(owners), "saved_us": time.time_ns() // 1000}, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.latch_path)
+            self._saved_owners = owners
+        except OSError as e:
+            log.error("teleop: cannot save who latched the e-stop to %s: %s (after a restart any operator "
+                      "could reset it)", self.latch_path, e.strerror or e)
+
+    def _record_latched(self) -> bool:
+        rec = self._record
+        if rec is None:
+            return self._restored  # before the loop's first tick: as it was when the daemon stopped
+        self._restored = False
+        return rec.state == "ESTOP"
+
     # -- the gate process ---------------------------------------------------------------------------
     def start(self, pump_thread: bool = True) -> "TeleopServer":
         """Start the gate process (and, unless told not to, the thread that pumps its messages)."""
@@ -159,6 +267,9 @@ class TeleopServer:
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         fds = [self.sock.fileno(), theirs.fileno()]
         door_args, door_ends = [], []
+        if self.console is not None:
+            door_args.append(f"console={self.console.fileno()}")
+            fds.append(self.console.fileno())
         if self.fleet:  # one bounded kernel queue per zenoh key: junk on one never fills the other's
             for name in DOORS:
                 ours, gates = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -277,6 +388,11 @@ class TeleopServer:
             self._to_fleet(msg["door"], obj)
             return
         try:
+            if "console" in msg:
+                to = console_addr(msg["console"])
+                if to is not None and self.console is not None:
+                    self.console.sendto(encode_reply(obj, None), to)
+                return
             self.sock.sendto(encode_reply(obj, self.reply_key), tuple(msg["addr"]))
         except OSError:
             pass
@@ -289,12 +405,24 @@ class TeleopServer:
                 pass
         except (BlockingIOError, OSError):
             pass
+        reset = False
         while self._taken:
             m = self._taken.popleft()
+            reset = reset or bool(m.get("reset"))
             self._reply(m, self.status(m["seq"], m["id"]))
+        if reset:
+            with self._lock:
+                if not self._latched:  # the loop took a reset and no e-stop came since: nobody's latch
+                    self._owners = set()
+                    self._restored = False
+            self._save_owners()
 
     def _where(self, msg: dict) -> str:
-        return f"{msg['via']} door" if "door" in msg else "udp %s:%s" % tuple(msg["addr"])
+        if "door" in msg:
+            return f"{msg['via']} door"
+        if "console" in msg:
+            return f"console, uid {msg.get('uid')}"
+        return "udp %s:%s" % tuple(msg["addr"])
 
     def _reset_refusal(self, msg: dict, ident: str) -> str | None:
         """Why this (authentic) reset may not clear the latch, or None. Called under the lock."""
@@ -302,8 +430,7 @@ class TeleopServer:
             return None  # the gate took it from the robot's console only
         if msg.get("role") not in ("operator", "supervisor"):
             return "role"
-        rec = self._record
-        latched = self._latched or (rec is not None and rec.state == "ESTOP")
+        latched = self._latched or self._record_latched()
         if not latched:
             self._owners.clear()
             return None  # no e-stop to clear (a fault latch, or nothing): any operator
@@ -318,21 +445,25 @@ class TeleopServer:
         # without a key table the id
         owner = msg.get("kid") or msg["id"]
         who = printable(ident)
-        via = msg.get("via") and "fleet" or "udp"
+        via = msg.get("via") and "fleet" or ("console" if "console" in msg else "udp")
         msg["source"] = f"{via}:{who}"
         edge = refused = None
         with self._lock:
             if msg["estop"]:
-                rec = self._record
-                if not (self._latched or (rec is not None and rec.state == "ESTOP")):
+                if not (self._latched or self._record_latched()):
                     self._owners = set()  # a fresh latch: a reset from an earlier one is no claim
                 self._owners.add(owner)
-                if not self._latched:  # a client repeats its e-stop until a reset: one edge per latch
+                pending_reset = any(e[0] == "reset" for e in self._edges)
+                # a client repeats its e-stop until a reset: one edge per latch, and one more whenever a
+                # reset the loop has not taken yet is queued (_latched is still True then): this e-stop
+                # supersedes it, so the loop never takes that reset
+                if not self._latched or pending_reset:
                     edge = "estop"
                     self._latched = True
-                    # a reset queued before this e-stop is superseded by it
                     self._edges = collections.deque(e for e in self._edges if e[0] != "reset")
                     self._edges.append(("estop", msg))
+                # what the loop reads after the edge: never an e-stop datagram's velocities
+                msg = dict(msg, vx=0.0, vy=0.0, wz=0.0, mode="stand")
             elif msg["reset"]:
                 refused = self._reset_refusal(msg, owner)
                 if refused is None:
@@ -343,6 +474,8 @@ class TeleopServer:
                 self._latest = (msg, now)
             else:
                 self.rejects[refused] += 1
+        if edge == "estop" or self._owners != self._saved_owners:
+            self._save_owners()
         if refused is not None:
             owners = ", ".join(sorted(printable(o) for o in self._owners)) or "-"
             log.warning("teleop reset from %s REFUSED (%s: e-stop latched by %s; %s, seq %d)", who, refused,
@@ -361,7 +494,7 @@ class TeleopServer:
         """The status reply: every documented field, null/"INIT" before the loop's first record."""
         rec = self._record
         with self._lock:
-            latched = self._latched or any(e[0] == "estop" for e in self._edges)
+            latched = self._latched or any(e[0] == "estop" for e in self._edges) or self._record_latched()
             delivered = dict(self._delivered)
         bat = rec.battery_v if rec is not None else float("nan")
         return {
@@ -455,12 +588,28 @@ class TeleopServer:
                 pass
         self._wake_r = self._wake_w = -1
         self.sock.close()
+        if self.console is not None:
+            self.console.close()
+            self.console = None
+            try:
+                if os.stat(self.console_path).st_ino == self._console_ino:  # still ours
+                    os.unlink(self.console_path)
+            except OSError:
+                pass
         out = {"accepted": self.accepted, "received": self.gate_stats.get("received", 0),
                "rejects": self._all_rejects()}
         if out["received"]:
             log.info("teleop: %d datagrams, %d accepted, rejected: %s", out["received"], out["accepted"],
                      _reasons(self.gate_stats) or "none")
         return out
+
+
+def console_addr(enc):
+    """A console sender's address from the gate's message (``["b", hex]``: an abstract or autobound
+    name; ``["s", path]``), or None (an unbound sender: no reply can reach it)."""
+    if not isinstance(enc, list) or len(enc) != 2:
+        return None
+    return bytes.fromhex(enc[1]) if enc[0] == "b" else enc[1]
 
 
 def _daemon_cpus() -> list[int]:

@@ -1,5 +1,8 @@
 # The authors' older single-frame actor (sim2sim/test.py --history-length 1): 45 inputs.
-# 3 + 3 + 12 + 12 + 12 + 3 = 45; action processing as sim2sim's.
+# 3 + 3 + 12 + 12 + 12 + 3 = 45; action processing as sim2sim's (the training config of those policies is
+# not among the commits checked). joint_pos and joint_vel are clipped to +-5 before the scale, as in every
+# training config checked (env_cfgs.py 2beb57e; the 117 and 129 contracts); sim2sim/test.py 2beb57e leaves
+# that clip out (it matters only beyond 5 rad or 5 rad/s, where training saw the clipped value).
 #
 # A contract: what a policy's ONNX input means and what its output drives, for a file whose mjlab metadata
 # is missing (or lacks these facts: rate, clips, command ranges and frame). Keys (control/contract.py):
@@ -12,7 +15,10 @@
 #                      scale, clip ([min, max], applied before the scale, as mjlab does)
 #   control_rate_hz, command_ranges (lin_vel_x, lin_vel_y, ang_vel_z: [min, max]),
 #   command_map        the operator's forward/left/turn -> the policy's command axes
-# Sources: ERC-BPGC/SpiderBot 2beb57e src/mjlab/tasks/velocity/config/spiderbot/env_cfgs.py, src/mjlab/asset_zoo/robots/spiderbot/spiderbot_constants.py, sim2sim/test.py and history_obs.py; mujocolab/mjlab 008c69c tasks/velocity/velocity_env_cfg.py (term defaults: no history, scale or clip), 5c8e09f managers/observation_manager.py and utils/buffers/circular_buffer.py (stacking)
+# Sources: ERC-BPGC/SpiderBot 2beb57e src/mjlab/tasks/velocity/config/spiderbot/env_cfgs.py, src/mjlab/asset_zoo/robots/spiderbot/spiderbot_constants.py, sim2sim/test.py and history_obs.py; mujocolab/mjlab 008c69c tasks/velocity/velocity_env_cfg.py (term defaults: no history, scale or clip), 5c8e09f managers/observation_manager.py and utils/buffers/circular_buffer.py (stacking), b42f7ff utils/buffers/delay_buffer.py (DelayBuffer)
+# The mjlab that trained them has observation delays (env_cfgs.py sets joint_pos delay_min_lag 1 / delay_max_lag 6; 5c8e09f has no
+# delay support, so it is not that version): per term compute -> noise -> clip -> scale -> delay -> history, so the
+# stacking order above holds; the runtime adds no delay of its own (the robot has its own)
 name: paper-rough-1frame
 control_rate_hz: 40   # 0.005 s physics step x decimation 5 (env_cfgs.py; sim2sim/test.py CONTROL_FREQ = 40)
 joint_names:
@@ -42,9 +48,11 @@ observation:
     history: 1
   - name: joint_pos           # rad, relative to the default pose
     history: 1
+    clip: [-5.0, 5.0]
   - name: joint_vel           # rad/s, clipped then x 0.05
     history: 1
     scale: 0.05
+    clip: [-5.0, 5.0]
   - name: actions             # the previous (clipped) raw action
     history: 1
   - name: command             # lin_vel_x, lin_vel_y, ang_vel_z: never stacked

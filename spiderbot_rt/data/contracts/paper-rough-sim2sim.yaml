@@ -13,7 +13,10 @@
 #                      scale, clip ([min, max], applied before the scale, as mjlab does)
 #   control_rate_hz, command_ranges (lin_vel_x, lin_vel_y, ang_vel_z: [min, max]),
 #   command_map        the operator's forward/left/turn -> the policy's command axes
-# Sources: ERC-BPGC/SpiderBot 2beb57e src/mjlab/tasks/velocity/config/spiderbot/env_cfgs.py, src/mjlab/asset_zoo/robots/spiderbot/spiderbot_constants.py, sim2sim/test.py and history_obs.py; mujocolab/mjlab 008c69c tasks/velocity/velocity_env_cfg.py (term defaults: no history, scale or clip), 5c8e09f managers/observation_manager.py and utils/buffers/circular_buffer.py (stacking)
+# Sources: ERC-BPGC/SpiderBot 2beb57e src/mjlab/tasks/velocity/config/spiderbot/env_cfgs.py, src/mjlab/asset_zoo/robots/spiderbot/spiderbot_constants.py, sim2sim/test.py and history_obs.py; mujocolab/mjlab 008c69c tasks/velocity/velocity_env_cfg.py (term defaults: no history, scale or clip), 5c8e09f managers/observation_manager.py and utils/buffers/circular_buffer.py (stacking), b42f7ff utils/buffers/delay_buffer.py (DelayBuffer)
+# The mjlab that trained them has observation delays (env_cfgs.py sets joint_pos delay_min_lag 1 / delay_max_lag 6; 5c8e09f has no
+# delay support, so it is not that version): per term compute -> noise -> clip -> scale -> delay -> history, so the
+# stacking order above holds; the runtime adds no delay of its own (the robot has its own)
 name: paper-rough-sim2sim
 control_rate_hz: 40   # 0.005 s physics step x decimation 5 (env_cfgs.py; sim2sim/test.py CONTROL_FREQ = 40)
 joint_names:
@@ -31,7 +34,7 @@ joint_names:
   - parallel_link_top_joint_leg_6
 default_joint_pos: 0.0   # spiderbot_constants.py INIT_STATE: every joint 0
 action_scale: 0.25       # SPIDERBOT_ACTION_SCALE
-action_raw_clip: 3.0     # sim2sim/test.py RAW_ACTION_CLIP
+action_raw_clip: 3.0     # sim2sim/test.py RAW_ACTION_CLIP (this contract is that script's; training clipped at 2)
 actions_observed: raw    # history_obs.py: the raw action after the clip, before the scale
 action_clip:             # sim2sim/test.py PROCESSED_ACTION_CLIP (training at 2beb57e: +-0.75 / -0.4..0.625)
   "calf_motor_link_joint_leg_\\d+": [-0.65, 0.65]
