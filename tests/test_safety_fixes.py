@@ -3,7 +3,9 @@ simulated robot itself: the servos' registers, the bytes on the simulated wire, 
 
 from __future__ import annotations
 
+import os
 import threading
+import types
 
 import pytest
 
@@ -453,3 +455,54 @@ def test_a_restart_after_many_later_causes_still_rechecks_the_jam(config, clock,
         assert world.servos["FL_femur"].torque_on_count == 0
     finally:
         rt.close()
+
+
+# -- 8. the real robot's state is the service's, whoever asks -----------------------------------------------
+HARDWARE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "spiderbot_rt", "data",
+                        "spiderbot-hardware.yaml")
+
+
+@pytest.fixture
+def service_dir(tmp_path, monkeypatch):
+    """The service's StateDirectory (/var/lib/spiderbot) as a directory of the test's, with no
+    $SPIDERBOT_STATE_DIR; ``as_operator()`` makes it not writable for this process (the tests run as
+    root, which writes through any mode: os.access is what an operator's process would be told)."""
+    from spiderbot_rt.control import persist
+    d = tmp_path / "var-lib-spiderbot"
+    d.mkdir()
+    monkeypatch.setattr(persist, "SERVICE_STATE_DIR", str(d))
+    monkeypatch.delenv("SPIDERBOT_STATE_DIR", raising=False)
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "home-state"))
+    real_access = os.access
+
+    def as_operator():
+        monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if str(p).startswith(str(d)) and mode & os.W_OK
+                            else real_access(p, mode, **kw))
+    return types.SimpleNamespace(path=d, as_operator=as_operator)
+
+
+def test_an_operator_sees_the_services_latch_and_cannot_clear_or_run_with_another_store(service_dir):
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from spiderbot_rt.control.persist import StateStore, StateStoreError, open_store
+    from spiderbot_rt.control.safety import State
+    from spiderbot_rt.robot.config import load_config
+    path = service_dir.path / "state.json"
+    old = os.umask(0o027)                                  # the unit's UMask
+    try:
+        StateStore(str(path)).save(State.FAULT, [JAM])     # the service (User=spiderbot) latched
+    finally:
+        os.umask(old)
+    assert oct(os.stat(path).st_mode & 0o777) == "0o644"   # an operator outside the group reads it
+    service_dir.as_operator()
+    cfg = load_config(HARDWARE)
+    store = open_store(cfg, simulated=False)
+    assert store.path == str(path)                          # the same file, not ~/.local/state
+    r = CliRunner().invoke(main, ["safety", "latch", "--config", HARDWARE])
+    assert r.exit_code == 0 and "latched: FAULT" in r.output and str(path) in r.output, r.output
+    r = CliRunner().invoke(main, ["safety", "latch", "--clear", "--config", HARDWARE])
+    assert r.exit_code == 2 and "not writable" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    assert StateStore(str(path)).load()[0] == State.FAULT   # not cleared
+    with pytest.raises(StateStoreError, match="not writable"):
+        store.begin_session()                               # `run`: refused, torque off, no other store
+    assert StateStore(str(path)).load() == (State.FAULT, [JAM])

@@ -44,7 +44,7 @@ def safety_latch(config_path, sim, clear, as_json):
     from ..control.persist import StateStore, commands_for, default_state_dir, legacy_paths, sim_paths, state_path
     config = _load(config_path)
     simulated = runtime.is_simulated(config, sim)
-    d = default_state_dir(config.safety.state_dir)
+    d = default_state_dir(config.safety.state_dir, simulated=simulated)
     reset, clear_cmd = commands_for(config.path, simulated)
     if simulated:
         paths = sim_paths(d, config.path)

@@ -19,7 +19,9 @@ A latch write that meets ENOSPC releases the reserve and tries once more: a log 
 cannot take the latch with it. The reserve is re-made at the next start (refused if even that does not
 fit); ``doctor`` reports free space, the reserve and whether the logs share the filesystem.
 
-Where. The real robot: ``<state_dir>/state.json``. The simulator: one file per config file
+Where. The real robot: ``<state_dir>/state.json``, by default the service's /var/lib/spiderbot whenever it
+exists (``default_state_dir``): every user reads the service's state, and one that cannot write it is
+refused (``begin_session``, ``clear_all``) rather than given another store. The simulator: one file per config file
 (``sim-<hash of the config's real path>.json``), and a ``--inject`` rehearsal one per config and scenario
 (``...-rehearsal-<hash>.json``): running the same rehearsal again starts latched, as the robot would,
 but a rehearsal never latches the README's quick start, another rehearsal or another checkout. Files
@@ -65,6 +67,14 @@ def _boot_id() -> str:
             return f.read().strip()
     except OSError:
         return ""
+
+
+def _user() -> str:
+    try:
+        import pwd
+        return f"{pwd.getpwuid(os.geteuid()).pw_name}, uid {os.geteuid()}"
+    except (ImportError, KeyError, AttributeError):
+        return f"uid {getattr(os, 'geteuid', lambda: '?')()}"
 
 
 def _when(t: float | None) -> str:
@@ -148,6 +158,7 @@ class _OsFs:
 
     open = staticmethod(os.open)
     write = staticmethod(os.write)
+    fchmod = staticmethod(os.fchmod)
     fsync = staticmethod(os.fsync)
     close = staticmethod(os.close)
     replace = staticmethod(os.replace)
@@ -266,6 +277,9 @@ class StateStore:
         tmp = os.path.join(d, f".{os.path.basename(self.path)}.{os.getpid()}.tmp")
         fd = self.fs.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         try:
+            # readable by every user whatever the umask (the unit's is 0027): an operator's `safety latch`
+            # reads the service's state; it holds nothing secret
+            self.fs.fchmod(fd, 0o644)
             view = memoryview(data)
             while view:
                 n = self.fs.write(fd, view)
@@ -382,6 +396,8 @@ class StateStore:
             self.fs.makedirs(self.directory, exist_ok=True)
         except OSError as e:
             raise StateStoreError(self._refusal(f"cannot create it ({e.strerror or e})")) from None
+        if not os.access(self.directory, os.W_OK):   # e.g. the service's, asked by another user
+            raise StateStoreError(self._refusal(f"not writable by this user ({_user()}){self._owner_hint()}"))
         try:
             self._ensure_reserve()
         except OSError as e:
@@ -395,6 +411,12 @@ class StateStore:
         if st.latched:
             self.restart_reason(st)
         return st
+
+    def _owner_hint(self) -> str:
+        if os.path.abspath(self.directory) != os.path.abspath(SERVICE_STATE_DIR):
+            return ""
+        return (f"; it is the service's (User=spiderbot): stop the service and run as that user "
+                f"(sudo -u spiderbot ...)")
 
     def _refusal(self, why: str) -> str:
         return (f"state directory {self.directory} cannot hold the latch: {why}; torque stays off. Make it "
@@ -446,6 +468,9 @@ class StateStore:
         if st.marker_alive():
             raise StateStoreError(f"spiderbot-rt (pid {st.running.get('pid')}) is running with {self.path}: "
                                   f"stop it first, or send it a reset ({self.reset_command})")
+        if os.path.exists(self.path) and not os.access(self.directory, os.W_OK):
+            raise StateStoreError(f"{self.path} not cleared: {self.directory} is not writable by this user "
+                                  f"({_user()}){self._owner_hint()}")
         with self._lock:
             try:
                 if os.path.exists(self.path):
@@ -520,16 +545,22 @@ class StateStore:
 
 
 # -- where the state lives ------------------------------------------------------------------------------
-def default_state_dir(configured: str = "") -> str:
-    """``safety.state_dir``, else $SPIDERBOT_STATE_DIR, else /var/lib/spiderbot when writable (the
-    service's StateDirectory), else $XDG_STATE_HOME/spiderbot (~/.local/state/spiderbot)."""
+SERVICE_STATE_DIR = "/var/lib/spiderbot"   # the service's StateDirectory (the unit runs as User=spiderbot)
+
+
+def default_state_dir(configured: str = "", *, simulated: bool = False) -> str:
+    """``safety.state_dir``, else $SPIDERBOT_STATE_DIR, else for the real robot /var/lib/spiderbot
+    whenever it exists (the service's StateDirectory: an operator's ``safety latch`` sees the service's
+    latch, read-only when it cannot write, and a ``run`` that cannot write there is refused, never sent
+    to another, empty store), for the simulator /var/lib/spiderbot when writable; else
+    $XDG_STATE_HOME/spiderbot (~/.local/state/spiderbot)."""
     if configured:
         return configured
     env = os.environ.get("SPIDERBOT_STATE_DIR")
     if env:
         return env
-    if os.access("/var/lib/spiderbot", os.W_OK):
-        return "/var/lib/spiderbot"
+    if os.path.isdir(SERVICE_STATE_DIR) if not simulated else os.access(SERVICE_STATE_DIR, os.W_OK):
+        return SERVICE_STATE_DIR
     base = os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state")
     return os.path.join(base, "spiderbot")
 
@@ -591,7 +622,7 @@ def commands_for(config_path: str, simulated: bool) -> tuple[str, str]:
 def open_store(config, *, simulated: bool, path: str | None = None, scenario=None) -> StateStore:
     """The store of this robot (or simulated config / rehearsal): what the loop, ``safety latch`` and
     ``doctor`` all use. ``path`` overrides the file (tests)."""
-    d = default_state_dir(config.safety.state_dir)
+    d = default_state_dir(config.safety.state_dir, simulated=simulated)
     legacy: tuple[str, ...] = ()
     if path is None:
         path = state_path(d, simulated=simulated, config_path=config.path, scenario=scenario)

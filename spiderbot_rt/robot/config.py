@@ -466,7 +466,7 @@ class SafetyConfig:
                                     doc="no tick for this many control periods (2 to 1 s of them): the watchdog "
                                         "turns torque off and exits 5")
     state_dir: str = setting("", doc='where the latch persists ("": $SPIDERBOT_STATE_DIR, '
-                                     '/var/lib/spiderbot if writable, else ~/.local/state/spiderbot)')
+                                     'the robot: /var/lib/spiderbot if it exists; the simulator: it if writable; else ~/.local/state/spiderbot)')
     # windows ("k of the last n" in time): a trigger also fires when its condition held this long within
     # the last window, so intermittent faults trip (milliseconds: the same at any rate)
     unresponsive_window_ms: float = setting(1000.0, _WINDOW_MS, doc="a servo silent for ...")
