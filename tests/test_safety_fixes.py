@@ -506,3 +506,75 @@ def test_an_operator_sees_the_services_latch_and_cannot_clear_or_run_with_anothe
     with pytest.raises(StateStoreError, match="not writable"):
         store.begin_session()                               # `run`: refused, torque off, no other store
     assert StateStore(str(path)).load() == (State.FAULT, [JAM])
+
+
+# -- 9. `safety latch --clear` and a starting daemon are serialized -----------------------------------------
+@pytest.mark.timeout(60)
+def test_the_start_acts_on_what_its_begin_session_found_and_wrote(config, clock, world, tmp_path):
+    """A clear that lands right after the daemon's begin_session (one its marker check let through: here
+    the same process, elsewhere another pid namespace): the daemon acts on the latch its begin_session
+    found, never on a second read, and the file holds that latch and its marker again."""
+    from spiderbot_rt.control.persist import StateStore
+    from spiderbot_rt.control.safety import State
+    path = tmp_path / "state.json"
+    StateStore(str(path)).save(State.FAULT, [JAM])            # an earlier run's latch, no marker
+    rt = _state_build(config, clock, world, path)
+    loop, store = rt.loop, rt.loop.supervisor.latch
+    found = []
+    begin = store.begin_session
+
+    def begin_session():
+        st = begin()
+        found.append(st)
+        StateStore(str(path)).clear_all()                     # the operator's clear, just after
+        return st
+    store.begin_session = begin_session
+    try:
+        loop._begin_session = True
+        loop.start()
+        loop.run_for(0.5)
+        on_disk = StateStore(str(path)).status()
+        assert found[0].latched and loop.state == State.FAULT
+        assert on_disk.latched and JAM in [c.text for c in on_disk.causes]
+        assert on_disk.running is not None and on_disk.running["pid"] == os.getpid()
+        assert world.servos["FL_femur"].torque_on_count == 0
+    finally:
+        rt.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_clear_never_removes_the_marker_of_a_daemon_that_started_meanwhile(tmp_path):
+    """The daemon's begin_session in another process while the operator's clear is between its check
+    (no daemon running) and its unlink: once the daemon has started, its marker is on disk (a crash from
+    here is an unclean end the next start must see), whichever of the two came first."""
+    import subprocess
+    import sys
+    from spiderbot_rt.control.persist import StateStore, _OsFs
+    from spiderbot_rt.control.safety import State
+    path = tmp_path / "state.json"
+    StateStore(str(path)).save(State.FAULT, [JAM])
+    daemon = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from spiderbot_rt.control.persist import StateStore; "
+         "sys.stdin.readline(); StateStore(sys.argv[1]).begin_session(); print('started', flush=True); "
+         "time.sleep(30)", str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    started = threading.Event()
+
+    class PausingFs(_OsFs):
+        @staticmethod
+        def unlink(p):
+            if p == str(path):
+                daemon.stdin.write("go\n")
+                daemon.stdin.flush()
+                started.wait(3.0)     # the daemon starts in between (unless the lock holds it off)
+            os.unlink(p)
+    try:
+        t = threading.Thread(target=lambda: StateStore(str(path), fs=PausingFs()).clear_all(), daemon=True)
+        t.start()
+        assert daemon.stdout.readline().strip() == "started"
+        started.set()
+        t.join(5)
+        st = StateStore(str(path)).status()
+        assert st.running is not None and st.running["pid"] == daemon.pid and st.marker_alive()
+    finally:
+        daemon.kill()
+        daemon.wait()

@@ -291,8 +291,12 @@ class ControlLoop:
         self._event(Event.START, "start")
         store = self.supervisor.latch
         if self._begin_session:
-            store.begin_session()   # StateStoreError: refused here, in IMU_CALIBRATION, torque off
-        previous = store.load()
+            # StateStoreError: refused here, in IMU_CALIBRATION, torque off. What it found and wrote is
+            # what this run acts on (never a second read: `safety latch --clear` may run in between)
+            st = store.begin_session()
+            previous = (State(st.state), [c.text for c in st.causes]) if st.latched else None
+        else:
+            previous = store.load()
         try:
             bias = self.imu.estimate_gyro_bias(cancelled=lambda: self._stop_requests > 0)
         except ImuError as e:

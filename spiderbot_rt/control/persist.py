@@ -34,7 +34,9 @@ with a timeout keeps the watchdog's write from waiting for ever on a loop thread
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import fcntl
 import hashlib
 import json
 import logging
@@ -375,6 +377,16 @@ class StateStore:
         StateStoreError (one line) when the state cannot be persisted: never torque without a latch."""
         if not self.path:
             return Status()
+        try:
+            self.fs.makedirs(self.directory, exist_ok=True)
+        except OSError as e:
+            raise StateStoreError(self._refusal(f"cannot create it ({e.strerror or e})")) from None
+        if not os.access(self.directory, os.W_OK):   # e.g. the service's, asked by another user
+            raise StateStoreError(self._refusal(f"not writable by this user ({_user()}){self._owner_hint()}"))
+        with self._file_lock():   # `safety latch --clear` in another process waits, or this start does
+            return self._begin_session()
+
+    def _begin_session(self) -> Status:
         found = self.status()
         if found.marker_alive():
             r = found.running
@@ -392,12 +404,6 @@ class StateStore:
             if not st.latched:
                 st.state, st.since = State.FAULT.value, now
         st.running = {"pid": os.getpid(), "boot": _boot_id(), "started": now, "host": socket.gethostname()}
-        try:
-            self.fs.makedirs(self.directory, exist_ok=True)
-        except OSError as e:
-            raise StateStoreError(self._refusal(f"cannot create it ({e.strerror or e})")) from None
-        if not os.access(self.directory, os.W_OK):   # e.g. the service's, asked by another user
-            raise StateStoreError(self._refusal(f"not writable by this user ({_user()}){self._owner_hint()}"))
         try:
             self._ensure_reserve()
         except OSError as e:
@@ -463,15 +469,17 @@ class StateStore:
 
     def clear_all(self) -> None:
         """``safety latch --clear``: the latch, its causes and a dead run's marker, all of them (the
-        earlier layout's files too). Refused while a daemon is running with this file."""
-        st = self.status()
-        if st.marker_alive():
-            raise StateStoreError(f"spiderbot-rt (pid {st.running.get('pid')}) is running with {self.path}: "
-                                  f"stop it first, or send it a reset ({self.reset_command})")
+        earlier layout's files too). Refused while a daemon is running with this file. The check and the
+        unlink hold the file's lock, as ``begin_session`` does: a daemon starting meanwhile either comes
+        first (and its marker refuses this) or finds the state cleared."""
         if os.path.exists(self.path) and not os.access(self.directory, os.W_OK):
             raise StateStoreError(f"{self.path} not cleared: {self.directory} is not writable by this user "
                                   f"({_user()}){self._owner_hint()}")
-        with self._lock:
+        with self._file_lock(), self._lock:
+            st = self.status()
+            if st.marker_alive():
+                raise StateStoreError(f"spiderbot-rt (pid {st.running.get('pid')}) is running with {self.path}: "
+                                      f"stop it first, or send it a reset ({self.reset_command})")
             try:
                 if os.path.exists(self.path):
                     self.fs.unlink(self.path)
@@ -480,6 +488,23 @@ class StateStore:
                 raise StateStoreError(f"{self.path} not cleared: {e.strerror or e}") from None
         self._status = Status()
         self._held = False
+
+    @contextlib.contextmanager
+    def _file_lock(self):
+        """flock on ``.<state file>.lock`` beside it (between processes: the daemon's start and an
+        operator's clear). A directory where the lock file cannot be made goes on unlocked: the write
+        that follows names the problem."""
+        try:
+            fd = os.open(os.path.join(self.directory, f".{os.path.basename(self.path)}.lock"),
+                         os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError:
+            yield
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)   # releases the lock
 
     def check(self) -> str | None:
         """Re-prove the directory (the reset's re-check): the current state written, fsynced, renamed
