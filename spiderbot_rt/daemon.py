@@ -139,7 +139,14 @@ def run(config, options: RunOptions = RunOptions()) -> dict:
         if (rt is None or isinstance(e, SetupRefused) or getattr(e, "before_start", False)) \
                 and isinstance(e, SpiderbotError):
             raise  # a start-up refusal (the state directory too): nothing moved; the CLI prints one line
-        log.exception("the control loop crashed; torque is off")
+        if rt is not None and rt.loop.summary().get("torque_off_verified") is False:
+            # the final torque off did not verify: exit 6 outranks the internal error's 1 (the CLI still
+            # prints its one internal-error line and writes the traceback)
+            from .control.loop import EXIT_CODES
+            e.spiderbot_exit_code = EXIT_CODES["torque_unverified"]
+            log.exception("the control loop crashed; its final torque off is NOT verified")
+        else:
+            log.exception("the control loop crashed; torque is off")
         raise
     finally:
         if dog:

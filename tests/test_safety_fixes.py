@@ -578,3 +578,54 @@ def test_a_clear_never_removes_the_marker_of_a_daemon_that_started_meanwhile(tmp
     finally:
         daemon.kill()
         daemon.wait()
+
+
+# -- 6. exit 6 whenever the final torque off is not verified: the watchdog's and a crash's too -------------
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("silent", [False, True], ids=["answering", "all-silent"])
+def test_the_watchdog_exits_6_when_its_torque_off_is_not_verified(config, clock, world, tmp_path, silent):
+    """The watchdog's take-over on the simulated robot: 5 when its shadow read every servo back off, 6
+    when it could not (every servo silent), as the README's table says for every exit path."""
+    from spiderbot_rt.control.watchdog import LoopWatchdog
+    rt = _state_build(config, clock, world, tmp_path / "state.json")
+    exits = []
+    dog = LoopWatchdog(rt.loop, timeout_s=0.25, shutdown_s=2.0, exit_fn=exits.append)
+    try:
+        for s in world.servos.values():
+            s.set("torque_enable", 1)
+        if silent:
+            _all_silent(world)
+        dog.fire("a test's firing")
+    finally:
+        rt.close()
+    if silent:
+        assert exits == [6] and dog.torque_problems
+    else:
+        assert exits == [5] and dog.torque_problems == []
+        assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+
+@pytest.mark.timeout(120)
+def test_an_internal_error_with_torque_off_unverified_exits_6_with_the_internal_error_line(tmp_path, monkeypatch):
+    """A bug out of the loop (an exception nobody expected) while every servo is silent: the one
+    'internal error' line with its log, the FAULT latched, and exit 6 (a servo may still hold torque),
+    not 1."""
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from spiderbot_rt.control import loop as loop_mod
+    from conftest import CONFIG
+    check = loop_mod.ControlLoop._check
+
+    def buggy(self, t_ns, imu, rs, action):
+        if not rs.responded.any():
+            raise ZeroDivisionError("a bug")
+        return check(self, t_ns, imu, rs, action)
+    monkeypatch.setattr(loop_mod.ControlLoop, "_check", buggy)
+    joints = [f"{leg}_{part}" for leg in ("FL", "FR", "ML", "MR", "RL", "RR") for part in ("coxa", "femur")]
+    args = ["run", "--sim", "--clock", "sim", "--config", CONFIG, "--no-teleop", "--quiet", "--no-log",
+            "--vx", "0.3", "--duration", "6"]
+    for j in joints:
+        args += ["--inject", f"running+0.5s {j} no_reply"]
+    r = CliRunner().invoke(main, args, env={"XDG_STATE_HOME": str(tmp_path)})
+    assert "internal error: ZeroDivisionError: a bug" in r.stderr, r.output[-2000:]
+    assert r.exit_code == 6, r.output[-2000:]

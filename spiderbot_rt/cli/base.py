@@ -87,7 +87,7 @@ class _Group(click.Group):
             where = _write_crash_log(argv)
             click.echo(f"internal error: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
                        f"(a bug: traceback in {where})", err=True)
-            sys.exit(1)
+            sys.exit(getattr(e, "spiderbot_exit_code", 1))   # `run`: 6 when its torque off is unverified
         sys.exit(rv if isinstance(rv, int) else 0)
 
 

@@ -148,6 +148,4 @@ def run(config_path, sim, policy_path, duration, log_dir, no_log, vx, vy, wz, no
     else:
         click.echo("", err=True)
         click.echo(daemon.format_summary(summary))
-    if summary.get("crashed"):
-        sys.exit(1)
-    sys.exit(exit_code(summary))
+    sys.exit(exit_code(summary))   # a crash never gets here: daemon.run re-raises it (exit 1, or 6)

@@ -758,7 +758,8 @@ class ControlLoop:
 
 
 # how a run ended -> the process's exit code (2: refused to start, 1: internal error, from the CLI; 5: the
-# watchdog ended the run, control/watchdog.py, which exits the process itself)
+# watchdog ended the run, control/watchdog.py, which exits the process itself). 6 outranks every other
+# code, the watchdog's and an internal error's included (daemon.run marks the exception)
 EXIT_CODES = {"clean": 0, "fault": 3, "estop": 4, "torque_unverified": 6}
 
 

@@ -23,14 +23,16 @@ unicast for those still on (``Robot.deactivate``, the same verified path as ever
 helper thread bounded by ``takeover_s``; (3) the latch (FAULT, the cause naming where the loop's thread
 is stuck) is written, with a lock timeout; the session marker stays, so the next start also knows the
 run was unclean; (4) one line on stderr (written with ``os.write``: the loop's thread may hold the
-logging lock) and the process exits with ``WATCHDOG_EXIT`` (5).
+logging lock) and the process exits with ``WATCHDOG_EXIT`` (5), or ``UNVERIFIED_EXIT`` (6) when its
+torque off did not read back off on every servo (as on every exit path: 6 outranks how the run ended).
 
 Why the same port and not a second file descriptor: a real adapter is opened exclusively (TIOCEXCL), so
 a second ``open`` fails, and ``dup`` would share the file description anyway. Why no lock held around the
 loop's I/O: a thread blocked inside the driver would hold it, and the watchdog could never take it. The
 same port used from a second thread is sound here: the shadow bus drains whatever the line still holds
-before its first request, the loop's in-flight exchange can at worst swallow one read-back reply (the
-read-back retries cover it), and a half-duplex collision with a reply still on the wire costs a frame
+before its first request, the loop's in-flight exchange parks at its next send, wait or read (each step
+uses the bus's line as it is then, and the fd poll path checks the fence before it reads), so at worst a
+read already under way swallows one read-back reply (the read-back retries cover it), and a half-duplex collision with a reply still on the wire costs a frame
 that the read-back sees and the unicast rounds repeat. A loop thread blocked inside a ``write`` of the
 same tty (the adapter hung with its buffer full) would block the shadow's write too: the helper thread
 is then abandoned after ``takeover_s`` and the exit says torque off is unverified; systemd's
@@ -55,6 +57,7 @@ import traceback
 log = logging.getLogger("spiderbot.watchdog")
 
 WATCHDOG_EXIT = 5          # the process exit code when the watchdog ended the run
+UNVERIFIED_EXIT = 6        # ... and its torque off did not read back off (loop.EXIT_CODES["torque_unverified"])
 DEFAULT_PERIODS = 12       # ~0.25 s at 50 Hz
 
 
@@ -228,13 +231,16 @@ class LoopWatchdog:
             "NOT verified: " + "; ".join(self.torque_problems)
         latch = f"{latched_as.value} latched in {store.path}" if not self.latch_problem else \
             f"latch not written ({self.latch_problem}); the session marker makes the next start latched"
-        _say(f"watchdog: torque off {verified}; {latch}; exit {WATCHDOG_EXIT}. {store.how_to_clear()}")
+        # an unverified torque off outranks how the run ended, here as on every exit path: a servo may
+        # still hold torque
+        code = UNVERIFIED_EXIT if self.torque_problems else WATCHDOG_EXIT
+        _say(f"watchdog: torque off {verified}; {latch}; exit {code}. {store.how_to_clear()}")
         if self.notifier is not None:
             try:
                 self.notifier.status(f"watchdog: {why}")
             except Exception:
                 pass
-        self.exit_fn(WATCHDOG_EXIT)
+        self.exit_fn(code)
 
     @staticmethod
     def _guarded(fn):
