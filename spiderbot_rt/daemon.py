@@ -217,7 +217,8 @@ def replay_sim(config, path: str, *, start_offset_s: float = 0.0, rate: float = 
     # on the simulated clock the replay runs as fast as the CPU allows: its recorder waits for its writer
     # rather than drop, so the replayed log is complete and the same every time
     recorder = Recorder(config, record_dir, clock_ns=clock.now_ns, lossless=clock.simulated) if record_dir else None
-    rt = runtime.build(config, sim=True, clock=clock, commands=source, recorder=recorder)
+    # no state of its own: a replay neither starts latched by the quick start's state nor latches it
+    rt = runtime.build(config, sim=True, clock=clock, commands=source, recorder=recorder, latch_file="")
     source.loop = rt.loop
     try:
         if recorder:

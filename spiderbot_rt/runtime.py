@@ -208,7 +208,8 @@ def build(config, *, sim: bool = False, clock: Clock | None = None, policy_path:
     """The whole daemon: I/O (real or simulated, see ``open_io``), the policy (checked against the robot
     before a servo moves), the configured robot, the started IMU, and the loop. ``latch_file``: where a
     FAULT/ESTOP latch persists (default: the state directory, separately for the robot, each simulated
-    config and each rehearsal ``scenario``: its fault lines; tests pass their own file)."""
+    config and each rehearsal ``scenario``: its fault lines; tests pass their own file; ``""``: nothing
+    persists, for replay sim and the benches, which must neither latch nor be latched by ``run --sim``)."""
     io = open_io(config, sim=sim, clock=clock, world=world)
     try:
         policy = load_policy(io.config, policy_path)

@@ -629,3 +629,56 @@ def test_an_internal_error_with_torque_off_unverified_exits_6_with_the_internal_
     r = CliRunner().invoke(main, args, env={"XDG_STATE_HOME": str(tmp_path)})
     assert "internal error: ZeroDivisionError: a bug" in r.stderr, r.output[-2000:]
     assert r.exit_code == 6, r.output[-2000:]
+
+
+# -- 7. replay sim and the benches have no state of their own to share with the quick start ---------------
+@pytest.fixture
+def estop_log(config, tmp_path):
+    """A run on the simulated clock with an e-stop at tick 200 (its own state file)."""
+    from spiderbot_rt import runtime
+    from spiderbot_rt.control.loop import Command
+    from spiderbot_rt.logs.recorder import Recorder
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.timebase import SimClock
+    clock = SimClock()
+    world = SimWorld(config, clock)
+    rec = Recorder(config, str(tmp_path / "orig"), clock_ns=clock.now_ns)
+
+    class Operator:
+        def latest(self, now):
+            tick = rt.loop.tick
+            return Command(0.2 if tick > 160 else 0.0, estop=tick == 200, source="op", sequence=tick)
+    rt = runtime.build(config, clock=clock, world=world, commands=Operator(), recorder=rec,
+                       latch_file=str(tmp_path / "orig-state.json"))
+    rec.start(rt)
+    try:
+        rt.loop.run(duration_s=5.0)
+    finally:
+        path = rec.close()
+        rt.close()
+        world.close()
+    return path
+
+
+def _quick_start_store(config):
+    from spiderbot_rt.control.persist import open_store
+    return open_store(config, simulated=True)   # what `run --sim` with this config uses
+
+
+@pytest.mark.timeout(120)
+def test_replay_sim_and_a_bench_neither_read_nor_write_the_quick_starts_state(config, estop_log):
+    from spiderbot_rt.bench.loop import _simulated_io_ms
+    from spiderbot_rt.control.safety import State
+    from spiderbot_rt.daemon import replay_sim
+    import math
+    store = _quick_start_store(config)
+    store.save(State.FAULT, ["a rehearsal's fault, latched in run --sim"])
+    before = open(store.path).read()
+    out = replay_sim(config, estop_log)
+    assert out["replayed_estops"] == 1
+    assert any(t[1] == "RUNNING" and t[2] == "ESTOP" for t in out["transitions"]), out["transitions"]
+    assert math.isfinite(_simulated_io_ms(config, 50.0, seconds=0.5))   # it reached RUNNING
+    assert open(store.path).read() == before                             # the quick start's, untouched
+    os.unlink(store.path)
+    out = replay_sim(config, estop_log)                                   # ends latched in ESTOP
+    assert out["final_state"] == "ESTOP" and not os.path.exists(store.path)

@@ -22,7 +22,7 @@ def run(config, seconds: float = 20.0) -> dict:
     with tempfile.TemporaryDirectory() as d:
         rec = Recorder(config, d, clock_ns=clock.now_ns)
         rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)),
-                           recorder=rec)
+                           recorder=rec, latch_file="")
         rec.start(rt)
         try:
             rt.loop.run(duration_s=seconds)

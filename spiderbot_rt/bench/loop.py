@@ -47,7 +47,8 @@ def _simulated_io_ms(config, rate_hz: float, seconds: float = 2.0) -> float:
     cfg = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz))
     clock = SimClock()
     world = SimWorld(cfg, clock)
-    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
+    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)),
+                       latch_file="")
     loop = rt.loop
     io = []
     try:
@@ -68,7 +69,8 @@ def _cpu_by_phase(config, seconds: float) -> dict:
     clock = SimClock()
     world = SimWorld(config, clock)
     meter = SimCpuMeter(world)
-    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
+    rt = runtime.build(config, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)),
+                       latch_file="")
     loop = rt.loop
     marks: dict[str, int] = {}
 
@@ -261,7 +263,8 @@ def run(config, seconds: float = 10.0, pty: bool = True, sweep_s: float = 5.0, f
     t0 = time.perf_counter()
     clock = SimClock()
     world = SimWorld(cfg, clock)
-    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)))
+    rt = runtime.build(cfg, clock=clock, world=world, commands=FixedCommand(Command(vx=0.3)),
+                       latch_file="")
     try:
         rt.loop.run(duration_s=60)
     finally:

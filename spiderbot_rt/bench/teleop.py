@@ -85,7 +85,7 @@ def run(config, seconds: float = 6.0, flood_processes: int = 2, fifo: int = 0, f
     server = TeleopServer(cfg.teleop, cfg.safety.command_timeout_s, clock_ns=clock.now_ns,
                           robot=cfg.robot).start()
     port = server.address[1]
-    rt = runtime.build(cfg, sim=True, clock=clock, commands=server)
+    rt = runtime.build(cfg, sim=True, clock=clock, commands=server, latch_file="")
     loop = rt.loop
     scheduling = "SCHED_OTHER"
     if fifo:
