@@ -682,3 +682,37 @@ def test_replay_sim_and_a_bench_neither_read_nor_write_the_quick_starts_state(co
     os.unlink(store.path)
     out = replay_sim(config, estop_log)                                   # ends latched in ESTOP
     assert out["final_state"] == "ESTOP" and not os.path.exists(store.path)
+
+
+# -- 10. a reset after "IMU calibration failed" calibrates (torque off) before any torque ------------------
+@pytest.mark.timeout(60)
+def test_a_reset_after_a_failed_imu_calibration_calibrates_before_torque(config, clock, world, tmp_path):
+    """The start-up's gyro calibration failed (I2C errors); the IMU recovers; the robot has a gyro bias
+    of 2, -1, 0.5 deg/s. The first reset calibrates with torque off and is refused (its readings are
+    from before the calibration); the next one passes and stands up with the bias estimated."""
+    import numpy as np
+    from spiderbot_rt.control.loop import Command, FixedCommand
+    from spiderbot_rt.control.safety import State
+    rt = _state_build(config, clock, world, tmp_path / "state.json")
+    loop = rt.loop
+    world.imu.gyro_bias_dps = np.array([2.0, -1.0, 0.5])
+    try:
+        world.imu.faults.errno, world.imu.faults.count = 5, 10**9
+        loop._begin_session = True
+        loop.start()
+        assert loop.state == State.FAULT and "IMU calibration failed" in loop.faults[-1]
+        world.imu.faults.errno, world.imu.faults.count = 0, 0
+        loop.run_for(1.0)
+        loop.commands = FixedCommand(Command(reset=True, source="test"))
+        loop.tick_once()                                           # one reset request
+        loop.commands = FixedCommand(Command(source="test"))
+        assert loop.state == State.FAULT and "IMU calibrated" in loop.faults[-1]
+        assert sum(s.torque_on_count for s in world.servos.values()) == 0
+        assert np.allclose(rt.imu.cal.gyro_bias, np.radians([2.0, -1.0, 0.5]), atol=np.radians(0.2))
+        loop.run_for(1.0)
+        loop.commands = FixedCommand(Command(reset=True, source="test"))
+        loop.run_for(0.2)
+        assert loop.state in (State.STANDUP, State.STAND)
+        assert all(s.get("torque_enable") == 1 for s in world.servos.values())
+    finally:
+        rt.close()

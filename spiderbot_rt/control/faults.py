@@ -44,6 +44,7 @@ from .supervisor import TORQUED_STATES as TORQUED
 TILT, IMU, IMU_STALE, BUS, SILENT, BITS, TORQUE, BATTERY, OVERRUNS, STALL, TRACKING, JAM, POLICY, OTHER = (
     "tilt", "imu", "imu_stale", "bus", "silent", "bits", "torque", "battery", "overruns", "stall", "tracking",
     "jam", "policy", "other")
+IMU_CALIB = "imu_calibration"   # the start-up's gyro calibration failed: a reset calibrates first (the loop's)
 TIMING_KINDS = frozenset({OVERRUNS, STALL})
 MOTION_KINDS = frozenset({TRACKING, JAM})
 
@@ -69,6 +70,7 @@ _CLASSIFY = [  # the texts this module writes, so a cause persisted as text (an 
     (re.compile(r"consecutive overruns"), OVERRUNS),
     (re.compile(r"stall|deadlines missed"), STALL),
     (re.compile(r"servo (\w+) lost torque|torque o(n|ff)"), TORQUE),
+    (re.compile(r"IMU calibration failed"), IMU_CALIB),
     (re.compile(r"IMU stale"), IMU_STALE),
     (re.compile(r"IMU"), IMU),
     (re.compile(r"servo (\w+) unresponsive|no answer"), SILENT),

@@ -25,7 +25,7 @@ from ..robot.hardware import Robot, RobotError
 from ..timebase import Clock
 from .observation import ObservationBuilder
 from .policy import Policy
-from .faults import OTHER, POLICY, STALL, TORQUE, Cause, FaultMonitor, Measurement, classify
+from .faults import IMU_CALIB, OTHER, POLICY, STALL, TORQUE, Cause, FaultMonitor, Measurement, classify
 from .poses import PoseSchedule
 from .record import Observers, SessionInfo, TickRecord, frozen
 from .safety import State, TargetShaper, action_problem
@@ -157,6 +157,7 @@ class ControlLoop:
         self._final_torque_off = False
         self.torque_off_in_progress = False   # read by the watchdog's thread
         self._torque_off_done = False
+        self._imu_recalibrated = False   # a reset calibrated the gyro the start-up could not
         self._next_deadline: int | None = None
         self._started = False
         self._begin_session = False   # run(): the state store proves itself before anything stands up
@@ -228,6 +229,7 @@ class ControlLoop:
             self.faults.clear()
             self._causes.clear()
             self._latched_as = None
+            self._imu_recalibrated = False
             self.monitor.reset()   # every counter and window: nothing that led to the fault trips again
         elif action == Action.TORQUE_ON:
             self._begin_standup()
@@ -529,7 +531,26 @@ class ControlLoop:
         stored = self.supervisor.latch.check()   # no torque without a latch that persists
         if stored:
             problems.append(stored)
+        if not problems and IMU_CALIB in kinds and not self._imu_recalibrated:
+            problems.append(self._recalibrate_imu())
         return problems
+
+    def _recalibrate_imu(self) -> str:
+        """The gyro calibration the start-up could not do, with torque off (latched), once everything
+        else a reset needs is clear; bounded to one attempt (the loop's thread is busy meanwhile: the
+        watchdog's latched bound is 2 s). This reset is refused either way: its readings are from
+        before the calibration, so the next one re-checks fresh ones. Returns the refusal's text."""
+        t0 = self.clock.now_ns()
+        budget = int((self.cfg.imu.bias_seconds + 0.25) * 1e9)
+        try:
+            bias = self.imu.estimate_gyro_bias(
+                cancelled=lambda: self._stop_requests > 0 or self.clock.now_ns() - t0 > budget)
+        except ImuError as e:
+            return f"IMU calibration failed again: {e}"
+        if bias is None:
+            return "IMU calibration did not finish (keep the robot still), reset again"
+        self._imu_recalibrated = True
+        return "IMU calibrated with torque off (the start-up could not): send the reset again"
 
     def _policy_smoke(self) -> list[str]:
         """The policy on a zero and a fixed random observation must give finite actions within
