@@ -716,3 +716,62 @@ def test_a_reset_after_a_failed_imu_calibration_calibrates_before_torque(config,
         assert all(s.get("torque_enable") == 1 for s in world.servos.values())
     finally:
         rt.close()
+
+
+# -- 11. the watchdog's cause is a stall, after a restart too ---------------------------------------------
+@pytest.mark.timeout(60)
+def test_a_restart_latched_by_the_watchdog_needs_ticks_on_time_before_torque(config, clock, world, tmp_path):
+    """Run 1 stands up; the real watchdog fires (its own text, from its own check) and latches. Run 2
+    starts latched from the store; one late tick (3 deadlines missed) just before the reset: the
+    reset is refused until ticks have been on time for ``reset_settle_ms`` (a stall's re-check), the
+    servos' torque stays off; once they have, the reset passes."""
+    import time
+    from spiderbot_rt.control.loop import Command, FixedCommand
+    from spiderbot_rt.control.safety import State
+    from spiderbot_rt.control.watchdog import LoopWatchdog
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.timebase import SimClock
+    path = tmp_path / "state.json"
+    rt = _state_build(config, clock, world, path)
+    exits = []
+    try:
+        rt.loop._begin_session = True
+        rt.loop.start()
+        rt.loop.run_for(1.0)
+        assert rt.loop.state in (State.STANDUP, State.STAND)
+        dog = LoopWatchdog(rt.loop, timeout_s=0.25, shutdown_s=2.0, exit_fn=exits.append)
+        dog.on_tick(None)
+        why = dog.check(time.monotonic() + 1.0)
+        assert why and why.startswith("no control tick completed")
+        dog.fire(why)
+    finally:
+        rt.close()
+    assert exits == [5] and any(c["text"].startswith("watchdog: ") for c in _saved(path)["causes"])
+    clock2 = SimClock()
+    world2 = SimWorld(config, clock2)
+    rt2 = _state_build(config, clock2, world2, path)
+    loop = rt2.loop
+    try:
+        loop._begin_session = True
+        loop.start()
+        assert loop.state == State.FAULT
+        loop.run_for(1.0)
+        original, late = loop.robot.read, [1]
+
+        def late_read(**kw):   # one tick 60 ms late: 3 deadlines at 50 Hz
+            if late[0]:
+                late[0] = 0
+                clock2.advance_ns(60_000_000)
+            return original(**kw)
+        loop.robot.read = late_read
+        loop.tick_once()
+        loop.commands = FixedCommand(Command(reset=True, source="test"))
+        loop.run_for(0.2)
+        assert loop.state == State.FAULT and "ticks on time for less than" in loop.faults[-1]
+        assert sum(s.torque_on_count for s in world2.servos.values()) == 0
+        loop.run_for(0.6)
+        assert loop.state in (State.STANDUP, State.STAND)
+        assert all(s.get("torque_enable") == 1 for s in world2.servos.values())
+    finally:
+        rt2.close()
+        world2.close()

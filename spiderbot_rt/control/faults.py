@@ -64,6 +64,9 @@ class Cause:
 
 
 _CLASSIFY = [  # the texts this module writes, so a cause persisted as text (an earlier run's) keeps its class
+    # the watchdog's (watchdog.py: "watchdog: <why> (loop thread at ...)"): the loop's thread stalled or
+    # blocked, whatever its text names after that (a torque off, a frame): a stall, first
+    (re.compile(r"^watchdog: "), STALL),
     (re.compile(r"servo (\w+) tracking error"), TRACKING),
     (re.compile(r"servo (\w+) does not follow"), JAM),
     (re.compile(r"non-finite policy output|policy output .* exceeds|policy smoke"), POLICY),
