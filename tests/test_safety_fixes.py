@@ -775,3 +775,48 @@ def test_a_restart_latched_by_the_watchdog_needs_ticks_on_time_before_torque(con
     finally:
         rt2.close()
         world2.close()
+
+
+# -- 12. a reset's policy smoke inference is the load-time one, nothing stricter ----------------------------
+@pytest.mark.timeout(60)
+def test_a_policy_accepted_at_load_passes_the_smoke_inference_of_a_reset(config, clock, world, tmp_path):
+    """A policy that saturates (actions of 50) only on observations the robot never feeds it: commands
+    beyond its trained ranges (+-0.5 here), or gravity pointing up (upside down; the tilt trigger stops
+    long before). The load-time smoke check accepts it. After a policy fault (a NaN) and the policy sane
+    again, the reset's smoke inference must accept it too (the loop's own uniform(-1, 1) observation,
+    gravity (-0.97, 0.63, +0.83) with its seed, refused it at every reset); torque goes on on the
+    simulated servos."""
+    import numpy as np
+    from spiderbot_rt.control.loop import Command, FixedCommand
+    from spiderbot_rt.control.safety import State
+    from spiderbot_rt.sim.scenario import apply, parse
+    rt = _state_build(config, clock, world, tmp_path / "state.json", Command(vx=0.3, source="test"))
+    loop = rt.loop
+    policy = loop.policy
+    a, b = policy.contract.offsets()["command"]
+    g = policy.contract.offsets()["projected_gravity"][0] + 2   # its z
+    upper = float(np.max(np.abs(np.r_[policy.contract.command_map.lower, policy.contract.command_map.upper])))
+    sane = type(policy).act.__get__(policy)
+
+    def act(obs):   # past the trained command ranges, or upside down: saturated
+        out = sane(obs)
+        return np.full_like(out, 50.0) if np.max(np.abs(obs[a:b])) > upper + 0.05 or obs[g] > 0 else out
+    policy.act = act
+    try:
+        policy.smoke_check(config)   # the load-time check accepts it
+        loop.start()
+        loop.run_for(config.safety.standup_s + 0.3)
+        assert loop.state == State.RUNNING
+        apply(rt, parse(["0.02s policy nan"], config))
+        loop.run_for(0.2)
+        assert loop.state == State.FAULT and "non-finite" in loop.supervisor.causes[0]
+        loop.policy.nan = False   # the scenario's seam around the policy: sane again
+        loop.run_for(1.0)
+        ons = sum(s.torque_on_count for s in world.servos.values())
+        loop.commands = FixedCommand(Command(reset=True, source="test"))
+        loop.run_for(0.2)
+        assert loop.state in (State.STANDUP, State.STAND, State.RUNNING), loop.faults[-1:]
+        assert sum(s.torque_on_count for s in world.servos.values()) == ons + 12
+        assert all(s.get("torque_enable") == 1 for s in world.servos.values())
+    finally:
+        rt.close()

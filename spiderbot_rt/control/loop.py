@@ -28,7 +28,7 @@ from .policy import Policy
 from .faults import IMU_CALIB, OTHER, POLICY, STALL, TORQUE, Cause, FaultMonitor, Measurement, classify
 from .poses import PoseSchedule
 from .record import Observers, SessionInfo, TickRecord, frozen
-from .safety import State, TargetShaper, action_problem
+from .safety import State, TargetShaper
 from .persist import StateStoreError
 from .supervisor import LATCHED_STATES, TORQUED_STATES, Action, Event, LatchStore, Supervisor
 
@@ -553,30 +553,20 @@ class ControlLoop:
         return "IMU calibrated with torque off (the start-up could not): send the reset again"
 
     def _policy_smoke(self) -> list[str]:
-        """The policy on a zero and a fixed random observation must give finite actions within
-        ``max_abs_action``; and ``policy.smoke_check()`` must pass where the policy has one (it returns
-        its problems, or raises)."""
-        problems = []
-        dim = self.policy.contract.obs_dim
-        rng = np.random.default_rng(0)
-        for name, obs in (("zero", np.zeros(dim, dtype=np.float32)),
-                          ("random", rng.uniform(-1.0, 1.0, dim).astype(np.float32))):
-            try:
-                out = np.asarray(self.policy.act(obs), dtype=np.float32)
-            except Exception as e:   # onnxruntime raises its own types
-                problems.append(f"policy smoke inference ({name} observation) failed: {e}")
-                continue
-            why = action_problem(out, self.cfg.safety.max_abs_action)
-            if why:
-                problems.append(f"policy smoke inference ({name} observation): {why}")
-        smoke = getattr(self.policy, "smoke_check", None)
-        if callable(smoke):
-            try:
-                more = smoke(self.cfg)   # control/smoke.py: raises PolicyError (one line) on a bad output
-            except Exception as e:
-                more = [str(e)]
-            problems += [more] if isinstance(more, str) else list(more or [])
-        return problems
+        """The load-time smoke inference (``policy.smoke_check``, control/smoke.py: zero, default-pose and
+        seeded random observations within what the robot can report), and nothing else: a stricter
+        check here (observations the robot never feeds, such as commands past the trained ranges)
+        would refuse, at every reset, a policy the load accepted. Its problems, or []."""
+        from .smoke import smoke_check
+        check = getattr(self.policy, "smoke_check", None)
+        try:
+            if callable(check):
+                check(self.cfg)
+            else:   # a policy object without the method: the same check
+                smoke_check(self.policy, self.cfg)
+        except Exception as e:   # PolicyError (one line); onnxruntime raises its own types
+            return [f"policy smoke inference: {e}"]
+        return []
 
     def _check(self, t_ns: int, imu, rs, action):
         """The monitor's triggers for this tick (all of them where torque may be on, the ones that
