@@ -820,3 +820,46 @@ def test_a_policy_accepted_at_load_passes_the_smoke_inference_of_a_reset(config,
         assert all(s.get("torque_enable") == 1 for s in world.servos.values())
     finally:
         rt.close()
+
+
+# -- 13. the latched torque-off round is time-based: at most twice a second at any rate -------------------
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("rate_hz", [40.0, 100.0])
+def test_latched_a_servo_turned_back_on_is_turned_off_twice_a_second_at_any_rate(config, tmp_path, rate_hz):
+    """Latched (ESTOP), something turns FL_coxa's torque back on (its register, right after each
+    turn-off): the loop turns it off again every 0.5 s of the simulated clock, at 40 Hz and at 100 Hz
+    (25 ticks was 0.625 s and 0.25 s), never sooner, as the README says."""
+    import dataclasses
+    from spiderbot_rt.control.loop import Command, FixedCommand
+    from spiderbot_rt.control.safety import State
+    from spiderbot_rt.sim.world import SimWorld
+    from spiderbot_rt.timebase import SimClock
+    config = dataclasses.replace(config, control=dataclasses.replace(config.control, rate_hz=rate_hz))
+    clock = SimClock()
+    world = SimWorld(config, clock)
+    rt = _state_build(config, clock, world, tmp_path / "state.json")
+    loop = rt.loop
+    servo = world.servos["FL_coxa"]
+    offs = []
+
+    def on_tick(record):
+        if servo.get("torque_enable") == 0:   # the loop's round turned it off: note when, turn it on again
+            offs.append(clock.now_ns())
+            servo.set("torque_enable", 1)
+    try:
+        loop.start()
+        loop.run_for(0.5)
+        loop.commands = FixedCommand(Command(estop=True, source="test"))
+        loop.run_for(0.2)
+        assert loop.state == State.ESTOP
+        loop.commands = FixedCommand(Command(source="test"))
+        servo.set("torque_enable", 1)
+        loop.run_for(3.0, on_tick=on_tick)
+        assert loop.state == State.ESTOP
+    finally:
+        rt.close()
+        world.close()
+    gaps = [(b - a) / 1e9 for a, b in zip(offs, offs[1:])]
+    assert len(gaps) >= 4, offs
+    period = 1.0 / rate_hz
+    assert all(0.5 - 1e-6 <= g < 0.5 + 1.5 * period for g in gaps), gaps   # the first tick past 0.5 s

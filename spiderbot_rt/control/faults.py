@@ -10,11 +10,12 @@ Counters count time as well as ticks. A silent servo makes its tick slow (reply 
 "5 ticks" can last 300 ms; a consecutive run (``Streak``) therefore fires when it reaches its ticks *or*
 has lasted that many nominal periods. Intermittent faults are caught by windows (``Window``, "k of the
 last n" in time): the time a condition held within the last ``window_ms``, each tick counting for the
-interval since the one before. Limits in milliseconds mean the same at 40, 50 and 100 Hz.
+interval since the one before, at most two periods. Limits in milliseconds mean the same at 40, 50 and 100 Hz.
 
 Which triggers run where:
 
-* torqued states (STANDUP, RUNNING, STAND, SHUTDOWN): ``check`` - all of them;
+* torqued states (STANDUP, RUNNING, STAND, SHUTDOWN): ``check`` - all of them, but in SHUTDOWN not lost
+  torque, tracking and jam (sitting down: the ramp's error; the exit turns torque off anyway);
 * latched states (FAULT, ESTOP): ``check_latched`` - servo error bits (overheat included: the servo
   sets it from its own temperature against its EEPROM limit) and the battery: each new cause fires once
   (a held condition is one cause, not one per tick), so the table's (FAULT, FAULT) and (ESTOP, FAULT)

@@ -34,6 +34,7 @@ from .supervisor import LATCHED_STATES, TORQUED_STATES, Action, Event, LatchStor
 
 log = logging.getLogger("spiderbot.loop")
 PHASES = ("imu", "bus_read", "sensors", "policy", "safety", "write", "log")  # sensors: imu || bus_read
+KEEP_OFF_INTERVAL_NS = 500_000_000   # latched: a servo read back with torque on is turned off again at most this often
 
 
 @dataclass
@@ -147,7 +148,7 @@ class ControlLoop:
         self._cmd: Command | None = None
         self._torque_epoch = 0   # Robot.reads when torque last went on or off
         self._fresh_torque = np.zeros(0, dtype=bool)
-        self._last_keep_off = -10**9
+        self._last_keep_off = -10**18   # clock ns of the last keep-off round
         self._last_rs = None   # this tick's robot reading (saves a bus read when torque goes on)
         self._last_refusal: str | None = None
         self._duration_over = False
@@ -446,12 +447,13 @@ class ControlLoop:
     def _keep_torque_off(self, rs) -> None:
         """Not allowed torque (latched, not yet up): a servo whose fresh read-back says torque is on (it
         missed the broadcast, or something else turned it on) gets torque off again: one quick round, at
-        most twice a second, so a silent servo cannot stall the loop (and its watchdog pings)."""
+        most every ``KEEP_OFF_INTERVAL_NS`` (0.5 s of the clock, at any rate), so a silent servo cannot stall the loop (and its watchdog pings)."""
         on = self._torque_readback(rs)
         if on is None or not self.robot.buses or self.state == State.SHUTDOWN:
             return
-        if np.any(on) and self.tick - self._last_keep_off >= 25:
-            self._last_keep_off = self.tick
+        now = self.clock.now_ns()
+        if np.any(on) and now - self._last_keep_off >= KEEP_OFF_INTERVAL_NS:   # time, not ticks: any rate
+            self._last_keep_off = now
             names = [n for n, v in zip(self.robot.names, on) if v]
             log.error("torque read back on while %s: %s; torque off again", self.state.value, ", ".join(names))
             self._torque_epoch = getattr(self.robot, "reads", 0)
