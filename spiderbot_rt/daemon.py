@@ -4,6 +4,7 @@ run it, and always leave the servos without torque."""
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 import sys
 
@@ -96,7 +97,7 @@ def run(config, options: RunOptions = RunOptions()) -> dict:
         from .live.server import LiveServer
         from .logs.recorder import writer_cpus
         # the view's process off the CPUs the loop will pin itself to, like the log writer
-        live = LiveServer(*live, cpus=writer_cpus(config.control.cpu_affinity))
+        live = LiveServer(*live, cpus=writer_cpus(config.control.cpu_affinity), joint_names=tuple(config.joints))
         live.listen()
     rt = None
     dog = None
@@ -169,7 +170,30 @@ def run(config, options: RunOptions = RunOptions()) -> dict:
             live.close()  # the loop's on_stop closed it already, unless the robot never started
         if rt:
             rt.close()
+        summary["next_steps"] = next_steps(summary, config, rt.simulated if rt else bool(sim),
+                                           rt.loop.supervisor.latch if rt else None)
     return summary
+
+
+def next_steps(s: dict, config, simulated: bool, store=None) -> str | None:
+    """The one line a latched run ends with, built here from the summary alone: the exact commands
+    (pasteable: quoted, no backticks a shell would run) to inspect it and to reset or clear it; the reset and
+    clear commands are the state store's own (``control.persist.commands_for``). None when not latched."""
+    import shlex
+    if not s.get("latched"):
+        return None
+    from .robot.config import default_config_path
+    path = getattr(config, "path", None)
+    cfg = ["--config", os.path.abspath(path)] if path and os.path.realpath(path) != os.path.realpath(
+        default_config_path()) else []
+    sim = ["--sim"] if simulated else []
+    exe = "spiderbot-rt"
+    inspect = ([shlex.join([exe, "replay", "info", s["log"]])] if s.get("log") else []) + \
+        [shlex.join([exe, "safety", "latch", *sim, *cfg])]
+    reset = getattr(store, "reset_command", None) or shlex.join([exe, "teleop", *cfg, "send", "--reset"])
+    clear = getattr(store, "clear_command", None) or shlex.join([exe, "safety", "latch", "--clear", *sim, *cfg])
+    return (f"latched in {s.get('final_state', 'FAULT')}: inspect with {' and '.join(inspect)}; once the cause "
+            f"is fixed, reset a running daemon with {reset} or, with the daemon stopped, clear the latch with {clear}")
 
 
 def format_summary(s: dict) -> str:
@@ -197,7 +221,9 @@ def format_summary(s: dict) -> str:
                      + (", ".join(f"{k} {v}" for k, v in t["rejects"].items()) or "none"))
     if s.get("log"):
         lines.append(f"log: {s['log']}")
-    if s.get("to_clear"):
+    if s.get("next_steps"):   # the latched run's one line (to_clear, the store's sentence, stays in --json)
+        lines.append(s["next_steps"])
+    elif s.get("to_clear"):
         lines.append(f"latched ({s.get('ended', 'fault').upper()}). {s['to_clear']}")
     return "\n".join(lines)
 

@@ -1,6 +1,7 @@
 """systemd integration: the unit, sd_notify/watchdog against a stand-in datagram socket, doctor, install."""
 
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -95,15 +96,83 @@ def test_doctor_names_a_missing_servo(config, clock, world):
     assert "no answer" in failed[0].detail
 
 
-def test_doctor_cli_exit_codes():
+def _machine_rows_pass(monkeypatch):
+    """The rows about this machine (scheduler, governor, PM QoS) pass: the test is about the robot's."""
+    from spiderbot_rt.service import doctor
+    monkeypatch.setattr(doctor, "_realtime", lambda: [doctor.Check("real-time", PASS, "stand-in")])
+    monkeypatch.setattr(doctor, "_governor", lambda: [doctor.Check("cpu governor", doctor.SKIP, "stand-in")])
+    monkeypatch.setattr(doctor, "_wakeup_latency", lambda c: [doctor.Check("cpu wake-up latency", PASS, "x")])
+
+
+def _summary_counts(output: str) -> dict:
+    import re
+    last = output.strip().splitlines()[-1]
+    m = re.match(r"(\d+) checks?: (\d+) PASS, (\d+) WARN, (\d+) FAIL, (\d+) SKIP", last)
+    assert m, last
+    total, *n = map(int, m.groups())
+    rows = [ln.split()[0] for ln in output.strip().splitlines()[:-1]]
+    # the summary counts the table's own rows, each status
+    assert total == len(rows) and n == [rows.count(s) for s in ("PASS", "WARN", "FAIL", "SKIP")], output
+    return dict(zip(("PASS", "WARN", "FAIL", "SKIP"), n))
+
+
+def test_doctor_cli_exit_codes(monkeypatch):
     from click.testing import CliRunner
     from spiderbot_rt.cli import main
     from conftest import CONFIG
+    _machine_rows_pass(monkeypatch)
     r = CliRunner().invoke(main, ["doctor", "--sim", "--config", CONFIG])
     assert r.exit_code == 0, r.output
-    assert "all checks passed" in r.output
+    n = _summary_counts(r.output)
+    assert n["WARN"] == n["FAIL"] == 0 and r.output.rstrip().endswith("all checks passed or did not apply")
     r = CliRunner().invoke(main, ["doctor", "--config", CONFIG])  # sim:// ports: the simulated robot, no --sim
     assert r.exit_code == 0 and "all checks passed" in r.output, r.output
+
+
+def test_doctor_warnings_are_counted_and_exit_1(monkeypatch):
+    """A WARN row is never summed up as 'all checks passed' (it was), and the exit code says so."""
+    import json
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from spiderbot_rt.service import doctor
+    from conftest import CONFIG
+    _machine_rows_pass(monkeypatch)
+    monkeypatch.setattr(doctor, "_governor", lambda: [doctor.Check("cpu governor", doctor.WARN, "ondemand")])
+    r = CliRunner().invoke(main, ["doctor", "--sim", "--config", CONFIG])
+    assert r.exit_code == 1, r.output
+    assert "passed" not in r.output.splitlines()[-1]
+    assert _summary_counts(r.output)["WARN"] == 1 and "warnings: cpu governor (exit 1)" in r.output
+    r = CliRunner().invoke(main, ["doctor", "--sim", "--json", "--config", CONFIG])
+    report = json.loads(r.output)
+    assert r.exit_code == 1 and report["exit_code"] == 1 and report["warned"] == 1 and report["failed"] == 0
+    assert report["counts"]["WARN"] == 1 and sum(report["counts"].values()) == len(report["checks"])
+
+
+def test_doctor_failures_exit_2_and_name_the_rows(monkeypatch, tmp_path):
+    """The worst-case hardware profile: servo settings that fail (voltage limits, return delay) beside
+    warnings: exit 2, each failed row named in the summary."""
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from conftest import CONFIG
+    _machine_rows_pass(monkeypatch)
+    cfg = tmp_path / "worst.yaml"
+    cfg.write_text(open(CONFIG).read().replace("\nsim:\n", "\nsim:\n  profile: worst\n"))
+    r = CliRunner().invoke(main, ["doctor", "--sim", "--config", str(cfg)])
+    assert r.exit_code == 2, r.output
+    n = _summary_counts(r.output)
+    assert n["FAIL"] >= 1
+    failed = [ln.split()[1] + " " + ln.split()[2] for ln in r.output.splitlines() if ln.startswith("FAIL")]
+    assert r.output.splitlines()[-1].endswith(f"failed: {', '.join(failed)}; and {n['WARN']} warnings (exit 2)"), \
+        r.output
+
+
+def test_doctor_exit_code_follows_the_worst_row():
+    from spiderbot_rt.service.doctor import SKIP, WARN, Check, exit_code, format_summary
+    rows = [Check("a", PASS, ""), Check("b", SKIP, "")]
+    assert exit_code(rows) == 0 and format_summary(rows).endswith("all checks passed or did not apply")
+    assert exit_code(rows + [Check("c", WARN, "")]) == 1
+    assert exit_code(rows + [Check("c", WARN, ""), Check("d", FAIL, "")]) == 2
+    assert format_summary([Check("a", PASS, "")]) == "1 check: 1 PASS, 0 WARN, 0 FAIL, 0 SKIP: all checks passed"
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
@@ -200,3 +269,130 @@ def test_doctor_reports_the_wakeup_latency_request(config, clock, world, monkeyp
     assert row(cfg).status == doctor.PASS
     off = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, cpu_wakeup_latency_us=None))
     assert row(off).status == doctor.SKIP
+
+
+# -- service install: pasteable lines, a temporary root, the offline wheelhouse -------------------------------
+
+def _stubs(tmp_path, names=("useradd", "id", "systemctl", "udevadm")):
+    """Harmless stand-ins on PATH for the system commands: each appends its argv to calls.log."""
+    d = tmp_path / "stubs"
+    d.mkdir()
+    log = tmp_path / "calls.log"
+    for n in names:
+        f = d / n
+        f.write_text(f'#!/bin/sh\nprintf "%s\\n" "{n} $*" >> "{log}"\n' + ("exit 1\n" if n == "id" else ""))
+        f.chmod(0o755)
+    return d, log
+
+
+def _printed_lines(output: str) -> list[str]:
+    return [ln.split("$ ", 1)[1] for ln in output.splitlines() if ln.startswith("    $ ")]
+
+
+def test_install_dry_run_prints_lines_a_shell_runs_as_the_steps_say(tmp_path):
+    """Every printed line, pasted into sh, runs the step's own argv (sh -c '... && ...' included: unquoted, it
+    ran udevadm with no arguments and the rest outside the sh); the paths are under --root."""
+    import json
+    import sys
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    from spiderbot_rt.service.install import install_steps, uninstall_steps
+    root = tmp_path / "root"
+    r = CliRunner().invoke(main, ["service", "install", "--dry-run", "--root", str(root)])
+    assert r.exit_code == 0, r.output
+    lines = _printed_lines(r.output)
+    steps = [s for s in install_steps(root=str(root)) if s.argv]
+    assert len(lines) == len(steps) and any(s.argv[0] == "sh" for s in steps)
+    dump = tmp_path / "argv.py"
+    dump.write_text("import json, sys\nprint(json.dumps(sys.argv[1:]))\n")
+    for line, step in zip(lines, steps):   # the shell's reading of the line is the step's argv
+        got = subprocess.run(["sh", "-c", f"{sys.executable} {dump} {line}"], capture_output=True, text=True)
+        assert json.loads(got.stdout) == step.argv, line
+    assert all(str(root) in s.what or not any(p in s.what for p in ("/etc/", "/opt/")) for s in
+               install_steps(root=str(root)) + uninstall_steps(str(root)))
+    stubs, log = _stubs(tmp_path)   # and run as they are, with stand-ins for the system commands
+    env = {**os.environ, "PATH": f"{stubs}{os.pathsep}{os.environ['PATH']}"}
+    for line in lines:
+        if "venv" in line:
+            continue  # the venv and pip steps: test_install_into_a_temporary_root_offline
+        assert subprocess.run(["sh", "-c", line], env=env).returncode == 0, line
+    calls = log.read_text().splitlines()
+    assert calls == ["useradd --system --home-dir /var/lib/spiderbot --shell /usr/sbin/nologin --groups "
+                     "dialout,i2c spiderbot", "systemctl daemon-reload", "udevadm control --reload-rules",
+                     "udevadm trigger", "systemctl enable spiderbot-rt.service"], calls
+
+
+def _wheelhouse(tmp_path):
+    """A wheelhouse of this project's wheel alone, its requirement without dependencies (none are on this
+    machine offline): enough to install the package offline into a venv."""
+    import sys
+    from spiderbot_rt.service.install import REPO, REQUIREMENTS
+    wh = tmp_path / "wheelhouse"
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
+                        str(wh), REPO], capture_output=True, text=True, timeout=300)
+    if r.returncode:
+        pytest.skip(f"cannot build the project's wheel here: {r.stderr.strip()[-300:]}")
+    return wh, REQUIREMENTS
+
+
+def test_install_into_a_temporary_root_offline_from_a_wheelhouse(tmp_path):
+    """`service install --root R --wheelhouse W` run for real (system commands stood in): the venv in R, the
+    package from W with pip --no-index (no registry reached), the config, unit and rules under R."""
+    import sys
+    from click.testing import CliRunner
+    from spiderbot_rt.cli import main
+    wh, _ = _wheelhouse(tmp_path)
+    root = tmp_path / "root"
+    r = CliRunner().invoke(main, ["service", "install", "--dry-run", "--root", str(root), "--wheelhouse", str(wh)])
+    assert r.exit_code == 0, r.output
+    pip_line = next(ln for ln in _printed_lines(r.output) if "/bin/pip " in ln)
+    assert " --no-index --find-links " in pip_line and str(wh) in pip_line
+    stubs, log = _stubs(tmp_path)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIP_")}
+    env.update(PATH=f"{stubs}{os.pathsep}{os.environ['PATH']}", PIP_CONFIG_FILE=os.devnull)
+    # the package without its dependencies (this machine has no registry offline): --no-deps through pip's env
+    env["PIP_NO_DEPS"] = "1"
+    run = subprocess.run([sys.executable, "-m", "spiderbot_rt.cli", "service", "install", "--root", str(root),
+                          "--wheelhouse", str(wh)], env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert re.match(r"all \d+ steps done in [0-9.]+ s$", run.stdout.strip().splitlines()[-1]), run.stdout[-500:]
+    venv = root / "opt" / "spiderbot" / "venv"
+    assert list(venv.glob("lib/python3*/site-packages/spiderbot_rt/__init__.py"))
+    assert (root / "etc" / "spiderbot" / "spiderbot.yaml").exists()
+    assert (root / "etc" / "systemd" / "system" / "spiderbot-rt.service").exists()
+    assert (root / "etc" / "udev" / "rules.d" / "99-spiderbot.rules").exists()
+    assert "udevadm trigger" in log.read_text()
+
+
+def test_a_wheelhouse_that_cannot_install_is_refused_before_anything_changes(tmp_path):
+    from spiderbot_rt.errors import SetupRefused
+    from spiderbot_rt.service.install import install_steps
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(SetupRefused, match="no spiderbot_rt wheel"):
+        install_steps(root=str(tmp_path / "r"), wheelhouse=str(empty))
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "spiderbot_rt-0.1.0-py3-none-any.whl").write_bytes(b"")
+    (other / "numpy-2.0-cp399-cp399-manylinux_2_28_aarch64.whl").write_bytes(b"")
+    with pytest.raises(SetupRefused, match="cp399"):
+        install_steps(root=str(tmp_path / "r"), wheelhouse=str(other))
+    with pytest.raises(SetupRefused, match="no such directory"):
+        install_steps(wheelhouse=str(tmp_path / "missing"))
+
+
+def test_wheelhouse_downloads_binary_wheels_for_the_board():
+    from spiderbot_rt.errors import SetupRefused
+    from spiderbot_rt.service.install import platform_tags, wheelhouse_steps
+    build, download, req = wheelhouse_steps("/tmp/wh", extras=("live", "fleet"))
+    assert build.argv[3:6] == ["wheel", "--no-deps", "-w"]
+    a = download.argv
+    assert a[3:5] == ["download", "--only-binary=:all:"] and a[a.index("--python-version") + 1] == "3.13"
+    plats = [a[i + 1] for i, x in enumerate(a) if x == "--platform"]
+    # numpy and onnxruntime ship manylinux_2_27/2_28 aarch64 wheels only: manylinux2014 alone misses them
+    assert {"manylinux2014_aarch64", "manylinux_2_28_aarch64", "manylinux_2_41_aarch64"} <= set(plats)
+    assert "manylinux_2_42_aarch64" not in plats and a[-1].endswith("-py3-none-any.whl[live,fleet]")
+    assert platform_tags("manylinux2014_aarch64") == ["manylinux2014_aarch64"]
+    assert platform_tags("manylinux_2_17_aarch64") == ["manylinux2014_aarch64", "manylinux_2_17_aarch64"]
+    with pytest.raises(SetupRefused, match="build-essential"):
+        wheelhouse_steps("/tmp/wh", extras=("gamepad",))

@@ -22,12 +22,9 @@ hot, and right after sleeping one control period: on a VM an idle vCPU's caches 
 wake-up, so all work after a sleep costs several times its hot price), and the same tick's work hot (on
 the simulated clock, back to back, the emulator's CPU subtracted, logging and teleop off).
 
-The A53 estimate multiplies this machine's figures by a CPU-speed ratio; a second, lower bound scales
-the hot tick alone. The default, 7x, is an
-assumption: the middle of the 5-9x range the performance issue (#15) quotes for CPython between an x86
-server core and a 1.2-1.5 GHz Cortex-A53; it has not been measured on an UNO Q. Measure it with
-``tools/cpu_ratio.py`` (the daemon's own tick on the simulated clock) on both machines and pass
-``--a53-ratio``. It scales CPU time only: I/O wake-ups and the kernel's serial path differ too.
+These are this machine's wall-clock and CPU-time figures. What the board will see comes from ``bench
+instructions`` (instructions and syscalls per tick, which a loaded VM does not move, converted to a
+Cortex-A53 range); the earlier x7 CPU-time ratio is gone: it multiplied this VM's wake-up price too.
 """
 
 from __future__ import annotations
@@ -45,7 +42,6 @@ import numpy as np
 
 from .common import BenchError, machine
 
-DEFAULT_A53_RATIO = 7.0
 SDK_RATE_HZ = 50.0
 
 
@@ -347,8 +343,65 @@ SUMMARY_KEYS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_
                 "wakeup_floor_ms_per_tick", "children_cpu_pct", "children_cpu_ms_per_tick")
 
 
+def period_budget(config, rate_hz: float, profile: str | None = None, return_delay_us: float = 0.0) -> dict:
+    """The bus side of one tick against the period, per bus (the buses run in parallel; the slower sets
+    it), from the timing model: the bytes on the wire (the loop's SYNC_READ of the STS servos, a READ per
+    SCS servo, the health registers, the SYNC_WRITE), the USB round trips (one per exchange: 2 x the
+    latency, plus the jitter of ``sim.profile: worst``), the servos' turnaround and their return delays
+    (0 after ``servo prepare``; the ST3215's factory 500 us otherwise)."""
+    from ..feetech.tables import STS
+    t = config.sim
+    lat = t.usb_latency_us
+    jitter = 0.0
+    if profile == "worst":  # sim/world.py _worst_profile
+        lat, jitter = 500.0, 500.0
+    per_bus = {}
+    for name, bus in config.buses.items():
+        joints = config.joints_on(name)
+        n_sts = sum(1 for j in joints if j.model.family is STS)
+        n_scs = len(joints) - n_sts
+        exchanges = (1 if n_sts else 0) + n_scs
+        wire_bytes = ((8 + n_sts + n_sts * 10) if n_sts else 0) + n_scs * 18 + (4 if n_scs else 0) + 8 + 3 * len(joints)
+        wire = wire_bytes * 10 / bus.baud * 1e3
+        usb = (exchanges * 2 * lat / 1e3, exchanges * 2 * (lat + jitter) / 1e3)
+        turn = len(joints) * t.turnaround_us / 1e3
+        delay = n_sts * return_delay_us / 1e3
+        per_bus[name] = {"exchanges": exchanges, "wire_bytes": wire_bytes, "wire_ms": wire, "usb_ms": usb,
+                         "turnaround_ms": turn, "return_delay_ms": delay,
+                         "factory_return_delay_ms": n_sts * 0.5,
+                         "total_ms": (wire + usb[0] + turn + delay, wire + usb[1] + turn + delay)}
+    worst = max(per_bus.values(), key=lambda b: b["total_ms"][1])
+    return {"period_ms": 1e3 / rate_hz, "per_bus": per_bus, "slowest_ms": worst["total_ms"],
+            "profile": profile or t.profile}
+
+
+def _sim_config(config, workdir: str, profile: str) -> str:
+    """A copy of the config for the sim-bus processes with ``sim.profile`` set (paths made absolute)."""
+    import yaml
+    raw = yaml.safe_load(_read(config.path))
+    raw["calibration_file"] = config.resolve(config.calibration_file) if config.calibration_file else ""
+    if config.imu.calibration_file:
+        raw.setdefault("imu", {})["calibration_file"] = config.resolve(config.imu.calibration_file)
+    raw.setdefault("policy", {})["file"] = config.resolve(config.policy.file)
+    raw.setdefault("sim", {})["profile"] = profile
+    path = os.path.join(workdir, "bench-sim.yaml")
+    with open(path, "w") as f:
+        yaml.safe_dump(raw, f, sort_keys=False)
+    return path
+
+
+def _servo_prepare(config_path: str) -> str:
+    """``servo prepare --yes`` on the emulated servos (the worst profile's factory settings: run refuses
+    them until then), as a user does before the first run."""
+    p = subprocess.run([sys.executable, "-m", "spiderbot_rt.cli", "servo", "prepare", "--yes", "--config", config_path],
+                       capture_output=True, text=True, timeout=120)
+    if p.returncode != 0:
+        raise BenchError("servo prepare failed on the emulated servos: " + (p.stderr or p.stdout).strip()[-300:])
+    return p.stdout.strip().splitlines()[-1] if p.stdout.strip() else ""
+
+
 def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, baseline: bool = True,
-        a53_ratio: float = DEFAULT_A53_RATIO, fifo: int = 0, pin: bool | None = None) -> dict:
+        fifo: int = 0, pin: bool | None = None, profile: str | None = None) -> dict:
     """``pin``: the daemon (and the SDK baseline) on the last CPU, the emulators, the bench and the
     daemon's child processes on the others, as on the robot the servos are hardware and the unit keeps
     the daemon's cores for it (CPUAffinity=2 3). None: pinned where there are 4 CPUs or more (on two, the
@@ -359,19 +412,23 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
         pin = len(mine) >= 4
     daemon_cpus = (mine[-1],) if pin and len(mine) >= 2 else ()
     out = {"machine": machine(), "load_average_before": os.getloadavg(), "rate_hz": rate_hz,
-           "seconds": seconds, "repeat": repeat, "a53_ratio": a53_ratio, "sched_fifo": max(0, fifo),
-           "failed_starts": [], "daemon_cpus": list(daemon_cpus)}
+           "seconds": seconds, "repeat": repeat, "sched_fifo": max(0, fifo),
+           "failed_starts": [], "daemon_cpus": list(daemon_cpus),
+           "bus_budget": period_budget(config, rate_hz, profile)}
     runs: dict[str, list[dict]] = {"logging_on": [], "logging_off": [], "sdk_baseline": []}
     if daemon_cpus:
         os.sched_setaffinity(0, set(mine[:-1]))   # what this process starts inherits it
     with tempfile.TemporaryDirectory(prefix="spiderbot-bench-") as workdir:
-        buses = PtyBuses(config.path, list(config.buses), fifo + 10 if fifo > 0 else 0,
+        sim_path = _sim_config(config, workdir, profile) if profile else config.path
+        buses = PtyBuses(sim_path, list(config.buses), fifo + 10 if fifo > 0 else 0,
                          imu_socket=os.path.join(workdir, "arduino-router.sock"))
         try:
             if len(buses.ports) != len(config.buses) or not buses.imu_socket:
                 raise BenchError("sim-bus did not serve every bus and the IMU bridge")
             path = _daemon_config(config, buses.ports, workdir, rate_hz, _free_udp_port(), fifo,
                                   imu_socket=buses.imu_socket, cpus=daemon_cpus)
+            if profile == "worst":
+                out["servo_prepare"] = _servo_prepare(path)
             for _ in range(repeat):
                 for key, log in (("logging_on", True), ("logging_off", False)):
                     for attempt in range(2):  # a loaded machine can make start-up fail: once more, counted
@@ -404,7 +461,17 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
     import dataclasses
     from .loop import _cpu_by_phase
     quiet = dataclasses.replace(config, logging=dataclasses.replace(config.logging, enabled=False))
-    out["hot_tick_cpu_ms_p50"] = _cpu_by_phase(quiet, 3.0)["tick_cpu_ms_p50"]
+    # in this process: a state directory of its own (a latch left by another run must not stop it)
+    saved = os.environ.get("SPIDERBOT_STATE_DIR")
+    with tempfile.TemporaryDirectory(prefix="spiderbot-bench-state-") as state:
+        os.environ["SPIDERBOT_STATE_DIR"] = state
+        try:
+            out["hot_tick_cpu_ms_p50"] = _cpu_by_phase(quiet, 3.0)["tick_cpu_ms_p50"]
+        finally:
+            if saved is None:
+                os.environ.pop("SPIDERBOT_STATE_DIR", None)
+            else:
+                os.environ["SPIDERBOT_STATE_DIR"] = saved
     for r in runs["logging_on"] + runs["logging_off"]:
         # the share of the CPU per tick that is only the machine's price of waking up
         r["wakeup_floor_ms_per_tick"] = r["voluntary_cs_per_s"] / rate_hz * out["wakeup_cpu_us"] / 1e3
@@ -415,10 +482,6 @@ def run(config, seconds: float = 10.0, rate_hz: float = 50.0, repeat: int = 1, b
         ours = [r["cpu_ms_per_tick"] for r in runs["logging_on"]]
         sdk = [r["cpu_ms_per_tick"] for r in runs["sdk_baseline"]]
         out["cpu_over_sdk"] = _stats([a / b for a, b in zip(ours, sdk)])
-    on = out["summary"]["logging_on"]
-    out["a53_estimate_pct_of_core"] = {k: v * a53_ratio for k, v in on["cpu_pct"].items()}
-    # the lower bound: if the board paid no cold-cache price, only the work would scale
-    out["a53_estimate_hot_pct_of_core"] = out["hot_tick_cpu_ms_p50"] * rate_hz / 10 * a53_ratio
     return out
 
 
@@ -440,6 +503,18 @@ def report(r: dict) -> str:
                 "daemon's child processes on the others" if r.get("daemon_cpus") else "; not pinned")]
     if r["failed_starts"]:
         lines.append(f"  {len(r['failed_starts'])} start(s) failed and were retried: {r['failed_starts'][-1]}")
+    bb = r.get("bus_budget")
+    if bb:
+        parts = []
+        for name, b in bb["per_bus"].items():
+            parts.append(f"{name}: wire {b['wire_ms']:.2f} ms ({b['wire_bytes']} bytes), USB {b['exchanges']} round trips "
+                         f"{b['usb_ms'][0]:.1f}-{b['usb_ms'][1]:.1f} ms, turnaround {b['turnaround_ms']:.2f} ms, return "
+                         f"delays {b['return_delay_ms']:.1f} ms (factory {b['factory_return_delay_ms']:.1f}): "
+                         f"{b['total_ms'][0]:.1f}-{b['total_ms'][1]:.1f} ms")
+        lines.append(f"  bus period budget ({bb['profile']} profile; the buses in parallel) against the "
+                     f"{bb['period_ms']:.1f} ms period: " + "; ".join(parts))
+    if r.get("servo_prepare"):
+        lines.append(f"  servo prepare on the emulated servos first: {r['servo_prepare']}")
     for key, title in (("logging_on", "daemon, logging + teleop on"), ("logging_off", "daemon, logging off"),
                        ("sdk_baseline", "scservo_sdk baseline (bus work only)")):
         if key not in s:
@@ -478,10 +553,8 @@ def report(r: dict) -> str:
     if "hot_tick_cpu_ms_p50" in r:
         lines.append(f"  the same tick's work hot (simulated clock, back to back, emulator subtracted, logging and "
                      f"teleop off): {r['hot_tick_cpu_ms_p50']:.2f} ms")
-    a = r["a53_estimate_pct_of_core"]
-    lines.append(f"  Cortex-A53 estimate (x{r['a53_ratio']:g}, see tools/cpu_ratio.py): {f(a, '{:.0f}')} % of one core "
-                 f"(this machine's figure scaled, its cold-cache price included); "
-                 f"{r.get('a53_estimate_hot_pct_of_core', float('nan')):.0f} % from the hot tick alone (a lower bound)")
+    lines.append("  these are this machine's figures (CPU time on a VM, its wake-up price included); for the board: "
+                 "spiderbot-rt bench instructions (instructions and syscalls per tick, a Cortex-A53 range)")
     return "\n".join(lines)
 
 

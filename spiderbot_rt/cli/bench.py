@@ -132,16 +132,40 @@ def bench_live(config_path, seconds, as_json):
 @click.option("--no-baseline", is_flag=True, help="skip the scservo_sdk baseline")
 @click.option("--fifo", type=int, default=0, help="the daemon asks for SCHED_FIFO at this priority (as the "
               "systemd unit sets it), the emulators get it + 10; 0: SCHED_OTHER")
-@click.option("--a53-ratio", type=float, default=None, help="CPU time ratio of a Cortex-A53 to this machine "
-              "(tools/cpu_ratio.py measures it; default 7)")
 @click.option("--pin/--no-pin", default=None, help="the daemon and the SDK baseline on the last CPU, the "
               "emulators on the others (on the robot the servos are hardware); default: with 4 CPUs or more "
               "(on 2, the emulators crowd one CPU and answer late)")
+@click.option("--profile", type=click.Choice(["default", "worst"]), default=None,
+              help="the emulators' sim.profile (worst: real parts' timing; servo prepare runs on them first); "
+                   "default: the config's")
 @click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
-def bench_daemon(config_path, seconds, rate_hz, repeat, no_baseline, fifo, a53_ratio, pin, as_json):
+def bench_daemon(config_path, seconds, rate_hz, repeat, no_baseline, fifo, pin, profile, as_json):
     """The whole daemon (the real CLI on sim-bus ptys, teleop and logging on, then off) measured from
     /proc, next to a naive scservo_sdk program doing the bus work."""
     from ..bench import daemon as b
-    r = b.run(_load(config_path), seconds, rate_hz, max(1, repeat), not no_baseline,
-              a53_ratio or b.DEFAULT_A53_RATIO, fifo, pin)  # BenchError: the daemon did not come up (one line)
+    r = b.run(_load(config_path), seconds, rate_hz, max(1, repeat), not no_baseline, fifo, pin, profile)  # BenchError: the daemon did not come up (one line)
+    _emit(b, r, as_json)
+
+
+@bench.command("instructions")
+@config_option
+@click.option("--rate", "rate_hz", type=float, default=50.0, help="control rate, Hz")
+@click.option("--scale", type=click.FloatRange(1.0), default=10.0, show_default=True,
+              help="the counted daemon runs a replica at rate/scale, its inputs slowed alike (valgrind is ~20x slower)")
+@click.option("--ticks", type=click.IntRange(10), default=300, show_default=True,
+              help="ticks between the short and the long run (300: the pair's spread about 1 %)")
+@click.option("--repeat", type=click.IntRange(1), default=1, help="pairs of runs per case (2: the spread)")
+@click.option("--fifo", type=click.IntRange(0, 98), default=50, show_default=True,
+              help="SCHED_FIFO priority of the daemon (emulators + 10) where permitted; 0: SCHED_OTHER")
+@click.option("--logging-off/--no-logging-off", default=True, help="also count with logging off")
+@click.option("--syscall-seconds", type=click.FloatRange(1.0), default=10.0, show_default=True,
+              help="strace window per run, real time at --rate")
+@click.option("--tool", type=click.Choice(["cachegrind", "callgrind"]), default="cachegrind", show_default=True,
+              help="callgrind: slower, its per-function profile kept (callgrind_annotate)")
+@click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
+def bench_instructions(config_path, rate_hz, scale, ticks, repeat, fifo, logging_off, syscall_seconds, tool, as_json):
+    """Instructions per tick of the daemon's process (valgrind, long minus short run, no PMU needed) and
+    syscalls per tick (strace), with a Cortex-A53 range."""
+    from ..bench import instructions as b
+    r = b.run(_load(config_path), rate_hz, scale, ticks, repeat, fifo, logging_off, syscall_seconds, tool)
     _emit(b, r, as_json)
