@@ -140,7 +140,14 @@ def run(config, options: RunOptions = RunOptions()) -> dict:
         if (rt is None or isinstance(e, SetupRefused) or getattr(e, "before_start", False)) \
                 and isinstance(e, SpiderbotError):
             raise  # a start-up refusal (the state directory too): nothing moved; the CLI prints one line
-        log.exception("the control loop crashed; torque is off")
+        if rt is not None and rt.loop.summary().get("torque_off_verified") is False:
+            # the final torque off did not verify: exit 6 outranks the internal error's 1 (the CLI still
+            # prints its one internal-error line and writes the traceback)
+            from .control.loop import EXIT_CODES
+            e.spiderbot_exit_code = EXIT_CODES["torque_unverified"]
+            log.exception("the control loop crashed; its final torque off is NOT verified")
+        else:
+            log.exception("the control loop crashed; torque is off")
         raise
     finally:
         if dog:
@@ -236,7 +243,8 @@ def replay_sim(config, path: str, *, start_offset_s: float = 0.0, rate: float = 
     # on the simulated clock the replay runs as fast as the CPU allows: its recorder waits for its writer
     # rather than drop, so the replayed log is complete and the same every time
     recorder = Recorder(config, record_dir, clock_ns=clock.now_ns, lossless=clock.simulated) if record_dir else None
-    rt = runtime.build(config, sim=True, clock=clock, commands=source, recorder=recorder)
+    # no state of its own: a replay neither starts latched by the quick start's state nor latches it
+    rt = runtime.build(config, sim=True, clock=clock, commands=source, recorder=recorder, latch_file="")
     source.loop = rt.loop
     try:
         if recorder:

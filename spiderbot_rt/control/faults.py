@@ -10,11 +10,12 @@ Counters count time as well as ticks. A silent servo makes its tick slow (reply 
 "5 ticks" can last 300 ms; a consecutive run (``Streak``) therefore fires when it reaches its ticks *or*
 has lasted that many nominal periods. Intermittent faults are caught by windows (``Window``, "k of the
 last n" in time): the time a condition held within the last ``window_ms``, each tick counting for the
-interval since the one before. Limits in milliseconds mean the same at 40, 50 and 100 Hz.
+interval since the one before, at most two periods. Limits in milliseconds mean the same at 40, 50 and 100 Hz.
 
 Which triggers run where:
 
-* torqued states (STANDUP, RUNNING, STAND, SHUTDOWN): ``check`` - all of them;
+* torqued states (STANDUP, RUNNING, STAND, SHUTDOWN): ``check`` - all of them, but in SHUTDOWN not lost
+  torque, tracking and jam (sitting down: the ramp's error; the exit turns torque off anyway);
 * latched states (FAULT, ESTOP): ``check_latched`` - servo error bits (overheat included: the servo
   sets it from its own temperature against its EEPROM limit) and the battery: each new cause fires once
   (a held condition is one cause, not one per tick), so the table's (FAULT, FAULT) and (ESTOP, FAULT)
@@ -44,6 +45,7 @@ from .supervisor import TORQUED_STATES as TORQUED
 TILT, IMU, IMU_STALE, BUS, SILENT, BITS, TORQUE, BATTERY, OVERRUNS, STALL, TRACKING, JAM, POLICY, OTHER = (
     "tilt", "imu", "imu_stale", "bus", "silent", "bits", "torque", "battery", "overruns", "stall", "tracking",
     "jam", "policy", "other")
+IMU_CALIB = "imu_calibration"   # the start-up's gyro calibration failed: a reset calibrates first (the loop's)
 TIMING_KINDS = frozenset({OVERRUNS, STALL})
 MOTION_KINDS = frozenset({TRACKING, JAM})
 
@@ -63,12 +65,16 @@ class Cause:
 
 
 _CLASSIFY = [  # the texts this module writes, so a cause persisted as text (an earlier run's) keeps its class
+    # the watchdog's (watchdog.py: "watchdog: <why> (loop thread at ...)"): the loop's thread stalled or
+    # blocked, whatever its text names after that (a torque off, a frame): a stall, first
+    (re.compile(r"^watchdog: "), STALL),
     (re.compile(r"servo (\w+) tracking error"), TRACKING),
     (re.compile(r"servo (\w+) does not follow"), JAM),
     (re.compile(r"non-finite policy output|policy output .* exceeds|policy smoke"), POLICY),
     (re.compile(r"consecutive overruns"), OVERRUNS),
     (re.compile(r"stall|deadlines missed"), STALL),
     (re.compile(r"servo (\w+) lost torque|torque o(n|ff)"), TORQUE),
+    (re.compile(r"IMU calibration failed"), IMU_CALIB),
     (re.compile(r"IMU stale"), IMU_STALE),
     (re.compile(r"IMU"), IMU),
     (re.compile(r"servo (\w+) unresponsive|no answer"), SILENT),

@@ -25,15 +25,16 @@ from ..robot.hardware import Robot, RobotError
 from ..timebase import Clock
 from .observation import ObservationBuilder
 from .policy import Policy
-from .faults import OTHER, POLICY, STALL, TORQUE, Cause, FaultMonitor, Measurement, classify
+from .faults import IMU_CALIB, OTHER, POLICY, STALL, TORQUE, Cause, FaultMonitor, Measurement, classify
 from .poses import PoseSchedule
 from .record import Observers, SessionInfo, TickRecord, frozen
-from .safety import State, TargetShaper, action_problem
+from .safety import State, TargetShaper
 from .persist import StateStoreError
 from .supervisor import LATCHED_STATES, TORQUED_STATES, Action, Event, LatchStore, Supervisor
 
 log = logging.getLogger("spiderbot.loop")
 PHASES = ("imu", "bus_read", "sensors", "policy", "safety", "write", "log")  # sensors: imu || bus_read
+KEEP_OFF_INTERVAL_NS = 500_000_000   # latched: a servo read back with torque on is turned off again at most this often
 
 
 @dataclass
@@ -147,7 +148,7 @@ class ControlLoop:
         self._cmd: Command | None = None
         self._torque_epoch = 0   # Robot.reads when torque last went on or off
         self._fresh_torque = np.zeros(0, dtype=bool)
-        self._last_keep_off = -10**9
+        self._last_keep_off = -10**18   # clock ns of the last keep-off round
         self._last_rs = None   # this tick's robot reading (saves a bus read when torque goes on)
         self._last_refusal: str | None = None
         self._duration_over = False
@@ -155,6 +156,9 @@ class ControlLoop:
         self._tick_start = 0
         self._tick_t = 0
         self._final_torque_off = False
+        self.torque_off_in_progress = False   # read by the watchdog's thread
+        self._torque_off_done = False
+        self._imu_recalibrated = False   # a reset calibrated the gyro the start-up could not
         self._next_deadline: int | None = None
         self._started = False
         self._begin_session = False   # run(): the state store proves itself before anything stands up
@@ -208,8 +212,7 @@ class ControlLoop:
 
     def _do(self, action: Action, event: Event, reason: str, cause: Cause | None = None) -> None:
         if action == Action.TORQUE_OFF:
-            self._torque_epoch = getattr(self.robot, "reads", 0)
-            self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+            self._torque_off()
             for p in self.torque_problems:
                 log.error("torque off not verified: %s", p)
         elif action == Action.LATCH:
@@ -227,6 +230,7 @@ class ControlLoop:
             self.faults.clear()
             self._causes.clear()
             self._latched_as = None
+            self._imu_recalibrated = False
             self.monitor.reset()   # every counter and window: nothing that led to the fault trips again
         elif action == Action.TORQUE_ON:
             self._begin_standup()
@@ -242,6 +246,18 @@ class ControlLoop:
                 self._event(Event.SHUTDOWN_DONE, "shutdown: torque off (safety.on_shutdown)")
         elif action == Action.EXIT:
             self._exit = True
+
+    def _torque_off(self) -> None:
+        """The verified torque-off round (``safety.torque_retries``). ``torque_off_in_progress`` tells
+        the watchdog the loop's thread is turning torque off itself (with silent servos a round takes
+        far longer than a tick): it gets the latched bound meanwhile, whatever the state."""
+        self._torque_epoch = getattr(self.robot, "reads", 0)
+        self.torque_off_in_progress = True
+        try:
+            self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+        finally:
+            self.torque_off_in_progress = False
+        self._torque_off_done = True   # until torque may come on again (_begin_standup)
 
     def _reset_policy(self) -> None:
         self.builder.reset()
@@ -278,12 +294,18 @@ class ControlLoop:
         self._event(Event.START, "start")
         store = self.supervisor.latch
         if self._begin_session:
-            store.begin_session()   # StateStoreError: refused here, in IMU_CALIBRATION, torque off
-        previous = store.load()
+            # StateStoreError: refused here, in IMU_CALIBRATION, torque off. What it found and wrote is
+            # what this run acts on (never a second read: `safety latch --clear` may run in between)
+            st = store.begin_session()
+            previous = (State(st.state), [c.text for c in st.causes]) if st.latched else None
+        else:
+            previous = store.load()
         try:
             bias = self.imu.estimate_gyro_bias(cancelled=lambda: self._stop_requests > 0)
         except ImuError as e:
             bias = None
+            if previous is not None:   # the earlier run's latch first: its causes and its state stay
+                self._latch_previous(previous)
             self._event(Event.FAULT, f"IMU calibration failed: {e}")
         if self._stop_requests:
             self._stops_handled = self._stop_requests
@@ -292,11 +314,7 @@ class ControlLoop:
         if self.supervisor.latched:
             return
         if previous is not None:
-            state, causes = previous
-            self.supervisor.causes.extend(causes)  # the original causes; the reason below is not stored
-            self._causes.extend(classify(c) for c in causes)   # re-checked by class at the reset
-            # the restart's own line is no cause of its own: the causes above are what a reset re-checks
-            self._event(Event.ESTOP if state == State.ESTOP else Event.FAULT, Cause(OTHER, store.restart_reason()))
+            self._latch_previous(previous)
             return
         if bias is None:
             return
@@ -313,6 +331,15 @@ class ControlLoop:
             self._event(Event.FAULT, "start-up check: " + "; ".join(problems))
             return
         self._event(Event.CALIBRATED, "calibrated; start-up checks passed")
+
+    def _latch_previous(self, previous) -> None:
+        """Latched as an earlier run left it: its causes (re-checked by class at the reset) and its state."""
+        state, causes = previous
+        self.supervisor.causes.extend(causes)  # the original causes; the reason below is not stored
+        self._causes.extend(classify(c) for c in causes)
+        # the restart's own line is no cause of its own: the causes above are what a reset re-checks
+        self._event(Event.ESTOP if state == State.ESTOP else Event.FAULT,
+                    Cause(OTHER, self.supervisor.latch.restart_reason()))
 
     def _startup_problems(self) -> list[str]:
         """Before any torque: read the sensors until every bus reported a supply voltage (bounded), then
@@ -336,6 +363,7 @@ class ControlLoop:
         s = self.cfg.safety
         state = self._last_rs if self._last_rs is not None else self.robot.read()
         self._torque_epoch = getattr(self.robot, "reads", 0)
+        self._torque_off_done = False
         try:
             self.robot.activate(torque_limit=s.standup_torque_limit, speed_limit_rad_s=s.standup_speed_rad_s,
                                 retries=s.torque_retries, state=state)
@@ -419,12 +447,13 @@ class ControlLoop:
     def _keep_torque_off(self, rs) -> None:
         """Not allowed torque (latched, not yet up): a servo whose fresh read-back says torque is on (it
         missed the broadcast, or something else turned it on) gets torque off again: one quick round, at
-        most twice a second, so a silent servo cannot stall the loop (and its watchdog pings)."""
+        most every ``KEEP_OFF_INTERVAL_NS`` (0.5 s of the clock, at any rate), so a silent servo cannot stall the loop (and its watchdog pings)."""
         on = self._torque_readback(rs)
         if on is None or not self.robot.buses or self.state == State.SHUTDOWN:
             return
-        if np.any(on) and self.tick - self._last_keep_off >= 25:
-            self._last_keep_off = self.tick
+        now = self.clock.now_ns()
+        if np.any(on) and now - self._last_keep_off >= KEEP_OFF_INTERVAL_NS:   # time, not ticks: any rate
+            self._last_keep_off = now
             names = [n for n, v in zip(self.robot.names, on) if v]
             log.error("torque read back on while %s: %s; torque off again", self.state.value, ", ".join(names))
             self._torque_epoch = getattr(self.robot, "reads", 0)
@@ -504,33 +533,42 @@ class ControlLoop:
         stored = self.supervisor.latch.check()   # no torque without a latch that persists
         if stored:
             problems.append(stored)
+        if not problems and IMU_CALIB in kinds and not self._imu_recalibrated:
+            problems.append(self._recalibrate_imu())
         return problems
 
+    def _recalibrate_imu(self) -> str:
+        """The gyro calibration the start-up could not do, with torque off (latched), once everything
+        else a reset needs is clear; bounded to one attempt (the loop's thread is busy meanwhile: the
+        watchdog's latched bound is 2 s). This reset is refused either way: its readings are from
+        before the calibration, so the next one re-checks fresh ones. Returns the refusal's text."""
+        t0 = self.clock.now_ns()
+        budget = int((self.cfg.imu.bias_seconds + 0.25) * 1e9)
+        try:
+            bias = self.imu.estimate_gyro_bias(
+                cancelled=lambda: self._stop_requests > 0 or self.clock.now_ns() - t0 > budget)
+        except ImuError as e:
+            return f"IMU calibration failed again: {e}"
+        if bias is None:
+            return "IMU calibration did not finish (keep the robot still), reset again"
+        self._imu_recalibrated = True
+        return "IMU calibrated with torque off (the start-up could not): send the reset again"
+
     def _policy_smoke(self) -> list[str]:
-        """The policy on a zero and a fixed random observation must give finite actions within
-        ``max_abs_action``; and ``policy.smoke_check()`` must pass where the policy has one (it returns
-        its problems, or raises)."""
-        problems = []
-        dim = self.policy.contract.obs_dim
-        rng = np.random.default_rng(0)
-        for name, obs in (("zero", np.zeros(dim, dtype=np.float32)),
-                          ("random", rng.uniform(-1.0, 1.0, dim).astype(np.float32))):
-            try:
-                out = np.asarray(self.policy.act(obs), dtype=np.float32)
-            except Exception as e:   # onnxruntime raises its own types
-                problems.append(f"policy smoke inference ({name} observation) failed: {e}")
-                continue
-            why = action_problem(out, self.cfg.safety.max_abs_action)
-            if why:
-                problems.append(f"policy smoke inference ({name} observation): {why}")
-        smoke = getattr(self.policy, "smoke_check", None)
-        if callable(smoke):
-            try:
-                more = smoke(self.cfg)   # control/smoke.py: raises PolicyError (one line) on a bad output
-            except Exception as e:
-                more = [str(e)]
-            problems += [more] if isinstance(more, str) else list(more or [])
-        return problems
+        """The load-time smoke inference (``policy.smoke_check``, control/smoke.py: zero, default-pose and
+        seeded random observations within what the robot can report), and nothing else: a stricter
+        check here (observations the robot never feeds, such as commands past the trained ranges)
+        would refuse, at every reset, a policy the load accepted. Its problems, or []."""
+        from .smoke import smoke_check
+        check = getattr(self.policy, "smoke_check", None)
+        try:
+            if callable(check):
+                check(self.cfg)
+            else:   # a policy object without the method: the same check
+                smoke_check(self.policy, self.cfg)
+        except Exception as e:   # PolicyError (one line); onnxruntime raises its own types
+            return [f"policy smoke inference: {e}"]
+        return []
 
     def _check(self, t_ns: int, imu, rs, action):
         """The monitor's triggers for this tick (all of them where torque may be on, the ones that
@@ -591,7 +629,12 @@ class ControlLoop:
                                      f"internal error in the control loop: {type(e).__name__}: {e}"])
             raise
         finally:
-            self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+            # every EXIT row turns torque off (verified) just before: that round is the final one, not
+            # run twice (with silent servos each round takes ~0.25 s per bus)
+            done = self._exit and self._torque_off_done
+            self._exit = True   # the tick loop has ended, an exception's way too: the watchdog's end bound
+            if not done:
+                self._torque_off()
             self._final_torque_off = True
             self._final_record()
             if self.torque_problems:
@@ -728,7 +771,8 @@ class ControlLoop:
 
 
 # how a run ended -> the process's exit code (2: refused to start, 1: internal error, from the CLI; 5: the
-# watchdog ended the run, control/watchdog.py, which exits the process itself)
+# watchdog ended the run, control/watchdog.py, which exits the process itself). 6 outranks every other
+# code, the watchdog's and an internal error's included (daemon.run marks the exception)
 EXIT_CODES = {"clean": 0, "fault": 3, "estop": 4, "torque_unverified": 6}
 
 

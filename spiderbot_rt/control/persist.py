@@ -9,7 +9,9 @@ Durability (issue #23 item 1). Every write is tmp file + fsync + rename + fsync 
 session's first write (``begin_session``) is read back and compared: a state directory that cannot hold
 the latch refuses the start (``StateStoreError``, exit 2) while the robot is still in IMU_CALIBRATION,
 torque off. A write that fails later (the loop's LATCH action) is reported as a cause of its own and
-keeps the robot latched: a reset re-proves the directory (``check``) before any torque.
+keeps the robot latched: a reset re-proves the directory (``check``) before any torque. The status a
+failed write meant to persist is kept in memory, so the next write that succeeds (that re-check, the end
+of the session) writes the latch, never the stale file's "unlatched".
 
 Budgets. The logs (150 MB/h) may share the state directory's filesystem (the packaged config's logs are
 below it), so ``begin_session`` keeps a reserve file of ``RESERVE_BYTES`` allocated in the state directory.
@@ -17,7 +19,9 @@ A latch write that meets ENOSPC releases the reserve and tries once more: a log 
 cannot take the latch with it. The reserve is re-made at the next start (refused if even that does not
 fit); ``doctor`` reports free space, the reserve and whether the logs share the filesystem.
 
-Where. The real robot: ``<state_dir>/state.json``. The simulator: one file per config file
+Where. The real robot: ``<state_dir>/state.json``, by default the service's /var/lib/spiderbot whenever it
+exists (``default_state_dir``): every user reads the service's state, and one that cannot write it is
+refused (``begin_session``, ``clear_all``) rather than given another store. The simulator: one file per config file
 (``sim-<hash of the config's real path>.json``), and a ``--inject`` rehearsal one per config and scenario
 (``...-rehearsal-<hash>.json``): running the same rehearsal again starts latched, as the robot would,
 but a rehearsal never latches the README's quick start, another rehearsal or another checkout. Files
@@ -30,7 +34,9 @@ with a timeout keeps the watchdog's write from waiting for ever on a loop thread
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import fcntl
 import hashlib
 import json
 import logging
@@ -49,7 +55,7 @@ log = logging.getLogger("spiderbot.state")
 FORMAT = 1
 RESERVE_NAME = ".reserve"
 RESERVE_BYTES = 256 * 1024     # a latch file is ~2 kB; this leaves room for a hundred writes
-MAX_CAUSES = 20
+MAX_CAUSES = 20               # kept: the first, the newest per class and joint, then the newest (_trim)
 LATCHED = (State.FAULT.value, State.ESTOP.value)
 
 
@@ -63,6 +69,14 @@ def _boot_id() -> str:
             return f.read().strip()
     except OSError:
         return ""
+
+
+def _user() -> str:
+    try:
+        import pwd
+        return f"{pwd.getpwuid(os.geteuid()).pw_name}, uid {os.geteuid()}"
+    except (ImportError, KeyError, AttributeError):
+        return f"uid {getattr(os, 'geteuid', lambda: '?')()}"
 
 
 def _when(t: float | None) -> str:
@@ -121,11 +135,32 @@ class Status:
                 "causes": [c.as_dict() for c in self.causes], "running": self.running}
 
 
+def _trim(causes: list[Cause], limit: int = MAX_CAUSES) -> list[Cause]:
+    """About ``limit`` causes, never losing what a restart needs: the first (the root cause, what the
+    restart line names) and the newest of every class and joint (a reset re-checks each class, a jam or
+    tracking cause for its own joint), even past the limit; the rest of the room goes to the newest.
+    Order kept. Texts that differ every time (voltages, pids, ms) can no longer push the root out."""
+    if len(causes) <= limit:
+        return causes
+    from .faults import classify   # here, not at the top: faults imports the supervisor, which imports us
+    newest = {}
+    for i, c in enumerate(causes):
+        k = classify(c.text)
+        newest[(k.kind, k.joint)] = i
+    keep = {0, *newest.values()}
+    for i in range(len(causes) - 1, 0, -1):
+        if len(keep) >= limit:
+            break
+        keep.add(i)
+    return [c for i, c in enumerate(causes) if i in keep]
+
+
 class _OsFs:
     """The file operations the store uses: a seam so tests can make the disk read-only or full."""
 
     open = staticmethod(os.open)
     write = staticmethod(os.write)
+    fchmod = staticmethod(os.fchmod)
     fsync = staticmethod(os.fsync)
     close = staticmethod(os.close)
     replace = staticmethod(os.replace)
@@ -159,6 +194,7 @@ class StateStore:
         self.reset_command = reset_command or "spiderbot-rt teleop send --reset"
         self._lock = threading.Lock()
         self._status = Status()
+        self._held = False                  # _status is this process's intent (a write was attempted)
         self._restart_reason: str | None = None
 
     @property
@@ -243,6 +279,9 @@ class StateStore:
         tmp = os.path.join(d, f".{os.path.basename(self.path)}.{os.getpid()}.tmp")
         fd = self.fs.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         try:
+            # readable by every user whatever the umask (the unit's is 0027): an operator's `safety latch`
+            # reads the service's state; it holds nothing secret
+            self.fs.fchmod(fd, 0o644)
             view = memoryview(data)
             while view:
                 n = self.fs.write(fd, view)
@@ -270,6 +309,10 @@ class StateStore:
         if not self._lock.acquire(timeout=timeout_s):
             self.error = f"state {self.path} not written: another write did not finish within {timeout_s:g} s"
             return self.error
+        # what this process means the file to hold, written or not: a write that failed (a latch) is
+        # made by the next one (a reset's check, the end of the session), never replaced by the stale file
+        self._status = st
+        self._held = True
         try:
             try:
                 self._write(st)
@@ -277,7 +320,6 @@ class StateStore:
                 if e.errno != errno.ENOSPC or not self._release_reserve():
                     raise
                 self._write(st)
-            self._status = st
             self.error = None
             self._drop_legacy()
         except OSError as e:
@@ -335,6 +377,16 @@ class StateStore:
         StateStoreError (one line) when the state cannot be persisted: never torque without a latch."""
         if not self.path:
             return Status()
+        try:
+            self.fs.makedirs(self.directory, exist_ok=True)
+        except OSError as e:
+            raise StateStoreError(self._refusal(f"cannot create it ({e.strerror or e})")) from None
+        if not os.access(self.directory, os.W_OK):   # e.g. the service's, asked by another user
+            raise StateStoreError(self._refusal(f"not writable by this user ({_user()}){self._owner_hint()}"))
+        with self._file_lock():   # `safety latch --clear` in another process waits, or this start does
+            return self._begin_session()
+
+    def _begin_session(self) -> Status:
         found = self.status()
         if found.marker_alive():
             r = found.running
@@ -353,10 +405,6 @@ class StateStore:
                 st.state, st.since = State.FAULT.value, now
         st.running = {"pid": os.getpid(), "boot": _boot_id(), "started": now, "host": socket.gethostname()}
         try:
-            self.fs.makedirs(self.directory, exist_ok=True)
-        except OSError as e:
-            raise StateStoreError(self._refusal(f"cannot create it ({e.strerror or e})")) from None
-        try:
             self._ensure_reserve()
         except OSError as e:
             raise StateStoreError(self._refusal(f"cannot reserve {self.reserve_bytes // 1024} KiB for the latch "
@@ -369,6 +417,12 @@ class StateStore:
         if st.latched:
             self.restart_reason(st)
         return st
+
+    def _owner_hint(self) -> str:
+        if os.path.abspath(self.directory) != os.path.abspath(SERVICE_STATE_DIR):
+            return ""
+        return (f"; it is the service's (User=spiderbot): stop the service and run as that user "
+                f"(sudo -u spiderbot ...)")
 
     def _refusal(self, why: str) -> str:
         return (f"state directory {self.directory} cannot hold the latch: {why}; torque stays off. Make it "
@@ -383,7 +437,7 @@ class StateStore:
         return self._commit(st)
 
     def _current(self) -> Status:
-        s = self._status if self._status.running is not None else self.status()
+        s = self._status if self._held else self.status()
         return Status(s.state, s.since, [Cause(**c.as_dict()) for c in s.causes], s.running)
 
     # -- the latch -------------------------------------------------------------------------------------
@@ -401,7 +455,7 @@ class StateStore:
                 c = by_text[text] = Cause(text, now, now)
                 st.causes.append(c)
             c.last_seen = now
-        st.causes = st.causes[-MAX_CAUSES:]
+        st.causes = _trim(st.causes)
         if not st.latched or state == State.ESTOP:
             st.state = state.value
         st.since = st.since or now
@@ -415,12 +469,17 @@ class StateStore:
 
     def clear_all(self) -> None:
         """``safety latch --clear``: the latch, its causes and a dead run's marker, all of them (the
-        earlier layout's files too). Refused while a daemon is running with this file."""
-        st = self.status()
-        if st.marker_alive():
-            raise StateStoreError(f"spiderbot-rt (pid {st.running.get('pid')}) is running with {self.path}: "
-                                  f"stop it first, or send it a reset ({self.reset_command})")
-        with self._lock:
+        earlier layout's files too). Refused while a daemon is running with this file. The check and the
+        unlink hold the file's lock, as ``begin_session`` does: a daemon starting meanwhile either comes
+        first (and its marker refuses this) or finds the state cleared."""
+        if os.path.exists(self.path) and not os.access(self.directory, os.W_OK):
+            raise StateStoreError(f"{self.path} not cleared: {self.directory} is not writable by this user "
+                                  f"({_user()}){self._owner_hint()}")
+        with self._file_lock(), self._lock:
+            st = self.status()
+            if st.marker_alive():
+                raise StateStoreError(f"spiderbot-rt (pid {st.running.get('pid')}) is running with {self.path}: "
+                                      f"stop it first, or send it a reset ({self.reset_command})")
             try:
                 if os.path.exists(self.path):
                     self.fs.unlink(self.path)
@@ -428,6 +487,24 @@ class StateStore:
             except OSError as e:
                 raise StateStoreError(f"{self.path} not cleared: {e.strerror or e}") from None
         self._status = Status()
+        self._held = False
+
+    @contextlib.contextmanager
+    def _file_lock(self):
+        """flock on ``.<state file>.lock`` beside it (between processes: the daemon's start and an
+        operator's clear). A directory where the lock file cannot be made goes on unlocked: the write
+        that follows names the problem."""
+        try:
+            fd = os.open(os.path.join(self.directory, f".{os.path.basename(self.path)}.lock"),
+                         os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError:
+            yield
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)   # releases the lock
 
     def check(self) -> str | None:
         """Re-prove the directory (the reset's re-check): the current state written, fsynced, renamed
@@ -493,16 +570,22 @@ class StateStore:
 
 
 # -- where the state lives ------------------------------------------------------------------------------
-def default_state_dir(configured: str = "") -> str:
-    """``safety.state_dir``, else $SPIDERBOT_STATE_DIR, else /var/lib/spiderbot when writable (the
-    service's StateDirectory), else $XDG_STATE_HOME/spiderbot (~/.local/state/spiderbot)."""
+SERVICE_STATE_DIR = "/var/lib/spiderbot"   # the service's StateDirectory (the unit runs as User=spiderbot)
+
+
+def default_state_dir(configured: str = "", *, simulated: bool = False) -> str:
+    """``safety.state_dir``, else $SPIDERBOT_STATE_DIR, else for the real robot /var/lib/spiderbot
+    whenever it exists (the service's StateDirectory: an operator's ``safety latch`` sees the service's
+    latch, read-only when it cannot write, and a ``run`` that cannot write there is refused, never sent
+    to another, empty store), for the simulator /var/lib/spiderbot when writable; else
+    $XDG_STATE_HOME/spiderbot (~/.local/state/spiderbot)."""
     if configured:
         return configured
     env = os.environ.get("SPIDERBOT_STATE_DIR")
     if env:
         return env
-    if os.access("/var/lib/spiderbot", os.W_OK):
-        return "/var/lib/spiderbot"
+    if os.path.isdir(SERVICE_STATE_DIR) if not simulated else os.access(SERVICE_STATE_DIR, os.W_OK):
+        return SERVICE_STATE_DIR
     base = os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state")
     return os.path.join(base, "spiderbot")
 
@@ -565,7 +648,7 @@ def commands_for(config_path: str, simulated: bool) -> tuple[str, str]:
 def open_store(config, *, simulated: bool, path: str | None = None, scenario=None) -> StateStore:
     """The store of this robot (or simulated config / rehearsal): what the loop, ``safety latch`` and
     ``doctor`` all use. ``path`` overrides the file (tests)."""
-    d = default_state_dir(config.safety.state_dir)
+    d = default_state_dir(config.safety.state_dir, simulated=simulated)
     legacy: tuple[str, ...] = ()
     if path is None:
         path = state_path(d, simulated=simulated, config_path=config.path, scenario=scenario)

@@ -9,9 +9,11 @@ watches from outside:
   (``safety.watchdog_periods`` control periods, default 12: 0.24 s at 50 Hz) fires it;
 * **stops**: a SIGINT/SIGTERM not honoured within ``safety.shutdown_s`` + ``stop_grace_s`` (the
   shutdown ramp, then the final torque off) fires it, whether or not ticks still complete;
-* **latched and the end**: in FAULT or ESTOP, and once the loop has left its tick loop (an EXIT), the
-  loop's own thread is turning torque off (broadcast first, then verified rounds that take up to ~1 s
-  with every servo silent): its ticks and the final torque off get ``latched_s`` (2 s) instead.
+* **latched and the end**: in FAULT or ESTOP, while the loop's thread is in a verified torque-off round
+  of its own (``loop.torque_off_in_progress``: a SHUTDOWN row's, ``run()``'s final one, in any state),
+  and once the loop has left its tick loop (an EXIT), the loop's own thread is turning torque off
+  (broadcast first, then verified rounds that take up to ~1 s with every servo silent): its ticks and
+  the final torque off get ``latched_s`` (2 s) instead.
 
 Firing, once: (1) the loop's buses are **fenced**: their send and read are replaced by a wait that never
 returns, so a loop thread that wakes up (or the next request of an exchange in flight) can never put a
@@ -21,14 +23,16 @@ unicast for those still on (``Robot.deactivate``, the same verified path as ever
 helper thread bounded by ``takeover_s``; (3) the latch (FAULT, the cause naming where the loop's thread
 is stuck) is written, with a lock timeout; the session marker stays, so the next start also knows the
 run was unclean; (4) one line on stderr (written with ``os.write``: the loop's thread may hold the
-logging lock) and the process exits with ``WATCHDOG_EXIT`` (5).
+logging lock) and the process exits with ``WATCHDOG_EXIT`` (5), or ``UNVERIFIED_EXIT`` (6) when its
+torque off did not read back off on every servo (as on every exit path: 6 outranks how the run ended).
 
 Why the same port and not a second file descriptor: a real adapter is opened exclusively (TIOCEXCL), so
 a second ``open`` fails, and ``dup`` would share the file description anyway. Why no lock held around the
 loop's I/O: a thread blocked inside the driver would hold it, and the watchdog could never take it. The
 same port used from a second thread is sound here: the shadow bus drains whatever the line still holds
-before its first request, the loop's in-flight exchange can at worst swallow one read-back reply (the
-read-back retries cover it), and a half-duplex collision with a reply still on the wire costs a frame
+before its first request, the loop's in-flight exchange parks at its next send, wait or read (each step
+uses the bus's line as it is then, and the fd poll path checks the fence before it reads), so at worst a
+read already under way swallows one read-back reply (the read-back retries cover it), and a half-duplex collision with a reply still on the wire costs a frame
 that the read-back sees and the unicast rounds repeat. A loop thread blocked inside a ``write`` of the
 same tty (the adapter hung with its buffer full) would block the shadow's write too: the helper thread
 is then abandoned after ``takeover_s`` and the exit says torque off is unverified; systemd's
@@ -53,6 +57,7 @@ import traceback
 log = logging.getLogger("spiderbot.watchdog")
 
 WATCHDOG_EXIT = 5          # the process exit code when the watchdog ended the run
+UNVERIFIED_EXIT = 6        # ... and its torque off did not read back off (loop.EXIT_CODES["torque_unverified"])
 DEFAULT_PERIODS = 12       # ~0.25 s at 50 Hz
 
 
@@ -163,10 +168,14 @@ class LoopWatchdog:
                 return f"the final torque off did not finish within {self.latched_s:g} s"
             return None
         state = getattr(getattr(self.loop, "state", None), "value", "")
-        limit = self.latched_s if state in ("FAULT", "ESTOP") else self.timeout_s
+        # latched, or the loop's thread in its own verified torque off (a SHUTDOWN row's, the final one)
+        latched = state in ("FAULT", "ESTOP")
+        off = getattr(self.loop, "torque_off_in_progress", False)
+        limit = self.latched_s if latched or off else self.timeout_s
         if now - self._last_beat > limit:
+            why = " while latched" if latched else " while turning torque off" if off else ""
             return f"no control tick completed for {(now - self._last_beat) * 1000:.0f} ms " \
-                   f"(limit {limit * 1000:.0f} ms{' while latched' if limit != self.timeout_s else ''})"
+                   f"(limit {limit * 1000:.0f} ms{why})"
         return None
 
     # -- taking over -----------------------------------------------------------------------------------
@@ -222,13 +231,16 @@ class LoopWatchdog:
             "NOT verified: " + "; ".join(self.torque_problems)
         latch = f"{latched_as.value} latched in {store.path}" if not self.latch_problem else \
             f"latch not written ({self.latch_problem}); the session marker makes the next start latched"
-        _say(f"watchdog: torque off {verified}; {latch}; exit {WATCHDOG_EXIT}. {store.how_to_clear()}")
+        # an unverified torque off outranks how the run ended, here as on every exit path: a servo may
+        # still hold torque
+        code = UNVERIFIED_EXIT if self.torque_problems else WATCHDOG_EXIT
+        _say(f"watchdog: torque off {verified}; {latch}; exit {code}. {store.how_to_clear()}")
         if self.notifier is not None:
             try:
                 self.notifier.status(f"watchdog: {why}")
             except Exception:
                 pass
-        self.exit_fn(WATCHDOG_EXIT)
+        self.exit_fn(code)
 
     @staticmethod
     def _guarded(fn):
