@@ -184,14 +184,14 @@ def next_steps(s: dict, config, simulated: bool, store=None) -> str | None:
         return None
     from .robot.config import default_config_path
     path = getattr(config, "path", None)
-    cfg = ["--config", os.path.abspath(path)] if path and os.path.realpath(path) != os.path.realpath(
+    config_args = ["--config", os.path.abspath(path)] if path and os.path.realpath(path) != os.path.realpath(
         default_config_path()) else []
     sim = ["--sim"] if simulated else []
     exe = "spiderbot-rt"
     inspect = ([shlex.join([exe, "replay", "info", s["log"]])] if s.get("log") else []) + \
-        [shlex.join([exe, "safety", "latch", *sim, *cfg])]
-    reset = getattr(store, "reset_command", None) or shlex.join([exe, "teleop", *cfg, "send", "--reset"])
-    clear = getattr(store, "clear_command", None) or shlex.join([exe, "safety", "latch", "--clear", *sim, *cfg])
+        [shlex.join([exe, "safety", "latch", *sim, *config_args])]
+    reset = getattr(store, "reset_command", None) or shlex.join([exe, "teleop", *config_args, "send", "--reset"])
+    clear = getattr(store, "clear_command", None) or shlex.join([exe, "safety", "latch", "--clear", *sim, *config_args])
     return (f"latched in {s.get('final_state', 'FAULT')}: inspect with {' and '.join(inspect)}; once the cause "
             f"is fixed, reset a running daemon with {reset} or, with the daemon stopped, clear the latch with {clear}")
 

@@ -50,8 +50,8 @@ class _Ctx:
         from ..teleop.wire import load_key
         path = self.key_file
         if path is None and self.config_path:
-            cfg = _load(self.config_path)
-            path = cfg.teleop.key_file or None  # a robot's table holds no private key: pass --key
+            config = _load(self.config_path)
+            path = config.teleop.key_file or None  # a robot's table holds no private key: pass --key
         return load_key(path) if path else None
 
     def close(self):

@@ -18,9 +18,9 @@ class _Link:
         self.sender, self.robot = sender, robot
 
 
-def _robot_name(cfg) -> str:
+def _robot_name(config) -> str:
     """The name the daemon of this config checks datagrams against: fleet.name in a fleet, else robot."""
-    return cfg.fleet.name if cfg.fleet.enabled else cfg.robot
+    return config.fleet.name if config.fleet.enabled else config.robot
 
 
 @main.group(invoke_without_command=True)
@@ -48,17 +48,17 @@ def teleop(ctx, config_path, host, port, key_file, sender_id, robot, rate, hold_
     from ..teleop.client import Sender, keyboard
     from ..teleop.wire import ID_RE, load_key
     path = config_path or default_config_path()
-    cfg = load_config(path)
-    port = port or cfg.teleop.port
-    key_file = key_file or (cfg.resolve(cfg.teleop.key_file) if cfg.teleop.key_file else None)
+    config = load_config(path)
+    port = port or config.teleop.port
+    key_file = key_file or (config.resolve(config.teleop.key_file) if config.teleop.key_file else None)
     if sender_id and not ID_RE.match(sender_id):
         raise click.BadParameter("1..32 characters of A-Z a-z 0-9 . _ -", param_hint="--id")
-    robot = robot or _robot_name(cfg)
+    robot = robot or _robot_name(config)
     from ..teleop.wire import TO_RE
     if not TO_RE.match(robot):
         raise click.BadParameter("1..64 characters of A-Z a-z 0-9 _ -", param_hint="--robot")
     from ..teleop.server import LOOPBACK, console_path
-    sock_path = console_path(cfg.teleop)
+    sock_path = console_path(config.teleop)
     if console is None:  # unkeyed UDP takes only e-stops: on the robot itself, the console drives
         console = not key_file and host in LOOPBACK and os.access(sock_path, os.W_OK)
     elif console and not os.path.exists(sock_path):

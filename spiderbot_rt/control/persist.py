@@ -634,15 +634,15 @@ def legacy_paths(state_dir: str, simulated: bool) -> tuple[str, ...]:
 def commands_for(config_path: str, simulated: bool) -> tuple[str, str]:
     """(reset, clear): the exact commands for this config, as an operator types them."""
     from ..robot.config import default_config_path
-    cfg = ""
+    config_arg = ""
     try:
         if config_path and os.path.realpath(config_path) != os.path.realpath(default_config_path()):
-            cfg = f" --config {shlex.quote(os.path.abspath(config_path))}"
+            config_arg = f" --config {shlex.quote(os.path.abspath(config_path))}"
     except OSError:
         pass
     # --config is the teleop group's option (teleop --config C send): after `send` click refuses it
-    return (f"spiderbot-rt teleop{cfg} send --reset",
-            f"spiderbot-rt safety latch --clear{' --sim' if simulated else ''}{cfg}")
+    return (f"spiderbot-rt teleop{config_arg} send --reset",
+            f"spiderbot-rt safety latch --clear{' --sim' if simulated else ''}{config_arg}")
 
 
 def open_store(config, *, simulated: bool, path: str | None = None, scenario=None) -> StateStore:

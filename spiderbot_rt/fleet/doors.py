@@ -30,7 +30,7 @@ DOOR_OF = {"cmd": "own", "fleet": "fleet"}
 class TeleopGate:
     def __init__(self, server):
         self.server = server
-        self.max_bytes = server.cfg.max_packet_bytes
+        self.max_bytes = server.settings.max_packet_bytes
         self._tags = itertools.count(1)
 
     def door_for(self, key_expr: str, name: str) -> str | None:
@@ -79,10 +79,10 @@ class TeleopGate:
         pass
 
 
-def validation_only_server(teleop_cfg, timeout_s: float, *, fallback, clock_ns, robot: str = "spiderbot"):
+def validation_only_server(teleop, timeout_s: float, *, fallback, clock_ns, robot: str = "spiderbot"):
     """A teleop server for a robot whose UDP teleop is off but whose fleet commands are on: the same
     validation and latch, its socket bound to an ephemeral loopback port (it is the gate's; fleet
     commands come through the doors)."""
     from ..teleop.server import TeleopServer
-    cfg = dataclasses.replace(teleop_cfg, bind="127.0.0.1", port=0)
-    return TeleopServer(cfg, timeout_s, fallback=fallback, clock_ns=clock_ns, robot=robot, fleet=True)
+    loopback = dataclasses.replace(teleop, bind="127.0.0.1", port=0)
+    return TeleopServer(loopback, timeout_s, fallback=fallback, clock_ns=clock_ns, robot=robot, fleet=True)

@@ -29,24 +29,24 @@ def make_config(*, mode: str = "", listen=(), connect=(), multicast_scouting: bo
     client cannot open without its router: the robot's link retries the open in its own thread.)"""
     zenoh = _zenoh()
     try:
-        cfg = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
-        in_file = json.loads(cfg.get_json("mode"))  # None: the file sets none
+        session_config = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
+        in_file = json.loads(session_config.get_json("mode"))  # None: the file sets none
         if mode and in_file and mode != in_file:
             raise FleetError(f"fleet mode {mode} conflicts with mode {in_file} in {zenoh_config}: drop one")
         mode = mode or in_file or default_mode
-        cfg.insert_json5("mode", json.dumps(mode))
+        session_config.insert_json5("mode", json.dumps(mode))
         if listen:
-            cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+            session_config.insert_json5("listen/endpoints", json.dumps(list(listen)))
         if connect:
-            cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+            session_config.insert_json5("connect/endpoints", json.dumps(list(connect)))
             if keep_trying:
-                cfg.insert_json5("connect/retry", json.dumps(
+                session_config.insert_json5("connect/retry", json.dumps(
                     {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}))
                 if mode == "peer":
-                    cfg.insert_json5("connect/exit_on_failure", "false")
-                    cfg.insert_json5("connect/timeout_ms", "-1")
-        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-        return cfg
+                    session_config.insert_json5("connect/exit_on_failure", "false")
+                    session_config.insert_json5("connect/timeout_ms", "-1")
+        session_config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        return session_config
     except (zenoh.ZError, ValueError, OSError) as e:
         raise FleetError(f"zenoh config: {str(e).split('  at ')[0]}") from None
 
@@ -54,9 +54,9 @@ def make_config(*, mode: str = "", listen=(), connect=(), multicast_scouting: bo
 def open_session(**options):
     """A zenoh session (``options``: those of ``make_config``)."""
     zenoh = _zenoh()
-    cfg = make_config(**options)
+    session_config = make_config(**options)
     try:
-        return zenoh.open(cfg)
+        return zenoh.open(session_config)
     except zenoh.ZError as e:
         raise FleetError(f"zenoh: {str(e).split('  at ')[0]}") from None
 

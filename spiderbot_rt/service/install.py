@@ -111,9 +111,9 @@ def check_real_config(path: str) -> None:
     """The service drives the real robot: a description of the simulated one cannot start there."""
     from ..errors import SetupRefused
     from ..robot.config import load_config
-    cfg = load_config(path)
-    sim_ports = [n for n, b in cfg.buses.items() if b.port.startswith("sim://")]
-    if sim_ports or cfg.imu.transport == "sim":
+    config = load_config(path)
+    sim_ports = [n for n, b in config.buses.items() if b.port.startswith("sim://")]
+    if sim_ports or config.imu.transport == "sim":
         raise SetupRefused(f"{path}: describes the simulated robot (sim:// ports or imu.transport: sim); the "
                            f"service needs the real one: start from {HARDWARE_CONFIG} (the default)")
 

@@ -589,32 +589,32 @@ def main() -> None:
     console = next((d for name, d in doors if name == "console"), None)
     doors = [(name, d) for name, d in doors if name != "console"]
     line = sys.stdin.buffer.readline()
-    cfg = json.loads(line)
+    setup = json.loads(line)
     try:
         # never real-time, whatever the daemon runs as: a storm must not take a core from the loop
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass
     try:
-        os.nice(cfg.get("nice", 0))
+        os.nice(setup.get("nice", 0))
         # the daemon may be pinned to a core (the systemd unit's CPUAffinity): the gate belongs elsewhere
-        others = set(range(os.cpu_count() or 1)) - set(cfg.get("daemon_cpus", ()))
+        others = set(range(os.cpu_count() or 1)) - set(setup.get("daemon_cpus", ()))
         if others:
             os.sched_setaffinity(0, others)
     except (OSError, AttributeError, ValueError):
         pass
-    if cfg.get("keys") is not None:
-        key = KeyTable({kid: (role, bytes.fromhex(pub)) for kid, role, pub in cfg["keys"]})
+    if setup.get("keys") is not None:
+        key = KeyTable({kid: (role, bytes.fromhex(pub)) for kid, role, pub in setup["keys"]})
     else:
-        key = bytes.fromhex(cfg["key"]) if cfg.get("key") is not None else None
+        key = bytes.fromhex(setup["key"]) if setup.get("key") is not None else None
     udp = socket.socket(fileno=udp_fd)
     pipe = socket.socket(fileno=pipe_fd)
-    gate = Gate(key, max_packet_bytes=cfg["max_packet_bytes"], max_rate_hz=cfg["max_rate_hz"],
-                max_senders=cfg["max_senders"], clock_window_s=cfg["clock_window_s"],
-                state_path=cfg.get("state_path", ""), robot=cfg.get("robot", "spiderbot"),
-                fleet=bool(cfg.get("fleet", False)), console_uids=cfg.get("console_uids"),
-                nack_unkeyed=bool(cfg.get("nack_unkeyed", False)))
-    serve(gate, udp, pipe, sys.stdin, cfg.get("session", {}), doors, console)
+    gate = Gate(key, max_packet_bytes=setup["max_packet_bytes"], max_rate_hz=setup["max_rate_hz"],
+                max_senders=setup["max_senders"], clock_window_s=setup["clock_window_s"],
+                state_path=setup.get("state_path", ""), robot=setup.get("robot", "spiderbot"),
+                fleet=bool(setup.get("fleet", False)), console_uids=setup.get("console_uids"),
+                nack_unkeyed=bool(setup.get("nack_unkeyed", False)))
+    serve(gate, udp, pipe, sys.stdin, setup.get("session", {}), doors, console)
 
 
 if __name__ == "__main__":

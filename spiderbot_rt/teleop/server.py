@@ -114,7 +114,7 @@ def open_console(path: str) -> socket.socket:
 class TeleopServer:
     def __init__(self, config, timeout_s: float = 0.5, *, fallback=None, clock_ns=time.monotonic_ns,
                  state_dir: str | None = None, nice: int = 0, robot: str = "spiderbot", fleet: bool = False):
-        self.cfg = config
+        self.settings = config   # the teleop section
         self.timeout_ns = int(timeout_s * 1e9)
         self.fallback = fallback
         self.clock_ns = clock_ns
@@ -287,13 +287,13 @@ class TeleopServer:
             d.close()
         self._pipe = mine
         keyed = self.key is not None
-        console = None if keyed or self.cfg.allow_unauthenticated else sorted({os.geteuid(), 0})
+        console = None if keyed or self.settings.allow_unauthenticated else sorted({os.geteuid(), 0})
         settings = {"key": self.key.hex() if isinstance(self.key, bytes) else None,
                     "keys": [[kid, self.table.roles[kid], pub.hex()] for kid, pub in self.table.public.items()]
                     if self.table is not None else None,
                     "console_uids": console, "nack_unkeyed": not keyed and self.bind in LOOPBACK,
-                    "max_packet_bytes": self.cfg.max_packet_bytes, "max_rate_hz": self.cfg.max_rate_hz,
-                    "max_senders": self.cfg.max_senders, "clock_window_s": self.cfg.clock_window_s,
+                    "max_packet_bytes": self.settings.max_packet_bytes, "max_rate_hz": self.settings.max_rate_hz,
+                    "max_senders": self.settings.max_senders, "clock_window_s": self.settings.clock_window_s,
                     "state_path": self.state_path, "nice": self.nice, "daemon_cpus": _daemon_cpus(),
                     "robot": self.robot, "fleet": self.fleet,
                     "session": {"session": self.session_id, "robot": self.robot}}
