@@ -421,8 +421,8 @@ class StateStore:
     def _owner_hint(self) -> str:
         if os.path.abspath(self.directory) != os.path.abspath(SERVICE_STATE_DIR):
             return ""
-        return (f"; it is the service's (User=spiderbot): stop the service and run as that user "
-                f"(sudo -u spiderbot ...)")
+        return ("; it is the service's (User=spiderbot): stop the service and run as that user "
+                "(sudo -u spiderbot ...)")
 
     def _refusal(self, why: str) -> str:
         return (f"state directory {self.directory} cannot hold the latch: {why}; torque stays off. Make it "
