@@ -414,7 +414,9 @@ def _estop_record():
 def test_who_latched_the_estop_survives_a_restart(clock, keys, tmp_path):
     """The e-stop latch persists across a restart (the daemon starts in ESTOP), so who latched it must
     too: after the restart bob still may not clear alice's e-stop, not even in the moment before the
-    loop's first tick; alice may. Once her reset is taken, the next start knows of no latcher."""
+    loop's first tick; alice may. Once the loop has left ESTOP after her reset, the next start knows of
+    no latcher."""
+    import types
     table, k = keys
     st = str(tmp_path / "st")
 
@@ -441,7 +443,8 @@ def test_who_latched_the_estop_survives_a_restart(clock, keys, tmp_path):
         # (alice's key from another client: the restart pads laptop's saved seq by a second)
         seq, d = cmd(k["alice"], sender="tablet", reset=True, mode="stand")
         assert answer(srv, c, d, seq)["type"] == "status" and srv.latest(clock.now_ns()).reset
-        srv.pump(0.0)                                        # the teleop thread acks it (and forgets alice)
+        srv.on_tick(types.SimpleNamespace(state="STANDUP", torque_on=True, battery_v=7.9, tick=2, faults=[]))
+        srv.pump(0.0)           # the loop left ESTOP: the teleop thread acks it and forgets alice
     finally:
         srv.stop()
     srv = start()
@@ -547,3 +550,57 @@ def test_another_user_cannot_pass_for_the_console_by_sharing_a_roots_port(clock,
         assert srv.gate_stats["rejects"].get("not_console") == 10
     finally:
         svc.close()
+
+
+def test_a_reset_the_loop_refuses_keeps_who_latched(config, clock, world, keys, server):
+    """alice latches; bob's reset is refused here (not_owner). The robot is tipped over, so alice's reset,
+    which teleop accepts and the loop takes, is refused by the loop (tilt): it stays in ESTOP with torque
+    off. Teleop must still know alice latched it: bob's reset is refused again, and alice's later one,
+    once the robot is upright, clears it. Judged from the simulated servos' torque registers."""
+    import math
+
+    from spiderbot_rt import runtime
+    from spiderbot_rt.control.safety import State
+    table, k = keys
+    srv, c = server(keys_file=table), udp()
+    rt = runtime.build(config, clock=clock, world=world, commands=srv, observers=[srv])  # as the daemon does
+    loop = rt.loop
+
+    def torque_off():
+        return all(s.get("torque_enable") == 0 for s in world.servos.values())
+
+    def ticks(n):
+        for _ in range(n):
+            loop.next_tick()
+            srv.pump(0.0)  # the teleop thread's turn: acks, and judging a taken reset
+
+    try:
+        loop.start()
+        ticks(100)
+        seq, d = cmd(k["alice"], estop=True)
+        assert answer(srv, c, d, seq)["type"] == "status"
+        ticks(2)
+        assert loop.state == State.ESTOP and torque_off()
+        seq, d = cmd(k["bob"], reset=True, mode="stand")
+        assert answer(srv, c, d, seq)["reason"] == "not_owner"
+        world.body.roll = math.radians(150)           # tipped over while latched
+        ticks(100)
+        seq, d = cmd(k["alice"], sender="tablet", reset=True, mode="stand")
+        assert answer(srv, c, d, seq)["type"] == "status"   # teleop takes it: alice latched
+        ticks(3)
+        assert srv.status()["last_reset"] == seq           # the loop took it ...
+        assert loop.state == State.ESTOP and torque_off()  # ... and refused it (tilt)
+        assert srv.status()["estop_by"] == ["alice"]
+        seq, d = cmd(k["bob"], sender="phone", reset=True, mode="stand")
+        assert answer(srv, c, d, seq)["reason"] == "not_owner"   # still alice's e-stop
+        ticks(3)
+        assert loop.state == State.ESTOP and torque_off()
+        world.body.roll = 0.0
+        ticks(150)                                     # the attitude settles
+        seq, d = cmd(k["alice"], sender="tablet", reset=True, mode="stand")
+        assert answer(srv, c, d, seq)["type"] == "status"
+        ticks(3)
+        assert loop.state != State.ESTOP and not torque_off()
+        assert srv.status()["estop_by"] == [] and srv._owners == set()
+    finally:
+        rt.close()

@@ -18,7 +18,9 @@ A reset's authority is checked here, where the latch is known: with keys, only a
 key; while an e-stop is latched, by default (``teleop.reset_by: latcher``) only the key (or keys) that
 latched it, whichever of its clients sends the reset, or a supervisor key (``reset_by: operator``: any operator). Without a key
 the gate already took resets only from the robot's console. A refused reset is NACKed (``not_owner``),
-counted and logged with who sent it.
+counted and logged with who sent it. Who latched is forgotten only once a tick record after the
+loop took a reset shows it out of ESTOP: the loop may refuse a reset (tilt, stale sensors, ...), and
+then the latch is still theirs.
 
 The server knows its robot's name (``robot``: fleet.name when the fleet is on, else the config's
 ``robot``) and whether it is in a fleet; the gate refuses datagrams addressed to anything else. In a
@@ -195,6 +197,9 @@ class TeleopServer:
         self._owners: set[str] = set()         # who latched the current e-stop
         self._saved_owners: set[str] = set()   # what latch_path holds
         self._restored = False                 # owners from before a restart, before the loop's first tick
+        # the tick of the record current when the loop took a reset (-1: none yet), until a later record
+        # says whether the loop accepted it: only then are the owners forgotten
+        self._reset_tick: int | None = None
         self._load_owners()
         self._taken: collections.deque = collections.deque()  # edges the loop took: acked by the thread
         self._wake_r, self._wake_w = os.pipe()
@@ -337,6 +342,7 @@ class TeleopServer:
         ready = select.select([self._pipe, self._wake_r], [], [], timeout)[0]
         if self._wake_r in ready or self._taken:
             self._ack_taken()
+        self._judge_reset()
         if self._pipe not in ready:
             return 0
         for _ in range(limit):
@@ -405,17 +411,26 @@ class TeleopServer:
                 pass
         except (BlockingIOError, OSError):
             pass
-        reset = False
         while self._taken:
             m = self._taken.popleft()
-            reset = reset or bool(m.get("reset"))
             self._reply(m, self.status(m["seq"], m["id"]))
-        if reset:
-            with self._lock:
-                if not self._latched:  # the loop took a reset and no e-stop came since: nobody's latch
-                    self._owners = set()
-                    self._restored = False
-            self._save_owners()
+
+    def _judge_reset(self) -> None:
+        """Forget who latched once a record from the tick that took a reset (or a later one) shows the
+        loop out of ESTOP. Taking a reset is not clearing the latch: the loop refuses one (tilt, stale
+        sensors, battery, a jam, the first reset after a failed IMU calibration) and stays in ESTOP, and
+        then the latchers must still be the only ones who may reset it."""
+        rec = self._record
+        with self._lock:
+            t = self._reset_tick
+            if t is None or rec is None or rec.tick <= t:
+                return  # no reset taken, or the loop has not recorded the tick that took it yet
+            self._reset_tick = None
+            if self._latched or rec.state == "ESTOP":
+                return  # refused (or an e-stop came since): the latchers stay the owners
+            self._owners = set()
+            self._restored = False
+        self._save_owners()
 
     def _where(self, msg: dict) -> str:
         if "door" in msg:
@@ -532,6 +547,8 @@ class TeleopServer:
                 if kind == "estop":
                     return Command(0.0, 0.0, 0.0, "stand", True, False, source, m["seq"], True)
                 self._latched = False
+                rec = self._record  # on_tick runs on this thread: the previous tick's record
+                self._reset_tick = rec.tick if rec is not None else -1
                 return Command(0.0, 0.0, 0.0, "stand", False, True, source, m["seq"], True)
             acc, latched = self._latest, self._latched
         if acc is None:
