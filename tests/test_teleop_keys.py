@@ -604,3 +604,48 @@ def test_a_reset_the_loop_refuses_keeps_who_latched(config, clock, world, keys, 
         assert srv.status()["estop_by"] == [] and srv._owners == set()
     finally:
         rt.close()
+
+
+def test_an_estop_added_after_a_restart_is_saved_for_the_next_one(clock, keys, tmp_path):
+    """Run 1: alice latches. Run 2 (restarted latched): bob e-stops too; that must reach the file. Run 3:
+    alice alone may not clear an e-stop bob also latched; bob's reset is refused too, a supervisor's
+    is taken."""
+    import types
+    table, k = keys
+    st = str(tmp_path / "st")
+    latched = types.SimpleNamespace(state="ESTOP", torque_on=False, battery_v=7.9, tick=1, faults=[])
+
+    def start():
+        return TeleopServer(TeleopConfig(port=0, keys_file=table), 0.5, clock_ns=clock.now_ns,
+                            state_dir=st).start(pump_thread=False)
+    c = udp()
+    srv = start()
+    try:
+        seq, d = cmd(k["alice"], estop=True)
+        answer(srv, c, d, seq)
+        assert srv.latest(clock.now_ns()).estop
+    finally:
+        srv.stop()
+    srv = start()
+    try:
+        srv.on_tick(latched)
+        seq, d = cmd(k["bob"], estop=True)
+        answer(srv, c, d, seq)
+        assert srv.latest(clock.now_ns()).estop
+        srv.pump(0.0)
+        assert srv.status()["estop_by"] == ["alice", "bob"]
+    finally:
+        srv.stop()
+    with open(os.path.join(st, "teleop_latch.json"), encoding="utf-8") as f:
+        assert json.load(f)["owners"] == ["alice", "bob"]
+    srv = start()
+    try:
+        srv.on_tick(latched)
+        for who in ("alice", "bob"):
+            seq, d = cmd(k[who], sender="tablet", reset=True, mode="stand")
+            assert answer(srv, c, d, seq)["reason"] == "not_owner", who
+            assert not srv.latest(clock.now_ns()).reset, who
+        seq, d = cmd(k["sam"], reset=True, mode="stand")
+        assert answer(srv, c, d, seq)["type"] == "status" and srv.latest(clock.now_ns()).reset
+    finally:
+        srv.stop()

@@ -233,7 +233,8 @@ class TeleopServer:
             log.warning("teleop: %s unreadable (%s): who latched an e-stop from before the restart is not "
                         "known, any operator may reset it", self.latch_path, e)
             return
-        self._owners = self._saved_owners = set(owners)
+        self._owners = set(owners)
+        self._saved_owners = set(owners)  # a set of its own: one object would make every change look saved
         self._restored = bool(owners)
 
     def _save_owners(self) -> None:
