@@ -634,3 +634,34 @@ def test_teleop_cli_with_a_short_key_is_one_line_exit_2(tmp_path):
     os.chmod(k, 0o600)
     r = CliRunner().invoke(main, ["teleop", "--key", str(k), "send"])
     assert r.exit_code == 2 and "4 bytes, at least 16" in r.output and "Traceback" not in r.output
+
+
+def test_an_unkeyed_udp_estop_cannot_poison_the_consoles_sequence(config, clock, world, link):
+    """Unkeyed, any local user may e-stop over UDP, naming any id. One with the console operator's id
+    (the host name, the same for every local user) and a huge seq stops the robot, as it should; it must
+    not move that operator's sequence floor: the console's reset and drive with ordinary seqs are still
+    taken. Judged from the simulated servos' torque registers."""
+    from spiderbot_rt import runtime
+    from spiderbot_rt.control.safety import State
+    srv = link(max_rate_hz=1e5)
+    c, evil = console(srv), client()
+    rt = runtime.build(config, clock=clock, world=world, commands=srv, observers=[srv])
+    loop = rt.loop
+    host = "robot-pi"
+    try:
+        loop.start()
+        for _ in range(100):
+            loop.next_tick()
+        send(srv, evil, json.dumps({"v": 2, "id": host, "seq": 2 ** 52, "estop": True}).encode())
+        loop.next_tick()
+        assert loop.state == State.ESTOP
+        assert all(s.get("torque_enable") == 0 for s in world.servos.values())
+        seq = now_us()
+        send(srv, c, json.dumps({"v": 2, "id": host, "seq": seq, "reset": True}).encode())
+        loop.next_tick()
+        assert loop.state == State.STANDUP
+        assert any(s.get("torque_enable") == 1 for s in world.servos.values())
+        send(srv, c, json.dumps({"v": 2, "id": host, "seq": seq + 1, "vx": 0.1, "mode": "walk"}).encode())
+        assert not srv.gate_stats.get("rejects", {}).get("old_seq")
+    finally:
+        rt.close()

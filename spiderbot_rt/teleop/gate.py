@@ -8,7 +8,8 @@ a storm of any size costs the control loop only CPU on other cores, never its in
 Order of checks (``Gate.handle``): size -> authenticate (a key table's Ed25519 signature, or a shared
 key's HMAC) -> parse (the signed target ``to`` included: another robot's datagram is refused before its
 sequence number counts) -> the key's role -> per-identity sequence and clock window -> per-identity
-rate -> a total rate -> without a key, the console rule. An authentic **e-stop** skips the sequence,
+rate -> a total rate -> without a key, the console rule (without a key an identity is its ``id`` and
+where it came from: the console's uid, UDP or a door, so one source's seqs never move another's). An authentic **e-stop** skips the sequence,
 clock and rate checks (a replayed e-stop can only make the robot safer): it has a budget of its own per
 identity, and one past it is *coalesced* (counted, not forwarded: that identity's e-stop went through
 less than 20 ms before). Accepted commands go to the daemon; an authenticated sender's rejected datagram
@@ -230,8 +231,17 @@ class Gate:
         return cmd
 
     def _admit(self, cmd: TeleopCommand, addr, door: bool, uid: int | None = None) -> bool:
-        ident = cmd.ident
-        who = ident
+        ident = who = cmd.ident
+        if not self.keyed:
+            # unkeyed, an id is anyone's claim: the console's senders (the kernel names their uid) and
+            # UDP's are kept apart, so a UDP e-stop (open to every local user) with the console operator's
+            # id and a huge seq cannot move that operator's sequence floor, nor spend its rate
+            if door:
+                ident = f"fleet/{ident}"
+            elif addr and addr[0] == "console":
+                ident = f"console:{uid}/{ident}"
+            else:
+                ident = f"udp/{ident}"
         now = self.clock_ns()
         s = self.senders.get(ident)
         last = s.seq if s is not None else self.retired.get(ident, self.floors.get(cmd.kid, -1))
