@@ -303,3 +303,89 @@ def test_a_missing_battery_voltage_reads_as_a_dash_not_none(tmp_path):
     finally:
         term.close()
         r.close()
+
+
+def test_the_console_client_takes_replies_only_from_the_consoles_path(clock, tmp_path):
+    """The console client's reply address is an autobound abstract name that any local user can send
+    to. Forged status replies (from an abstract name, and from another path) saying the e-stop is not
+    latched are dropped; the daemon's own replies, from the console's path, are read."""
+    from spiderbot_rt.robot.config import TeleopConfig
+    from spiderbot_rt.teleop.client import Sender
+    from spiderbot_rt.teleop.server import TeleopServer
+    srv = TeleopServer(TeleopConfig(port=0), 0.5, clock_ns=clock.now_ns, state_dir=str(tmp_path / "st")).start()
+    forger = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    forger.bind("")
+    other = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    other.bind(str(tmp_path / "fake.sock"))
+    try:
+        sender = Sender("127.0.0.1", srv.address[1], console=srv.console_path)
+        seen = []
+        sender.on_reply = seen.append
+        seq = sender.send(estop=True)
+        fake = {"v": 2, "type": "status", "ack": seq, "id": sender.sender, "robot": "spiderbot",
+                "session": "forged", "state": "RUNNING", "estop_latched": False, "last_estop": seq}
+        for s in (forger, other):
+            s.sendto(encode_reply(fake, None), sender.sock.getsockname())
+        end = time.monotonic() + 5
+        while not (sender.last_status and sender.last_status.get("last_estop") == seq) and time.monotonic() < end:
+            srv.latest(clock.now_ns())   # the loop's side takes the e-stop: the second status says so
+            sender.poll_status(0.1)
+        assert seen and all(r.get("session") == srv.session_id for r in seen), seen
+        st = sender.last_status
+        assert st["session"] == srv.session_id and st["estop_latched"] and st["last_estop"] == seq
+    finally:
+        forger.close()
+        other.close()
+        srv.stop()
+
+
+def test_a_console_estop_that_cannot_be_sent_goes_over_udp_and_says_so(config, clock, world, tmp_path):
+    """The console socket is there but nobody is behind it (refused): the CLI's `teleop send --estop`
+    says so and sends the e-stop over UDP, which an unkeyed robot takes from any local sender; the robot
+    stops (the simulated servos' torque registers read off). A drive over the same dead console is just
+    a lost datagram, never sent over UDP."""
+    from click.testing import CliRunner
+    from spiderbot_rt import runtime
+    from spiderbot_rt.cli import main
+    from spiderbot_rt.control.safety import State
+    from spiderbot_rt.robot.config import TeleopConfig
+    from spiderbot_rt.teleop.client import Sender
+    from spiderbot_rt.teleop.server import TeleopServer
+    srv = TeleopServer(TeleopConfig(port=0), 0.5, clock_ns=clock.now_ns, state_dir=str(tmp_path / "st")).start()
+    dead = str(tmp_path / "dead.sock")
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind(dead)
+    s.close()                                   # the file stays; sends to it are refused
+    rt = runtime.build(config, clock=clock, world=world, commands=srv, observers=[srv])
+    loop = rt.loop
+    try:
+        loop.start()
+        for _ in range(100):
+            loop.next_tick()
+        assert any(sv.get("torque_enable") == 1 for sv in world.servos.values())
+        before = srv.accepted
+        drive = Sender("127.0.0.1", srv.address[1], console=dead)
+        drive.send(vx=0.2, mode="walk")
+        time.sleep(0.3)
+        assert srv.accepted == before and srv.gate_stats["received"] == 0
+        cfg = tmp_path / "robot.yaml"
+        cfg.write_text(open(CONFIG).read().replace("port: 8830", f"port: {srv.address[1]}\n  console_socket: {dead}"))
+        done = {}
+        t = threading.Thread(target=lambda: done.setdefault("r", CliRunner().invoke(
+            main, ["teleop", "--config", str(cfg), "--console", "send", "--estop"])))
+        t.start()
+        end = time.monotonic() + 10
+        while t.is_alive() and time.monotonic() < end:   # the loop ticks while the CLI waits for the ack
+            loop.next_tick()
+            time.sleep(0.005)
+        t.join(timeout=5)
+        r = done["r"]
+        assert loop.state == State.ESTOP
+        assert all(sv.get("torque_enable") == 0 for sv in world.servos.values())
+        assert "the console send of the e-stop failed" in r.stderr and "sent over UDP" in r.stderr, r.output
+        assert r.exit_code == 0, r.output
+        st = json.loads(r.stdout)
+        assert st["estop_latched"] and st["last_estop"] == st["ack"]
+    finally:
+        rt.close()
+        srv.stop()

@@ -109,6 +109,10 @@ def teleop_send(link, vx, vy, wz, mode, estop, reset, duration):
             break
         _t.sleep(0.04)
     st = sender.poll_status(0.2) or st
+    for note in sender.notes:  # a console e-stop that went over UDP instead (or by no way at all)
+        click.echo(note, err=True)
+    if sender.estop_lost:
+        sys.exit(1)
     if sender.last_nack and (st is None or sender.last_nack.get("nack") == sender.seq):
         click.echo(json.dumps(sender.last_nack))
         nack = sender.last_nack

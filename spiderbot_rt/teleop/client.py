@@ -39,13 +39,20 @@ class Sender:
     def __init__(self, host: str, port: int, key: bytes | None = None, sender: str = "",
                  robot: str | None = None, console: str | None = None):
         self.addr = (host, port)
+        self.udp_addr = (host, port)  # a console e-stop that cannot be sent goes here (unkeyed UDP takes it)
         self.key = key
         self.sender = sender or default_sender_id()
         self.robot = robot
+        self._udp: socket.socket | None = None   # the console's fallback for e-stops, made when needed
+        self.notes: list[str] = []   # what the operator must be told (a console e-stop sent over UDP)
+        self.estop_lost = False      # an e-stop that went out by no way at all
         if console:  # the robot's console socket (unkeyed: the way to drive and reset; the kernel says who)
             self.addr = console
             self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            self.sock.bind("")  # an autobound name: where the replies come back
+            # an autobound name: where the replies come back. Anyone may send to it (an abstract name has
+            # no permissions), so a reply counts only when it comes from the console's own path, which
+            # only the daemon can have bound
+            self.sock.bind("")
         else:
             self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
@@ -59,23 +66,56 @@ class Sender:
         # the sequence number is this host's clock in microseconds (the robot checks it against its own)
         self.seq = max(time.time_ns() // 1000, self.seq + 1)
         cmd = TeleopCommand(self.seq, sender=self.sender, to=self.robot or "", **fields)
+        data = encode(cmd, self.key)
         try:
-            self.sock.sendto(encode(cmd, self.key), self.addr)
-        except OSError:
+            self.sock.sendto(data, self.addr)
+        except OSError as e:
             if self.sock.family != socket.AF_UNIX:
                 raise
-            # the console: no daemon behind it (or its queue full) is a lost datagram, as over UDP
+            # the console: no daemon behind it (or its queue full). A drive or reset is a lost datagram,
+            # as over UDP; an e-stop must not be: it goes over UDP too, which takes e-stops from anyone
+            if fields.get("estop"):
+                self._estop_over_udp(data, e)
         return self.seq
+
+    def _estop_over_udp(self, data: bytes, err: OSError) -> None:
+        host, port = self.udp_addr
+        try:
+            if self._udp is None:
+                self._udp = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
+                self._udp.setblocking(False)
+            self._udp.sendto(data, self.udp_addr)
+        except OSError as e:
+            self.estop_lost = True
+            note = (f"E-STOP NOT SENT: the console send failed ({err.strerror or err}) and so did UDP to "
+                    f"{host}:{port} ({e.strerror or e})")
+        else:
+            note = (f"the console send of the e-stop failed ({err.strerror or err}): sent over UDP to "
+                    f"{host}:{port} instead")
+        if note not in self.notes:
+            self.notes.append(note)
+
+    def _from_robot(self, sock: socket.socket, src) -> bool:
+        """Whether a reply came from the robot: on the console, from the console's own path; on the
+        console's UDP fallback, from the teleop port."""
+        if sock is self._udp:
+            return isinstance(src, tuple) and src[1] == self.udp_addr[1]
+        if self.sock.family != socket.AF_UNIX:
+            return True
+        if isinstance(src, bytes):
+            src = src.decode("utf-8", "surrogateescape") if src and src[:1] != b"\0" else ""
+        return bool(src) and (src == self.addr or os.path.realpath(src) == os.path.realpath(self.addr))
 
     def poll_status(self, timeout: float = 0.0) -> dict | None:
         """Read every pending reply (waiting up to ``timeout`` for the first); returns the newest status."""
-        r, _, _ = select.select([self.sock], [], [], timeout)
+        socks = [self.sock] + ([self._udp] if self._udp is not None else [])
+        r, _, _ = select.select(socks, [], [], timeout)
         while r:
             try:
-                data, _ = self.sock.recvfrom(4096)
+                data, src = r[0].recvfrom(4096)
             except OSError:
                 break
-            reply = decode_reply(data, self.key)
+            reply = decode_reply(data, self.key) if self._from_robot(r[0], src) else None
             if reply is not None:
                 self.last_reply_s = time.monotonic()
                 if self.robot is None and isinstance(reply.get("robot"), str) and TO_RE.match(reply["robot"]):
@@ -86,7 +126,7 @@ class Sender:
                     self.last_nack = reply
                 else:
                     self.last_status = reply
-            r, _, _ = select.select([self.sock], [], [], 0)
+            r, _, _ = select.select(socks, [], [], 0)
         return self.last_status
 
     def link_ok(self, now_s: float | None = None) -> bool:
@@ -216,9 +256,10 @@ def keyboard(sender: Sender, rate_hz: float = 25.0, *, expect_robot: str | None 
                 session = st.get("session")
             identified = robot is not None and st.get("robot") == robot
             ks.held()
-            for note in ks.notes:
+            for note in ks.notes + sender.notes:
                 out.write(f"\r\n{note}\r\n")
             ks.notes.clear()
+            sender.notes.clear()
             fields = ks.fields()
             if not identified and not ks.estop:
                 fields.update(vx=0.0, vy=0.0, wz=0.0, mode="stand")  # not driving an unknown daemon

@@ -66,6 +66,9 @@ def run(sender, device_path: str | None = None, rate_hz: float = 25.0, echo=prin
                                        ecodes.BTN_SOUTH in buttons)
         mode = "stand" if ecodes.BTN_EAST in buttons else "walk"
         sender.send(vx=vx, vy=vy, wz=wz, mode=mode, estop=estop, reset=reset)
+        for note in sender.notes:  # a console e-stop sent over UDP instead
+            echo(note)
+        sender.notes.clear()
         reset = False
         nxt += period
         time.sleep(max(0.0, nxt - time.monotonic()))
