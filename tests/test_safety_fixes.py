@@ -4,6 +4,7 @@ simulated robot itself: the servos' registers, the bytes on the simulated wire, 
 from __future__ import annotations
 
 import os
+import shutil
 import threading
 import types
 
@@ -540,6 +541,49 @@ def test_the_start_acts_on_what_its_begin_session_found_and_wrote(config, clock,
         assert world.servos["FL_femur"].torque_on_count == 0
     finally:
         rt.close()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv")
+def test_a_lock_file_left_by_root_still_locks_the_service_users_start():
+    """Root's `safety latch --clear` on a fresh install makes the lock file (root's, 0644); the service's
+    user can only read it, and a read-only descriptor still takes the flock: its begin_session waits for
+    root's clear instead of going on unlocked (review 3 finding 3). An unreadable lock file refuses."""
+    import fcntl
+    import subprocess
+    import sys
+    import pathlib
+    import tempfile
+    from spiderbot_rt.control.persist import StateStore
+    top = tempfile.mkdtemp()        # not under pytest's tmp_path: its parent is root's 0700
+    os.chmod(top, 0o755)
+    state = pathlib.Path(top) / "state"
+    state.mkdir()
+    os.chown(state, 65534, 65534)
+    path = state / "state.json"
+    StateStore(str(path)).clear_all()                      # root's clear before the service's first start
+    lock = state / ".state.json.lock"
+    assert lock.stat().st_uid == 0 and lock.stat().st_mode & 0o777 == 0o644
+    child = ("import sys; from spiderbot_rt.control.persist import StateStore, StateStoreError\n"
+             "try:\n    StateStore(sys.argv[1]).begin_session(); print('started', flush=True)\n"
+             "except StateStoreError as e:\n    print('refused:', e, flush=True)")
+    nobody = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c", child,
+              str(path)]
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    fd = os.open(lock, os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)                          # root's clear, holding the lock right now
+    p = subprocess.Popen(nobody, stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):
+            p.wait(timeout=1.5)                             # the service's start waits for it
+    finally:
+        os.close(fd)                                        # the clear is done
+    out, _ = p.communicate(timeout=30)
+    assert out.strip() == "started" and StateStore(str(path)).status().running["pid"] == p.pid
+    os.chmod(lock, 0o600)                                   # a lock file the service cannot even read
+    out = subprocess.run(nobody, capture_output=True, text=True, env=env, timeout=30).stdout
+    assert out.startswith("refused:") and ".state.json.lock cannot be opened to lock the state" in out
+    shutil.rmtree(top)
 
 
 @pytest.mark.timeout(60)

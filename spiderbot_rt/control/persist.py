@@ -492,12 +492,22 @@ class StateStore:
     @contextlib.contextmanager
     def _file_lock(self):
         """flock on ``.<state file>.lock`` beside it (between processes: the daemon's start and an
-        operator's clear). A directory where the lock file cannot be made goes on unlocked: the write
-        that follows names the problem."""
-        try:
-            fd = os.open(os.path.join(self.directory, f".{os.path.basename(self.path)}.lock"),
-                         os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError:
+        operator's clear). flock needs only a readable descriptor, so a lock file another user made
+        (root's ``--clear`` before the service's first start) still locks. One that exists but cannot be
+        opened refuses: going on unlocked would reopen the clear/start race. A directory where the lock
+        file cannot be made at all goes on unlocked: the write that follows names the problem."""
+        path = os.path.join(self.directory, f".{os.path.basename(self.path)}.lock")
+        fd = None
+        for flags in (os.O_RDWR | os.O_CREAT, os.O_RDONLY):
+            try:
+                fd = os.open(path, flags, 0o644)
+                break
+            except OSError as e:
+                error = e
+        if fd is None:
+            if os.path.lexists(path):
+                raise StateStoreError(f"{path} cannot be opened to lock the state ({error.strerror or error}): "
+                                      "make it readable by this user, or remove it")
             yield
             return
         try:
