@@ -762,6 +762,41 @@ def test_a_reset_after_a_failed_imu_calibration_calibrates_before_torque(config,
         rt.close()
 
 
+
+@pytest.mark.timeout(60)
+def test_a_resets_calibration_ends_inside_the_watchdogs_latched_bound_with_a_long_bias_time(
+        config, clock, world, tmp_path):
+    """imu.bias_seconds 3 (a slow, careful start-up calibration): the reset's calibration on the loop's
+    thread is cut to RESET_CALIBRATION_MAX_S, so its tick takes under the watchdog's latched 2 s on the
+    loop's clock (review 3 finding 5: a longer one turned a reset into a watchdog kill), and still
+    estimates the bias."""
+    import dataclasses
+
+    import numpy as np
+    from spiderbot_rt.control.loop import Command, FixedCommand
+    from spiderbot_rt.control.safety import State
+    config = dataclasses.replace(config, imu=dataclasses.replace(config.imu, bias_seconds=3.0))
+    rt = _state_build(config, clock, world, tmp_path / "state.json")
+    loop = rt.loop
+    world.imu.gyro_bias_dps = np.array([2.0, -1.0, 0.5])
+    try:
+        world.imu.faults.errno, world.imu.faults.count = 5, 10**9
+        loop._begin_session = True
+        loop.start()
+        assert loop.state == State.FAULT and "IMU calibration failed" in loop.faults[-1]
+        world.imu.faults.errno, world.imu.faults.count = 0, 0
+        loop.run_for(1.0)
+        loop.commands = FixedCommand(Command(reset=True, source="test"))
+        t0 = clock.now_ns()
+        loop.tick_once()
+        took = (clock.now_ns() - t0) / 1e9
+        assert 1.4 < took < 1.9, took        # the watchdog fires past 2.0 s without a tick
+        assert "IMU calibrated" in loop.faults[-1]
+        assert np.allclose(rt.imu.cal.gyro_bias, np.radians([2.0, -1.0, 0.5]), atol=np.radians(0.2))
+        assert sum(s.torque_on_count for s in world.servos.values()) == 0
+    finally:
+        rt.close()
+
 # -- 11. the watchdog's cause is a stall, after a restart too ---------------------------------------------
 @pytest.mark.timeout(60)
 def test_a_restart_latched_by_the_watchdog_needs_ticks_on_time_before_torque(config, clock, world, tmp_path):

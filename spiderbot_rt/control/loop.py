@@ -35,6 +35,9 @@ from .supervisor import LATCHED_STATES, TORQUED_STATES, Action, Event, LatchStor
 log = logging.getLogger("spiderbot.loop")
 PHASES = ("imu", "bus_read", "sensors", "policy", "safety", "write", "log")  # sensors: imu || bus_read
 KEEP_OFF_INTERVAL_NS = 500_000_000   # latched: a servo read back with torque on is turned off again at most this often
+# A reset's gyro calibration runs on the loop's thread while latched: at most this long (plus 0.25 s), so
+# it ends inside the watchdog's latched bound (2 s, control/watchdog.py) whatever imu.bias_seconds is.
+RESET_CALIBRATION_MAX_S = 1.5
 
 
 @dataclass
@@ -543,10 +546,11 @@ class ControlLoop:
         watchdog's latched bound is 2 s). This reset is refused either way: its readings are from
         before the calibration, so the next one re-checks fresh ones. Returns the refusal's text."""
         t0 = self.clock.now_ns()
-        budget = int((self.cfg.imu.bias_seconds + 0.25) * 1e9)
+        seconds = min(self.cfg.imu.bias_seconds, RESET_CALIBRATION_MAX_S)
+        budget = int((seconds + 0.25) * 1e9)
         try:
             bias = self.imu.estimate_gyro_bias(
-                cancelled=lambda: self._stop_requests > 0 or self.clock.now_ns() - t0 > budget)
+                seconds=seconds, cancelled=lambda: self._stop_requests > 0 or self.clock.now_ns() - t0 > budget)
         except ImuError as e:
             return f"IMU calibration failed again: {e}"
         if bias is None:

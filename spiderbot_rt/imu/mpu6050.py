@@ -440,16 +440,18 @@ class MPU6050:
             raise ImuError("no samples while calibrating")
         return np.mean(samples, axis=0)
 
-    def estimate_gyro_bias(self, progress=None, cancelled=None) -> np.ndarray | None:
-        """Average the gyro while the robot is still; retry (bounded) while it moves.
+    def estimate_gyro_bias(self, progress=None, cancelled=None, seconds: float | None = None) -> np.ndarray | None:
+        """Average the gyro while the robot is still (for ``seconds``, default ``imu.bias_seconds``); retry
+        (bounded) while it moves.
 
         ``cancelled()`` is polled every 20 ms: when it returns True the estimate stops and None is
         returned (a stop request during calibration must not wait for it). An I2C error that leaves too
         few samples is reported as such, with its errno, not as motion."""
         last_error: OSError | None = None
+        seconds = self.settings.bias_seconds if seconds is None else seconds
         for attempt in range(self.settings.bias_retries + 1):
             gyros, accels = [], []
-            end = self.clock.now_ns() + int(self.settings.bias_seconds * 1e9)
+            end = self.clock.now_ns() + int(seconds * 1e9)
             saved = self.cal.gyro_bias.copy()
             self.cal.gyro_bias = np.zeros(3)
             errors = 0
