@@ -192,7 +192,9 @@ def next_steps(s: dict, config, simulated: bool, store=None) -> str | None:
         [shlex.join([exe, "safety", "latch", *sim, *config_args])]
     reset = getattr(store, "reset_command", None) or shlex.join([exe, "teleop", *config_args, "send", "--reset"])
     clear = getattr(store, "clear_command", None) or shlex.join([exe, "safety", "latch", "--clear", *sim, *config_args])
-    return (f"latched in {s.get('final_state', 'FAULT')}: inspect with {' and '.join(inspect)}; once the cause "
+    # the latch's state (a fault during SHUTDOWN ends there with FAULT latched), not the loop's last state
+    latched_as = {"estop": "ESTOP", "fault": "FAULT"}.get(s.get("ended"), s.get("final_state", "FAULT"))
+    return (f"latched in {latched_as}: inspect with {' and '.join(inspect)}; once the cause "
             f"is fixed, reset a running daemon with {reset} or, with the daemon stopped, clear the latch with {clear}")
 
 

@@ -250,6 +250,17 @@ def test_a_latched_run_ends_with_the_commands_to_inspect_and_clear_it_and_they_w
     assert got.returncode == 0 and "latched: FAULT" not in got.stdout and "not latched" in got.stdout, got.stdout
 
 
+def test_the_next_steps_name_the_latched_state_not_the_last_one():
+    """A fault during SHUTDOWN ends the loop in SHUTDOWN with FAULT latched: the line says FAULT."""
+    from spiderbot_rt.daemon import next_steps
+    from spiderbot_rt.robot.config import load_config
+    config = load_config(CONFIG)
+    for ended, final, said in (("fault", "SHUTDOWN", "FAULT"), ("estop", "SHUTDOWN", "ESTOP"),
+                               ("fault", "FAULT", "FAULT"), ("estop", "ESTOP", "ESTOP")):
+        line = next_steps({"latched": True, "ended": ended, "final_state": final}, config, True)
+        assert line.startswith(f"latched in {said}: "), line
+
+
 def test_a_clean_run_names_no_next_steps(scratch, monkeypatch):
     monkeypatch.setenv("SPIDERBOT_STATE_DIR", str(scratch / "clean-state"))
     r = _invoke("run --sim --clock sim --duration 1 --no-teleop --no-log --config {CFG}", scratch)
