@@ -4,6 +4,7 @@ simulated robot itself: the servos' registers, the bytes on the simulated wire, 
 from __future__ import annotations
 
 import os
+import shutil
 import threading
 import types
 
@@ -543,6 +544,49 @@ def test_the_start_acts_on_what_its_begin_session_found_and_wrote(config, clock,
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv")
+def test_a_lock_file_left_by_root_still_locks_the_service_users_start():
+    """Root's `safety latch --clear` on a fresh install makes the lock file (root's, 0644); the service's
+    user can only read it, and a read-only descriptor still takes the flock: its begin_session waits for
+    root's clear instead of going on unlocked (review 3 finding 3). An unreadable lock file refuses."""
+    import fcntl
+    import subprocess
+    import sys
+    import pathlib
+    import tempfile
+    from spiderbot_rt.control.persist import StateStore
+    top = tempfile.mkdtemp()        # not under pytest's tmp_path: its parent is root's 0700
+    os.chmod(top, 0o755)
+    state = pathlib.Path(top) / "state"
+    state.mkdir()
+    os.chown(state, 65534, 65534)
+    path = state / "state.json"
+    StateStore(str(path)).clear_all()                      # root's clear before the service's first start
+    lock = state / ".state.json.lock"
+    assert lock.stat().st_uid == 0 and lock.stat().st_mode & 0o777 == 0o644
+    child = ("import sys; from spiderbot_rt.control.persist import StateStore, StateStoreError\n"
+             "try:\n    StateStore(sys.argv[1]).begin_session(); print('started', flush=True)\n"
+             "except StateStoreError as e:\n    print('refused:', e, flush=True)")
+    nobody = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c", child,
+              str(path)]
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    fd = os.open(lock, os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)                          # root's clear, holding the lock right now
+    p = subprocess.Popen(nobody, stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):
+            p.wait(timeout=1.5)                             # the service's start waits for it
+    finally:
+        os.close(fd)                                        # the clear is done
+    out, _ = p.communicate(timeout=30)
+    assert out.strip() == "started" and StateStore(str(path)).status().running["pid"] == p.pid
+    os.chmod(lock, 0o600)                                   # a lock file the service cannot even read
+    out = subprocess.run(nobody, capture_output=True, text=True, env=env, timeout=30).stdout
+    assert out.startswith("refused:") and ".state.json.lock cannot be opened to lock the state" in out
+    shutil.rmtree(top)
+
+
+@pytest.mark.timeout(60)
 def test_a_clear_never_removes_the_marker_of_a_daemon_that_started_meanwhile(tmp_path):
     """The daemon's begin_session in another process while the operator's clear is between its check
     (no daemon running) and its unlink: once the daemon has started, its marker is on disk (a crash from
@@ -717,6 +761,41 @@ def test_a_reset_after_a_failed_imu_calibration_calibrates_before_torque(config,
     finally:
         rt.close()
 
+
+
+@pytest.mark.timeout(60)
+def test_a_resets_calibration_ends_inside_the_watchdogs_latched_bound_with_a_long_bias_time(
+        config, clock, world, tmp_path):
+    """imu.bias_seconds 3 (a slow, careful start-up calibration): the reset's calibration on the loop's
+    thread is cut to RESET_CALIBRATION_MAX_S, so its tick takes under the watchdog's latched 2 s on the
+    loop's clock (review 3 finding 5: a longer one turned a reset into a watchdog kill), and still
+    estimates the bias."""
+    import dataclasses
+
+    import numpy as np
+    from spiderbot_rt.control.loop import Command, FixedCommand
+    from spiderbot_rt.control.safety import State
+    config = dataclasses.replace(config, imu=dataclasses.replace(config.imu, bias_seconds=3.0))
+    rt = _state_build(config, clock, world, tmp_path / "state.json")
+    loop = rt.loop
+    world.imu.gyro_bias_dps = np.array([2.0, -1.0, 0.5])
+    try:
+        world.imu.faults.errno, world.imu.faults.count = 5, 10**9
+        loop._begin_session = True
+        loop.start()
+        assert loop.state == State.FAULT and "IMU calibration failed" in loop.faults[-1]
+        world.imu.faults.errno, world.imu.faults.count = 0, 0
+        loop.run_for(1.0)
+        loop.commands = FixedCommand(Command(reset=True, source="test"))
+        t0 = clock.now_ns()
+        loop.tick_once()
+        took = (clock.now_ns() - t0) / 1e9
+        assert 1.4 < took < 1.9, took        # the watchdog fires past 2.0 s without a tick
+        assert "IMU calibrated" in loop.faults[-1]
+        assert np.allclose(rt.imu.cal.gyro_bias, np.radians([2.0, -1.0, 0.5]), atol=np.radians(0.2))
+        assert sum(s.torque_on_count for s in world.servos.values()) == 0
+    finally:
+        rt.close()
 
 # -- 11. the watchdog's cause is a stall, after a restart too ---------------------------------------------
 @pytest.mark.timeout(60)
