@@ -40,7 +40,7 @@ import serial
 
 from . import protocol
 from .encoding import decode_register, encode_register
-from .errors import BusError, ServoTimeout
+from .errors import BusError, ProtocolError, ServoTimeout
 from .tables import BAUD_CODES, BROADCAST_ID, EEPROM, FACTORY, Model, Register
 
 STATUS_OVERHEAD = 6  # FF FF ID LEN ERR .. CHK
@@ -100,12 +100,10 @@ class FdLine:
     """A port with a file descriptor (pyserial's POSIX serial: a USB adapter or a pty), non-blocking."""
 
     kind = "fd"
+    now_ns = staticmethod(time.monotonic_ns)
 
     def __init__(self, port, fd: int):
         self.port, self.fd = port, fd
-
-    def now_ns(self) -> int:
-        return time.monotonic_ns()
 
     def send(self, data: bytes) -> None:
         n = os.write(self.fd, data)
@@ -241,6 +239,8 @@ class FeetechBus:
         self._baud: int | None = None
         self._decoders: dict = {}
         self._plans: dict = {}
+        self._plans_servos: tuple = ()   # the servos the cached plans were made for
+        self._timeouts: dict = {}        # (tx, rx, answering, allowances, baud) -> an exchange's wait
 
     @classmethod
     def open(cls, url: str, baud: int = 1_000_000, servos: dict[int, Model] | None = None, **kw) -> "FeetechBus":
@@ -304,7 +304,9 @@ class FeetechBus:
 
     def account(self, servo_id: int, frame: protocol.Frame | None, corrupt: bool, retry: bool) -> None:
         """One attempt at ``servo_id`` in its statistics: answered (``frame``), corrupted or timed out."""
-        s = self.stat(servo_id)
+        s = self.stats.get(servo_id)
+        if s is None:
+            s = self.stat(servo_id)
         s.transactions += 1
         if retry:
             s.retries += 1
@@ -354,7 +356,8 @@ class FeetechBus:
     # -- per-bus caches the exchanges use ---------------------------------------------------------------
     def write_plan(self, name: str, ids: tuple) -> list:
         """[(id, register, big_endian)] of a sync write of ``name`` to ``ids``: the same every tick."""
-        key = ("w", name, ids, tuple((sid, id(m)) for sid, m in self.servos.items()))
+        self._check_plans()
+        key = ("w", name, ids)
         plan = self._plans.get(key)
         if plan is None:
             if len(self._plans) > 64:
@@ -370,14 +373,35 @@ class FeetechBus:
         """Which exchanges a grouped read needs, and a decoder per servo: [((sync, start, length),
         [(id, decode)])]. Cached per distinct request: the tick asks the same few things every time.
         The configured servos can change (an ID change moves one): part of the key."""
-        servos = tuple((sid, id(m)) for sid, m in self.servos.items())
-        key = ((names, ids, extra), servos)
+        self._check_plans()
+        key = (names, ids, extra)
         plans = self._plans.get(key)
         if plans is None:
             if len(self._plans) > 64:
                 self._plans.clear()
             plans = self._plans[key] = self._plan(names, ids, extra)
         return plans
+
+    def _check_plans(self) -> None:
+        """Forget the cached plans when the configured servos changed (an ID change moves one, a
+        caller may set ``servos``): a snapshot of the dict's items, compared in C (identity first; a
+        model equal to the one it replaces makes the same plans)."""
+        snap = tuple(self.servos.items())
+        if snap != self._plans_servos:
+            self._plans.clear()
+            self._plans_servos = snap
+
+    def exchange_timeout_s(self, tx_bytes: int, rx_bytes: int, answering: int) -> float:
+        """``timeout_for(tx, rx) + extra_allowance(answering)``, cached: the tick's exchanges ask the
+        same few every time. The allowances and the baud are part of the key (callers set them)."""
+        baud = self._baud if self._baud is not None else self.baud
+        key = (tx_bytes, rx_bytes, answering, self.reply_allowance_s, self.sync_reply_allowance_s, baud)
+        t = self._timeouts.get(key)
+        if t is None:
+            if len(self._timeouts) > 256:
+                self._timeouts.clear()
+            t = self._timeouts[key] = self.timeout_for(tx_bytes, rx_bytes) + self.extra_allowance(answering)
+        return t
 
     def _plan(self, names: tuple, ids: tuple | None, extra: tuple):
         """Which exchanges a grouped read needs, and a decoder per servo: [((sync, start, length),
@@ -453,13 +477,14 @@ def _transfer(bus: FeetechBus, packet: bytes, expected: dict[int, int]):
     Returns (frames by ID, IDs whose frame failed its checksum). One wait covers the whole expected
     reply. Bytes that turn out not to belong to it (an echo of our request, line noise, a corrupted
     frame) are owed: they are read again, briefly, as long as the line keeps delivering."""
-    sizes = {sid: STATUS_OVERHEAD + n for sid, n in expected.items()}
-    want = sum(sizes.values())
-    chunk = yield Step(packet, want, bus.timeout_for(len(packet), want) + bus.extra_allowance(len(expected)))
+    answering = len(expected)
+    want = STATUS_OVERHEAD * answering + sum(expected.values())
+    chunk = yield Step(packet, want, bus.exchange_timeout_s(len(packet), want, answering))
     if len(chunk) == want and not chunk.startswith(packet[:want]):  # an echo shares the checksum rule
         frames = _split(chunk, expected)
         if frames is not None:
             return frames, set()
+    sizes = {sid: STATUS_OVERHEAD + n for sid, n in expected.items()}
     stats = bus.bus_stats
     buf = bytearray(chunk)
     frames: dict[int, protocol.Frame] = {}
@@ -734,16 +759,40 @@ class SyncWrite(Exchange):
 
     def steps(self, bus):
         values = self.values
-        by_address: dict[tuple[int, int], list[tuple[int, bytes]]] = {}
-        for servo_id, reg, big in bus.write_plan(self.name, tuple(values)):
-            by_address.setdefault((reg.address, reg.size), []).append(
-                (servo_id, encode_register(reg, big, values[servo_id])))
         sent = 0
-        for (address, size), items in by_address.items():
-            packet = protocol.sync_write(address, size, items)
+        for (address, size), members in _write_groups(bus, self.name, tuple(values)):
+            params = bytearray((address, size))
+            for servo_id, reg, big, order, limit in members:
+                v = values[servo_id]
+                # a plain in-range int is its own magnitude and fits (the usual goal counts); anything
+                # else (negative, numpy, out of range) takes the general encoder and its errors
+                data = v.to_bytes(size, order) if type(v) is int and 0 <= v < limit else \
+                    encode_register(reg, big, v)
+                if len(data) != size:
+                    raise ProtocolError(f"sync write data for ID {servo_id} is {len(data)} bytes, expected {size}")
+                params.append(servo_id)
+                params += data
+            packet = protocol.build_packet(BROADCAST_ID, protocol.Instruction.SYNC_WRITE, bytes(params))
             yield Step(packet)
             sent += len(packet)
         return sent
+
+
+def _write_groups(bus: FeetechBus, name: str, ids: tuple) -> list:
+    """``write_plan`` grouped by register address, in first-seen order, with each servo's byte order
+    and the bound below which a value needs no sign-magnitude work: [((address, size), [(id, register,
+    big_endian, order, limit)])]. Cached with the bus's plans."""
+    plan = bus.write_plan(name, ids)
+    key = ("wg", name, ids)
+    groups = bus._plans.get(key)
+    if groups is None:
+        by_address: dict[tuple[int, int], list] = {}
+        for servo_id, reg, big in plan:
+            limit = 1 << (reg.sign_bit if reg.sign_bit is not None else 8 * reg.size)
+            by_address.setdefault((reg.address, reg.size), []).append(
+                (servo_id, reg, big, "big" if big else "little", limit))
+        groups = bus._plans[key] = list(by_address.items())
+    return groups
 
 
 class ReadGroup(Exchange):
@@ -814,25 +863,33 @@ class _Job:
 class _FdWait:
     """Every waiting job's file descriptor in one ``poll``, on the wall clock."""
 
+    now_ns = staticmethod(time.monotonic_ns)
+
     def __init__(self, jobs):
         self.poll = None
-        self.registered: set[int] = set()
-
-    @staticmethod
-    def now_ns() -> int:
-        return time.monotonic_ns()
+        self.fds: dict[int, _Job] = {}   # the registered fds and their jobs
 
     def wait(self, waiting: list[_Job]) -> None:
-        if self.poll is None:
-            self.poll = select.poll()
-        fds = {j.line.fd: j for j in waiting}
-        for fd in self.registered - fds.keys():  # a finished job's port: late bytes must not wake us
-            self.poll.unregister(fd)
-        for fd in fds.keys() - self.registered:
-            self.poll.register(fd, select.POLLIN)
-        self.registered = set(fds)
-        left = min(j.deadline for j in waiting) - time.monotonic_ns()
-        ready = self.poll.poll(left // 1_000_000 + 1) if left > 0 else self.poll.poll(0)  # ms, rounded up
+        poll = self.poll
+        if poll is None:
+            poll = self.poll = select.poll()
+        fds = self.fds
+        deadline = None
+        changed = len(fds) != len(waiting)
+        for j in waiting:
+            if not changed and fds.get(j.line.fd) is not j:
+                changed = True
+            if deadline is None or j.deadline < deadline:
+                deadline = j.deadline
+        if changed:
+            new = {j.line.fd: j for j in waiting}
+            for fd in fds.keys() - new.keys():  # a finished job's port: late bytes must not wake us
+                poll.unregister(fd)
+            for fd in new.keys() - fds.keys():
+                poll.register(fd, select.POLLIN)
+            fds = self.fds = new
+        left = deadline - time.monotonic_ns()
+        ready = poll.poll(left // 1_000_000 + 1) if left > 0 else poll.poll(0)  # ms, rounded up
         for fd, _ in ready:
             j = fds[fd]
             try:
@@ -908,6 +965,26 @@ class _PortWait:
 _WAITS = {"fd": _FdWait, "modelled": _ModelledWait, "port": _PortWait}
 
 
+def _skip_empty_drains(buses: Sequence[FeetechBus]) -> None:
+    """The stale lines of fd ports, all looked at with one ``poll(0)``: a line with nothing on it needs
+    no drain (its drain would read nothing), so the usual tick (a SYNC_WRITE left each bus stale) costs
+    one syscall here instead of one read per bus. A line that has bytes, an error or a hang-up is
+    drained as before, before its next request."""
+    stale = [b for b in buses if b.stale and isinstance(b.line, FdLine)]
+    if not stale:
+        return
+    p = select.poll()
+    for b in stale:
+        p.register(b.line.fd, select.POLLIN)
+    try:
+        ready = {fd for fd, _ in p.poll(0)}
+    except OSError:
+        return   # the drains run as before and name the failure
+    for b in stale:
+        if b.line.fd not in ready:
+            b.stale = False
+
+
 def drive(buses: Sequence[FeetechBus], exchanges: Sequence[Exchange], meanwhile=None, *,
           return_bus_errors: bool = False) -> list:
     """Run ``exchanges[i]`` on ``buses[i]``, all at once, from this thread; their results, in order.
@@ -931,11 +1008,14 @@ def drive(buses: Sequence[FeetechBus], exchanges: Sequence[Exchange], meanwhile=
     kinds = {b.line.kind for b in buses}
     if len(kinds) > 1:
         raise ValueError(f"drive: ports of one kind at a time, not {sorted(kinds)}")
+    kind = kinds.pop() if kinds else None
+    if kind == "fd":
+        _skip_empty_drains(buses)
     results: list = [None] * n
     errors: list[BaseException] = []
     waiting: list[_Job] = []
     jobs = [_Job(i, bus, ex.steps(bus)) for i, (bus, ex) in enumerate(zip(buses, exchanges))]
-    waiter = _WAITS[kinds.pop()](jobs) if jobs else None
+    waiter = _WAITS[kind](jobs) if jobs else None
     t0 = waiter.now_ns() if waiter else 0
 
     def resume(job: _Job, data: bytes | None = None, error: BaseException | None = None) -> None:

@@ -90,6 +90,7 @@ class Robot:
         self._position = np.zeros(n)
         self._velocity = np.zeros(n)
         self._health_cursor: dict[str, int] = {}
+        self._health_split: dict[str, tuple[list, list]] = {}
         self.health = {name: JointHealth() for name in self.names}
         self._torque_enabled = np.zeros(n, dtype=bool)
         self._index_by_bus = {b: {j.id: self.index[j.name] for j in self.joints if j.bus == b} for b in config.buses}
@@ -409,11 +410,15 @@ class Robot:
         position and speed read: each tick one SCS servo's READ is widened to its health block (no extra
         exchange, only bytes), and every HEALTH_EVERY ticks the STS servos' SYNC_READ is widened to theirs
         (one block, position through current)."""
-        members = self._by_bus[bus_name]
         k = self._health_cursor.get(bus_name, 0)
         self._health_cursor[bus_name] = k + 1
-        solo = [m for m in members if not m[1].model.family.supports_sync_read]
-        synced = [m for m in members if m[1].model.family.supports_sync_read]
+        split = self._health_split.get(bus_name)
+        if split is None:   # the bus's members by family: fixed once the Robot is built
+            members = self._by_bus[bus_name]
+            split = self._health_split[bus_name] = (
+                [m for m in members if not m[1].model.family.supports_sync_read],
+                [m for m in members if m[1].model.family.supports_sync_read])
+        solo, synced = split
         extra: dict[int, tuple[str, ...]] = {}
         if solo:
             _, j = solo[k % len(solo)]
@@ -439,7 +444,10 @@ class Robot:
     def write_counts(self, counts: np.ndarray) -> int:
         """Goal counts for every joint (joint order): one SYNC_WRITE per bus, both through the driver (a
         write waits for nothing: the port takes the bytes). Returns bytes sent (0 for a failed port)."""
-        writes = [SyncWrite("goal_position", {j.id: int(counts[i]) for i, j in self._by_bus[b]}) for b in self.buses]
+        # Python ints as int() makes them (tolist of an integer array: one C call, not one per joint)
+        c = counts.tolist() if isinstance(counts, np.ndarray) and counts.dtype.kind in "iu" else \
+            [int(x) for x in counts]
+        writes = [SyncWrite("goal_position", {j.id: c[i] for i, j in self._by_bus[b]}) for b in self.buses]
         sent = drive(list(self.buses.values()), writes, return_bus_errors=True)
         return sum(0 if isinstance(n, BusError) else n for n in sent)
 
