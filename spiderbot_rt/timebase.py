@@ -118,8 +118,8 @@ class RealClock(Clock):
         self._count = 0
         self._longest: dict[tuple, int] = {}  # per call site: the longest branch of its last call, ns
 
-    def now_ns(self) -> int:
-        return time.monotonic_ns()
+    # the builtin itself: called ~16 times a tick, a Python frame around it costs more than the call
+    now_ns = staticmethod(time.monotonic_ns)
 
     def sleep_until_ns(self, t_ns: int) -> None:
         dt = t_ns - time.monotonic_ns()

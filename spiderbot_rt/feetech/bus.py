@@ -44,6 +44,9 @@ from .errors import BusError, ProtocolError, ServoTimeout
 from .tables import BAUD_CODES, BROADCAST_ID, EEPROM, FACTORY, Model, Register
 
 STATUS_OVERHEAD = 6  # FF FF ID LEN ERR .. CHK
+# Step and Frame are named tuples: made in C on the per-exchange path (no Python-level __new__)
+_new_tuple = tuple.__new__
+_Frame = protocol.Frame
 
 
 @dataclass
@@ -479,7 +482,7 @@ def _transfer(bus: FeetechBus, packet: bytes, expected: dict[int, int]):
     frame) are owed: they are read again, briefly, as long as the line keeps delivering."""
     answering = len(expected)
     want = STATUS_OVERHEAD * answering + sum(expected.values())
-    chunk = yield Step(packet, want, bus.exchange_timeout_s(len(packet), want, answering))
+    chunk = yield _new_tuple(Step, (packet, want, bus.exchange_timeout_s(len(packet), want, answering)))
     if len(chunk) == want and not chunk.startswith(packet[:want]):  # an echo shares the checksum rule
         frames = _split(chunk, expected)
         if frames is not None:
@@ -530,7 +533,7 @@ def _split(data: bytes, expected: dict[int, int]) -> dict[int, protocol.Frame] |
         if data[pos] != 0xFF or data[pos + 1] != 0xFF or data[pos + 2] != sid or data[pos + 3] != n + 2 \
                 or (~sum(data[pos + 2:end - 1])) & 0xFF != data[end - 1]:
             return None
-        frames[sid] = protocol.Frame(sid, data[pos + 4], data[pos + 5:end - 1], data[pos:end])
+        frames[sid] = _new_tuple(_Frame, (sid, data[pos + 4], data[pos + 5:end - 1], data[pos:end]))
         pos = end
     return frames
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 from .errors import ProtocolError
 from .tables import BROADCAST_ID
@@ -93,9 +94,10 @@ def status_packet(servo_id: int, error: int, data: bytes = b"") -> bytes:
     return build_packet(servo_id, error, data)
 
 
-@dataclass(frozen=True)
-class Frame:
-    """One framed packet: for a status packet ``code`` is the error byte, for an instruction the opcode."""
+class Frame(NamedTuple):
+    """One framed packet: for a status packet ``code`` is the error byte, for an instruction the opcode.
+    Immutable (a named tuple: the driver makes several a tick, at a quarter of a frozen dataclass's
+    price)."""
 
     servo_id: int
     code: int

@@ -353,10 +353,11 @@ class Robot:
         are driven together from this thread by ``feetech.bus.drive``, whatever their ports."""
         t0 = self.clock.now_ns()
         n = len(self.joints)
-        counts = self._last_counts.copy()
-        responded = np.zeros(n, dtype=bool)
-        error_bits = np.zeros(n, dtype=np.int64)
-        speeds = np.zeros(n)
+        # per joint in Python lists, made arrays once (a numpy item assignment per value costs more)
+        counts_l = self._last_counts.tolist()
+        responded_l = [False] * n
+        error_l = [0] * n
+        speeds_l = [0.0] * n
         self._bus_errors = {}
         names = list(self.buses)
         extras = [self._health_extra(name) for name in names]
@@ -372,14 +373,15 @@ class Robot:
                                     if j.id in extra and j.id in group.values]))
         self._tick += 1
         for bus_name, (group, health) in zip(self.buses, results):
+            values, bits = group.values, group.error_bits
             for i, j in self._by_bus[bus_name]:
-                vals = group.values.get(j.id)
+                vals = values.get(j.id)
                 if vals is None:
                     continue
-                responded[i] = True
-                counts[i] = vals["present_position"]
-                speeds[i] = vals["present_speed"]
-                error_bits[i] = group.error_bits.get(j.id, 0)
+                responded_l[i] = True
+                counts_l[i] = vals["present_position"]
+                speeds_l[i] = vals["present_speed"]
+                error_l[i] = bits.get(j.id, 0)
             for i, vals in health:
                 h = self.health[self.names[i]]
                 h.load = vals["present_load"] / 1000.0
@@ -390,13 +392,25 @@ class Robot:
                 h.torque_enable = int(vals["torque_enable"])
                 h.tick = self._tick
                 self._torque_enabled[i] = h.torque_enable != 0
-        if responded.any():
+        counts = np.array(counts_l, dtype=float)
+        responded = np.array(responded_l, dtype=bool)
+        error_bits = np.array(error_l, dtype=np.int64)
+        speeds = np.array(speeds_l, dtype=float)
+        if True in responded_l:
             # JointConfig.to_rad, every joint at once; present_speed is in counts/s (documented for STS;
             # assumed for the SC15, unverified)
-            self._position[responded] = (self._dir * (counts - self._zero) / self._cpr)[responded]
-            self._velocity[responded] = (self._dir * speeds / self._cpr)[responded]
-            for i in np.flatnonzero(responded).tolist():
-                self.health[self.names[i]].error_bits = int(error_bits[i])
+            position = self._dir * (counts - self._zero) / self._cpr
+            velocity = self._dir * speeds / self._cpr
+            if False in responded_l:
+                self._position[responded] = position[responded]
+                self._velocity[responded] = velocity[responded]
+            else:   # everyone answered (the usual tick): no mask
+                self._position[:] = position
+                self._velocity[:] = velocity
+            health, names = self.health, self.names
+            for i in range(n):
+                if responded_l[i]:
+                    health[names[i]].error_bits = int(error_l[i])
         self._last_counts = counts
         t1 = self.clock.now_ns()
         return RobotState(t1, self._position.copy(), self._velocity.copy(), counts, responded, error_bits,
