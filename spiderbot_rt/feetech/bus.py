@@ -483,6 +483,11 @@ def _transfer(bus: FeetechBus, packet: bytes, expected: dict[int, int]):
     answering = len(expected)
     want = STATUS_OVERHEAD * answering + sum(expected.values())
     chunk = yield _new_tuple(Step, (packet, want, bus.exchange_timeout_s(len(packet), want, answering)))
+    return (yield from _received(bus, packet, expected, want, chunk))
+
+
+def _received(bus: FeetechBus, packet: bytes, expected: dict[int, int], want: int, chunk: bytes):
+    """``_transfer`` from its first reply on: (frames by ID, corrupted IDs), topping up as it says."""
     if len(chunk) == want and not chunk.startswith(packet[:want]):  # an echo shares the checksum rule
         frames = _split(chunk, expected)
         if frames is not None:
@@ -539,10 +544,23 @@ def _split(data: bytes, expected: dict[int, int]) -> dict[int, protocol.Frame] |
 
 
 def _transaction(bus: FeetechBus, servo_id: int, packet: bytes, data_len: int):
-    """A single-servo request with bounded retries; raises ServoTimeout after the last one."""
+    """A single-servo request with bounded retries; raises ServoTimeout after the last one.
+
+    ``_transfer`` written out for one servo: the usual whole, good reply is taken here (one generator
+    frame less per exchange); anything else goes the general way (``_received``) from the same bytes."""
+    expected = {servo_id: data_len}
+    want = STATUS_OVERHEAD + data_len
+    corrupt: set[int] = set()
     for attempt in range(bus.retries + 1):
-        frames, corrupt = yield from _transfer(bus, packet, {servo_id: data_len})
-        frame = frames.get(servo_id)
+        chunk = yield _new_tuple(Step, (packet, want, bus.exchange_timeout_s(len(packet), want, 1)))
+        end = want - 1
+        if len(chunk) == want and chunk[0] == 0xFF and chunk[1] == 0xFF and chunk[2] == servo_id \
+                and chunk[3] == data_len + 2 and (~sum(chunk[2:end])) & 0xFF == chunk[end] \
+                and not chunk.startswith(packet[:want]):
+            frame = _new_tuple(_Frame, (servo_id, chunk[4], chunk[5:end], chunk))   # what _split makes
+        else:
+            frames, corrupt = yield from _received(bus, packet, expected, want, chunk)
+            frame = frames.get(servo_id)
         bus.account(servo_id, frame, servo_id in corrupt, attempt > 0)
         if frame is not None and len(frame.params) == data_len:
             return frame
