@@ -54,6 +54,31 @@ def robot(world, config, clock):
     r.close()
 
 
+# What a wall-clock test (marked ``realtime``) switches off when it is not about loop timing: on a loaded
+# 2-core machine (two CPU hogs, other jobs) a real-time loop misses deadlines of its own, and the stall
+# trigger (one gap > overrun_limit periods: 220 ms at 50 Hz) or the loop watchdog (12 periods: 240 ms)
+# would end the run before what the test provokes. null switches the overrun and stall triggers off; the
+# watchdog stays on at its widest bound (1 s of ticks at 50 Hz). The triggers themselves are pinned on the
+# simulated clock (tests/test_faults.py, test_safety.py, test_watchdog.py).
+LOAD_TOLERANT = {"safety": {"overrun_limit": None, "watchdog_periods": 50}}
+
+
+def load_tolerant_config(directory, overrides: dict | None = None, base: str = CONFIG) -> str:
+    """A copy of ``base`` (default config/spiderbot.yaml) in ``directory`` with LOAD_TOLERANT and
+    ``overrides`` ({section: {key: value}}) applied; returns its path. Relative paths in the copy resolve
+    against ``directory`` (none of the shipped config's exists beside it either)."""
+    import yaml
+    with open(base) as f:
+        doc = yaml.safe_load(f)
+    for changes in (LOAD_TOLERANT, overrides or {}):
+        for section, values in changes.items():
+            doc.setdefault(section, {}).update(values)
+    path = os.path.join(str(directory), "load-tolerant.yaml")
+    with open(path, "w") as f:
+        yaml.safe_dump(doc, f, sort_keys=False)
+    return path
+
+
 def wait_for_stderr(proc, text: str, timeout_s: float = 60.0) -> str:
     """Read a running process's stderr line by line until ``text`` appears (or it ends, or the timeout);
     returns what was read. The caller asserts on it."""

@@ -1,5 +1,6 @@
 """The daemon as a user starts it: `spiderbot-rt run --sim`, as a subprocess: a whole cycle on the
-simulated clock (`--clock sim`: the same loop, a machine's load cannot make it stall), SIGTERM in real time."""
+simulated clock (`--clock sim`: the same loop, a machine's load cannot make it stall), SIGTERM in real time
+(a signal arrives on the wall clock: marked ``realtime``, on a load-tolerant config)."""
 
 import os
 import signal
@@ -10,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import CONFIG, wait_for_stderr
+from conftest import CONFIG, load_tolerant_config, wait_for_stderr
 
 RUN = [sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", CONFIG]
 
@@ -27,16 +28,24 @@ def test_run_sim_duration_10_does_a_whole_cycle(tmp_path):
     assert any(f.endswith(".mcap") for f in os.listdir(tmp_path))
 
 
-@pytest.mark.timeout(60)  # stop handling: a regression fails here, it does not hang
+@pytest.mark.realtime
+@pytest.mark.timeout(90)  # stop handling: a regression fails here, it does not hang
 def test_sigterm_stands_then_shuts_down_in_bounded_time(tmp_path):
-    p = subprocess.Popen(RUN + ["--no-log", "--no-teleop"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    """SIGTERM while RUNNING: SHUTDOWN (stand, sit, torque off) and exit 0 within a bound. The stall
+    triggers are off (conftest.LOAD_TOLERANT): a loaded machine's missed deadlines would latch FAULT before
+    the signal, which is not what this is about (the stall trigger is pinned in tests/test_safety.py)."""
+    run = [c if c != CONFIG else load_tolerant_config(tmp_path) for c in RUN]
+    p = subprocess.Popen(run + ["--no-log", "--no-teleop"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
     try:
-        assert "STAND -> RUNNING" in wait_for_stderr(p, "STAND -> RUNNING")
+        seen = wait_for_stderr(p, "STAND -> RUNNING", 70)
+        assert "STAND -> RUNNING" in seen, seen[-2000:]
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=30)
-        assert time.monotonic() - t0 < 10  # shutdown_s is 2 s; bounded
+        # shutdown_s is 2 s; 10 s bounds it with a loaded machine's slack (the watchdog would end an
+        # unhonoured stop at shutdown_s + 0.5 s with exit 5, which the exit code below rules out)
+        assert time.monotonic() - t0 < 10
     finally:
         if p.poll() is None:
             p.kill()
