@@ -65,14 +65,21 @@ LOAD_TOLERANT = {"safety": {"overrun_limit": None, "watchdog_periods": 50}}
 
 def load_tolerant_config(directory, overrides: dict | None = None, base: str = CONFIG) -> str:
     """A copy of ``base`` (default config/spiderbot.yaml) in ``directory`` with LOAD_TOLERANT and
-    ``overrides`` ({section: {key: value}}) applied; returns its path. Relative paths in the copy resolve
+    ``overrides`` (nested dicts, e.g. {"buses": {"left": {"retries": 3}}}, merged key by key) applied;
+    returns its path. Relative paths in the copy resolve
     against ``directory`` (none of the shipped config's exists beside it either)."""
     import yaml
+
+    def merge(into: dict, changes: dict) -> None:
+        for k, v in changes.items():
+            if isinstance(v, dict) and isinstance(into.get(k), dict):
+                merge(into[k], v)
+            else:
+                into[k] = v
     with open(base) as f:
         doc = yaml.safe_load(f)
-    for changes in (LOAD_TOLERANT, overrides or {}):
-        for section, values in changes.items():
-            doc.setdefault(section, {}).update(values)
+    merge(doc, LOAD_TOLERANT)
+    merge(doc, overrides or {})
     path = os.path.join(str(directory), "load-tolerant.yaml")
     with open(path, "w") as f:
         yaml.safe_dump(doc, f, sort_keys=False)

@@ -1,5 +1,6 @@
 """``bench daemon`` runs end to end (sim-bus ptys, the real CLI, the SDK baseline) and reports every
-figure. No timing is asserted: the benchmark reports, the test checks that it can."""
+figure. No timing is asserted: the benchmark reports, the test checks that it can. On the wall clock (the
+emulators on ptys in processes of their own): marked ``realtime``."""
 
 import json
 import math
@@ -7,15 +8,27 @@ import os
 import subprocess
 import sys
 
-from conftest import CONFIG, REPO
+import pytest
+
+from conftest import REPO, load_tolerant_config
+
+pytestmark = pytest.mark.realtime
+# A loaded 2-core machine (two CPU hogs and the rest) starves the sim-bus emulators past the shipped
+# 3 ms reply allowance: configure's pings found no servo, in both of the bench's start attempts. The
+# allowance is what a bus adds to each exchange's wire time before it calls a reply missing; 25 ms
+# tolerates the starvation and costs nothing when replies come (the bench's figures are CPU, not
+# lateness). The bench itself turns the overrun trigger off and the watchdog to 1 s.
+TOLERANT_BUSES = {"buses": {"left": {"reply_allowance_ms": 25.0}, "right": {"reply_allowance_ms": 25.0}}}
 
 FIELDS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_cs_per_s", "involuntary_cs_per_s",
           "peak_rss_mb", "threads", "thread_cpu_pct")
 
 
-def test_bench_daemon_reports_every_field():
+@pytest.mark.timeout(200)   # the subprocess's own 180 s first: 84 s measured under two CPU hogs
+def test_bench_daemon_reports_every_field(tmp_path):
     env = dict(os.environ, PYTHONPATH=REPO)
-    p = subprocess.run([sys.executable, "-m", "spiderbot_rt.cli", "bench", "daemon", "--config", CONFIG,
+    config = load_tolerant_config(tmp_path, TOLERANT_BUSES)
+    p = subprocess.run([sys.executable, "-m", "spiderbot_rt.cli", "bench", "daemon", "--config", config,
                         "--seconds", "2", "--json"], capture_output=True, text=True, timeout=180, env=env)
     assert p.returncode == 0, p.stderr[-2000:]
     r = json.loads(p.stdout)
