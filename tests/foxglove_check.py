@@ -143,7 +143,9 @@ class WsClient:
             for cid in msg["channelIds"]:
                 self.channels.pop(cid, None)
 
-    async def wait_for_channels(self, topics, timeout: float = 10.0) -> None:
+    # a deadline against a hang, not a latency figure: under load (two CPU hogs on 2 cores) the live
+    # process can take over 10 s to start and advertise; `bench live` measures what the view costs
+    async def wait_for_channels(self, topics, timeout: float = 60.0) -> None:
         import asyncio
         async def until():
             while not set(topics) <= {c["topic"] for c in self.channels.values()}:
@@ -160,6 +162,17 @@ class WsClient:
                 self.subscriptions[sid] = cid
                 subs.append({"id": sid, "channelId": cid})
         await self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    async def messages_until(self, done, timeout: float):
+        """(channel, log_time_ns, payload bytes) until ``done(messages so far)`` or ``timeout`` s: waits
+        for what the test needs instead of a fixed time that a loaded machine may not meet."""
+        import asyncio
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout
+        out = []
+        while not done(out) and (left := end - loop.time()) > 0:
+            out += await self.messages(min(left, 0.2))
+        return out
 
     async def messages(self, seconds: float):
         """(channel, log_time_ns, payload bytes) for ``seconds``."""

@@ -10,6 +10,8 @@ from spiderbot_rt.sim.pty_server import PtyBus
 from spiderbot_rt.sim.world import SimWorld
 from spiderbot_rt.timebase import RealClock
 
+pytestmark = pytest.mark.realtime   # a pty served by a thread, on the real clock
+
 
 @pytest.fixture
 def left(config):

@@ -13,6 +13,8 @@ from spiderbot_rt.sim.pty_server import PtyBus
 from spiderbot_rt.sim.world import SimWorld
 from spiderbot_rt.timebase import RealClock
 
+pytestmark = pytest.mark.realtime   # ptys served by threads, on the real clock
+
 
 @pytest.fixture
 def two(config):

@@ -146,6 +146,7 @@ def _dropped(view, reason, robot="a", timeout=3.0):
                                    for _, a in list(v.acks)), timeout)
 
 
+@pytest.mark.realtime
 def test_fleet_commands_get_exactly_the_teleop_checks(gated):
     server, clock, cmd, op, view, link = gated
     cmd.send(["a"], vx=0.2)
@@ -180,6 +181,7 @@ def test_fleet_commands_get_exactly_the_teleop_checks(gated):
     assert not c.fresh and c.vx == 0.0 and c.mode == "stand"
 
 
+@pytest.mark.realtime
 def test_fleet_estop_latches_until_a_reset_on_either_key(gated):
     server, clock, cmd, op, view, _ = gated
     cmd.send(None, estop=True)                            # spiderbot/fleet/cmd
@@ -222,6 +224,7 @@ def _acks(view, robot, n, timeout=3.0):
     return mine(view)
 
 
+@pytest.mark.realtime
 def test_a_fleet_command_for_r1_replayed_to_r2_is_refused_with_the_reason(pair):
     robots, clock, cmd, op, view = pair
     (s1, _), (s2, _) = robots["r1"], robots["r2"]
@@ -252,6 +255,7 @@ def _record(tick, state="RUNNING", transitions=(), faults=()):
                       Command(0.1, 0, 0, source="udp:op", sequence=3), None, None, None, None, {}, 0, 0)
 
 
+@pytest.mark.realtime
 def test_status_ticks_and_events_come_from_the_records(sessions):
     clock = ManualClock()
     link = FleetLink(sessions(), "b", status_hz=20, tick_hz=20, clock_ns=clock).start()
@@ -293,6 +297,7 @@ def test_status_ticks_and_events_come_from_the_records(sessions):
     view.close()
 
 
+@pytest.mark.realtime
 def test_on_tick_only_stores_a_reference(sessions):
     link = FleetLink(sessions(), "c")  # not started: nothing publishes
     rec = _record(1)
@@ -304,6 +309,7 @@ def test_on_tick_only_stores_a_reference(sessions):
     link.close()
 
 
+@pytest.mark.realtime
 def test_without_a_teleop_key_the_link_accepts_no_commands(router, sessions, config, caplog):
     cfg = dataclasses.replace(config, fleet=dataclasses.replace(config.fleet, enabled=True, name="d",
                                                                 mode="client", connect=(router,)))
@@ -321,6 +327,7 @@ def test_without_a_teleop_key_the_link_accepts_no_commands(router, sessions, con
         link.close()
 
 
+@pytest.mark.realtime
 def test_cli_errors_are_one_line(router):
     r = CliRunner().invoke(main, ["fleet", "send", "--robots", "a", "--all"])
     assert r.exit_code == 2 and "--robots a,b or --all" in r.output
@@ -330,6 +337,7 @@ def test_cli_errors_are_one_line(router):
     assert r.exit_code == 2 and r.output.startswith("error: zenoh")
 
 
+@pytest.mark.realtime
 def test_fleet_record_writes_every_robot_into_one_mcap(router, sessions, tmp_path):
     from mcap.reader import make_reader
     links = [FleetLink(sessions(), n, status_hz=20).start() for n in ("e", "f")]
@@ -346,6 +354,7 @@ def test_fleet_record_writes_every_robot_into_one_mcap(router, sessions, tmp_pat
     assert os.path.dirname(path) == str(tmp_path)
 
 
+@pytest.mark.realtime
 def test_fleet_estop_cli_reports_each_robot_confirmation(gated, router, tmp_path):
     """`fleet estop` with a stand-in for the loop: when the validated command latches, the next record
     carries the ESTOP transition (the 8-robot test does this with real daemons)."""
@@ -374,6 +383,7 @@ def test_fleet_estop_cli_reports_each_robot_confirmation(gated, router, tmp_path
 
 
 
+@pytest.mark.realtime
 def test_fleet_estop_without_a_key_says_why_it_is_not_confirmed(gated, router):
     server, clock, cmd, op, view, link = gated
     r = CliRunner().invoke(main, ["fleet", "--connect", router, "estop", "--robots", "a", "--wait", "0.5"])

@@ -55,6 +55,7 @@ def _wait(pred, timeout):
     return True
 
 
+@pytest.mark.realtime
 def test_a_robots_own_estop_lands_under_a_junk_flood_on_the_fleet_key(config, tmp_path):
     """1,000 junk datagrams a second on spiderbot/fleet/cmd, half of them shaped like signed commands of
     a real key (so they reach the gate and cost it a signature check), while the operator e-stops robot
@@ -124,6 +125,7 @@ def _shipped(name: str, certs: str) -> str:
         return f.read().replace("/etc/spiderbot/zenoh/", certs + "/")
 
 
+@pytest.mark.realtime
 def test_the_shipped_acl_keeps_an_unauthorised_publishers_samples_from_any_robot(config, tmp_path):
     """TLS + access control as shipped: the router takes commands only from the operator's certificate.
     An intruder with a certificate from the same CA (say a dashboard's) and even a stolen operator

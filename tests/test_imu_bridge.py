@@ -176,6 +176,7 @@ def test_absent_router_is_a_clear_error(tmp_path):
     assert e.value.errno in (errno.ENOENT, errno.ECONNREFUSED)
 
 
+@pytest.mark.realtime
 def test_real_socket_reconnects_after_the_router_closes(tmp_path):
     """A minimal router on a real unix socket: it answers $/register, pushes batches, and the first
     connection is closed under the client (EPIPE/ECONNRESET), as a router restart does."""
@@ -256,6 +257,7 @@ def test_transport_survives_the_real_units_three_second_restart(client, router, 
     assert client.read_byte_data(0x68, R.WHO_AM_I) == 0x68
 
 
+@pytest.mark.realtime
 def test_the_simulated_router_on_a_real_unix_socket_streams_to_the_driver(config, tmp_path):
     """``sim-bus --imu-socket``: the bridge transport as the daemon uses it on the board (a real stream
     socket, real time), the sensor and sketch in the server's thread; a router restart is survived."""

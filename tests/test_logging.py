@@ -89,6 +89,7 @@ while True:
 """
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("writer, kill", [("thread", "daemon"), ("process", "all"), ("process", "daemon")])
 def test_sigkilled_run_is_recovered_losing_at_most_a_second(tmp_path, writer, kill):
     """SIGKILL of everything (the thread writer's process; the daemon and its writer process together, as

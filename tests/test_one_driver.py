@@ -91,6 +91,7 @@ def _servos(config, bus):
     return {j.id: j.model for j in config.joints_on(bus)}
 
 
+@pytest.mark.realtime
 def test_the_same_exchanges_put_the_same_bytes_on_the_wire_and_give_the_same_results_on_sim_and_pty_ports(config):
     # sim:// on the simulated clock: the driver waits on the clock for each modelled reply
     clock = SimClock()

@@ -522,6 +522,7 @@ def test_the_config_and_run_physics_choose_the_world(config, unforced_world):
     assert isinstance(SimWorld(config, SimClock(), register=False), PhysicsWorld)
 
 
+@pytest.mark.realtime   # the live process and its WebSocket client run on the wall clock
 def test_live_view_of_a_physics_run_serves_the_ground_truth():
     """``run --sim --physics --live``'s wiring: an independent ws-protocol client (tests/foxglove_check.py)
     gets /sim/ground_truth (simulation-only), world -> base_truth on /tf and the contact markers."""
@@ -551,7 +552,9 @@ def test_live_view_of_a_physics_run_serves_the_ground_truth():
             while not ticking.done():
                 got += await c.messages(0.2)
             await ticking
-            return got + await c.messages(0.3)
+            # the live process may lag the loop (a loaded machine): wait for each topic, not a fixed time
+            return got + await c.messages_until(
+                lambda more: set(topics) <= {ch["topic"] for ch, _, _ in got + more}, 30.0)
 
     try:
         rt.loop.start()

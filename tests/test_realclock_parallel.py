@@ -8,6 +8,8 @@ import pytest
 
 from spiderbot_rt.timebase import RealClock
 
+pytestmark = pytest.mark.realtime   # RealClock's threads
+
 
 def test_branches_overlap_and_keep_order():
     clock = RealClock()

@@ -56,6 +56,7 @@ def test_unplugged_bus_scenario_names_the_bus(tmp_path):
     assert "bus right: port failed" in r.stdout
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(60)  # stop handling: a regression fails here, it does not hang
 def test_sigterm_during_imu_calibration_never_stands_up():
     p = subprocess.Popen(RUN + ["--no-log"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -29,11 +29,13 @@ def _port(path):
     return ph
 
 
+@pytest.mark.realtime
 def test_sim_bus_prints_one_pty_per_bus(ptys):
     assert set(ptys) == {"left", "right"}
     assert all(os.path.exists(p) for p in ptys.values())
 
 
+@pytest.mark.realtime
 def test_sts_ping_read_write_sync_read_sync_write(ptys):
     ph = _port(ptys["left"])
     try:
@@ -67,6 +69,7 @@ def test_sts_ping_read_write_sync_read_sync_write(ptys):
         ph.closePort()
 
 
+@pytest.mark.realtime
 def test_scs_ping_read_write(ptys):
     ph = _port(ptys["right"])
     try:

@@ -112,6 +112,7 @@ def session(robot="spiderbot"):
 
 
 # -- accepting, answering ----------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_first_reply_carries_every_field_then_the_records_values(clock, link):
     srv, c = link(), client()
     send(srv, c, b'{"v": 2, "seq": 1, "vx": 1.9, "wz": -0.2}')
@@ -129,6 +130,7 @@ def test_first_reply_carries_every_field_then_the_records_values(clock, link):
         ("spiderbot", "RUNNING", 42, 7.86, 50.0, ["x"])
 
 
+@pytest.mark.realtime
 def test_timeout_zeroes_the_command(clock, link):
     srv, c = link(), client()
     send(srv, c, b'{"v": 2, "seq": 1, "vx": 0.3}')
@@ -139,6 +141,7 @@ def test_timeout_zeroes_the_command(clock, link):
     assert not cmd.fresh and cmd.vx == 0 and cmd.mode == "stand"
 
 
+@pytest.mark.realtime
 def test_old_and_duplicate_sequence_rejected_per_sender(clock, link):
     srv, c = link(), client()
     send(srv, c, b'{"v": 2, "seq": 5, "vx": 0.1}')
@@ -150,12 +153,14 @@ def test_old_and_duplicate_sequence_rejected_per_sender(clock, link):
     assert srv.latest(clock.now_ns()).vx == 0.2
 
 
+@pytest.mark.realtime
 def test_version_is_required(link):
     srv, c = link(), client()
     send(srv, c, b'{"seq": 1, "vx": 0.1}', expect=False)
     assert srv.gate_stats["rejects"] == {"bad_version": 1}
 
 
+@pytest.mark.realtime
 def test_hmac_required_when_key_set(clock, key_file, link):
     srv, c = link(key_file), client()
     send(srv, c, b'{"v": 2, "id": "op", "seq": %d, "vx": 0.3}' % now_us(), expect=False)
@@ -168,6 +173,7 @@ def test_hmac_required_when_key_set(clock, key_file, link):
 
 
 # -- replay -----------------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_a_signed_datagram_replayed_from_another_port_is_refused(clock, key_file, link):
     srv, operator, attacker = link(key_file), client(), client()
     walk = signed(now_us(), vx=0.3)
@@ -178,6 +184,7 @@ def test_a_signed_datagram_replayed_from_another_port_is_refused(clock, key_file
     assert nack["type"] == "nack" and nack["reason"] == "duplicate_seq" and nack["id"] == "op"
 
 
+@pytest.mark.realtime
 def test_a_captured_reset_replayed_from_another_port_cannot_clear_an_estop(clock, key_file, link):
     srv, operator, attacker = link(key_file), client(), client()
     reset = signed(now_us(), reset=True)
@@ -191,6 +198,7 @@ def test_a_captured_reset_replayed_from_another_port_cannot_clear_an_estop(clock
         assert srv.latest(clock.now_ns()).estop
 
 
+@pytest.mark.realtime
 def test_old_datagrams_are_refused_after_a_restart(clock, key_file, link, tmp_path):
     state = str(tmp_path / "restart-state")
     srv, c = link(key_file, state_dir=state), client()
@@ -211,6 +219,7 @@ def test_old_datagrams_are_refused_after_a_restart(clock, key_file, link, tmp_pa
 
 
 # -- rate limits after authentication -------------------------------------------------------------------
+@pytest.mark.realtime
 def test_a_datagram_signed_for_r1_replayed_to_r2_is_refused_and_nacked(clock, key_file, link, tmp_path):
     r1 = link(key_file, state_dir=str(tmp_path / "r1"), robot="r1")
     r2 = link(key_file, state_dir=str(tmp_path / "r2"), robot="r2")  # same key, has never seen "op"
@@ -228,6 +237,7 @@ def test_a_datagram_signed_for_r1_replayed_to_r2_is_refused_and_nacked(clock, ke
     assert r2.latest(clock.now_ns()).vx == pytest.approx(0.1)
 
 
+@pytest.mark.realtime
 def test_a_keyed_robot_needs_a_target_and_takes_the_fleet_one_only_in_a_fleet(clock, key_file, link, tmp_path):
     lone = link(key_file, state_dir=str(tmp_path / "lone"), robot="r1")
     member = link(key_file, state_dir=str(tmp_path / "member"), robot="r1", fleet=True)
@@ -246,6 +256,7 @@ def test_a_keyed_robot_needs_a_target_and_takes_the_fleet_one_only_in_a_fleet(cl
     assert nack_of(c, KEY)["reason"] == "no_to"
 
 
+@pytest.mark.realtime
 def test_without_a_key_the_target_is_optional_but_still_checked(clock, link):
     srv, c = link(robot="r1"), client()
     send(srv, c, b'{"v": 2, "seq": 1, "vx": 0.2}')
@@ -255,6 +266,7 @@ def test_without_a_key_the_target_is_optional_but_still_checked(clock, link):
     assert srv.gate_stats["rejects"] == {"wrong_robot": 1, "not_in_fleet": 1}
 
 
+@pytest.mark.realtime
 def test_junk_from_the_operators_host_cannot_starve_the_operator(clock, key_file, link):
     srv, operator = link(key_file, max_rate_hz=50.0), client()
     junk = [client() for _ in range(4)]  # same host, other ports; one of them could be the operator's
@@ -314,6 +326,7 @@ HOSTILE = [b"", b"{", b"[]", b"null", b'{"v": 2, "seq": -1}', b'{"v": 2, "seq": 
            "{\"v\": 2, \"seq\": 10, \"id\": \"caf\u00e9\"}".encode()]
 
 
+@pytest.mark.realtime
 def test_hostile_datagrams_are_counted_rejects_never_exceptions(link, key_file, caplog):
     for p in HOSTILE:
         with pytest.raises(Reject):
@@ -337,6 +350,7 @@ def test_hostile_datagrams_are_counted_rejects_never_exceptions(link, key_file, 
 
 
 # -- edge events -------------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_reset_then_a_command_in_one_tick_still_resets_the_loop(config, clock, world, link):
     from spiderbot_rt import runtime
     from spiderbot_rt.control.safety import State
@@ -369,6 +383,7 @@ def test_reset_then_a_command_in_one_tick_still_resets_the_loop(config, clock, w
         rt.close()
 
 
+@pytest.mark.realtime
 def test_estop_wins_over_a_reset_queued_before_it_and_a_later_reset_comes_after_it(clock, link):
     srv, c = link(), client()
     send(srv, c, b'{"v": 2, "seq": 1, "reset": true}')
@@ -390,6 +405,7 @@ def test_estop_wins_over_a_reset_queued_before_it_and_a_later_reset_comes_after_
     assert not after.estop and not after.reset
 
 
+@pytest.mark.realtime
 def test_estop_and_reset_are_logged_with_a_sanitised_identity(clock, link, caplog):
     caplog.set_level(logging.INFO, "spiderbot.teleop")
     srv, c = link(), client()
@@ -409,6 +425,7 @@ def test_short_key_is_one_clear_error(tmp_path):
         load_key(str(p))
 
 
+@pytest.mark.realtime
 def test_key_is_the_files_raw_bytes_whitespace_included(clock, tmp_path, link):
     p = tmp_path / "k"
     p.write_bytes(KEY + b"\n")
@@ -459,6 +476,7 @@ def test_default_bind_is_loopback_without_key_and_all_interfaces_with_one(key_fi
 
 
 # -- the loop ---------------------------------------------------------------------------------------
+@pytest.mark.realtime
 def test_command_reaches_the_observation(config, clock, world, link):
     from spiderbot_rt import runtime
     from spiderbot_rt.control.safety import State
@@ -485,6 +503,7 @@ def test_command_reaches_the_observation(config, clock, world, link):
         rt.close()
 
 
+@pytest.mark.realtime
 def test_rejects_reach_the_status_the_summary_and_the_log(clock, link, caplog):
     from spiderbot_rt.daemon import format_summary
     caplog.set_level(logging.INFO, "spiderbot.teleop")
@@ -498,6 +517,7 @@ def test_rejects_reach_the_status_the_summary_and_the_log(clock, link, caplog):
     assert any("malformed 1" in r.getMessage() for r in caplog.records)
 
 
+@pytest.mark.realtime
 def test_fallback_until_the_first_teleop_command(clock, link):
     srv = TeleopServer(TeleopConfig(port=0), 0.5, fallback=FixedCommand(Command(vx=0.1, source="cli")),
                        clock_ns=clock.now_ns)
@@ -516,6 +536,7 @@ def test_gamepad_mapping_deadzone_and_deadman():
     assert command_from_axes(0.0, -1.0, 0.5, deadman=False) == (0.0, 0.0, 0.0)
 
 
+@pytest.mark.realtime
 def test_a_storm_that_overflows_the_shared_queue_leaves_the_operators_lane(clock, key_file, link):
     """The gate is paused (SIGSTOP) while 2,048 loopback addresses fill the shared socket's queue far
     beyond its size; the operator's commands, sent into the same storm, all arrive once it resumes."""
@@ -558,6 +579,7 @@ def test_teleop_config_keys_are_validated():
         load_config(CONFIG, text.replace('key_file: ""', 'key_file: ""\n  clock_window_s: -1'))
 
 
+@pytest.mark.realtime
 def test_a_dead_gate_is_logged_and_the_command_goes_stale(clock, caplog):
     import signal
     caplog.set_level(logging.INFO, "spiderbot.teleop")

@@ -113,6 +113,7 @@ def config_with_port(tmp_path, port):
     return str(p)
 
 
+@pytest.mark.realtime
 def test_w_then_x_typed_together_sends_an_estop_within_one_period(robot, tmp_path):
     # the port comes from the config (teleop.port), not from --port
     term = Terminal(["teleop", "--config", config_with_port(tmp_path, robot.port), "--rate", str(RATE_HZ)])
@@ -146,6 +147,7 @@ def test_w_then_x_typed_together_sends_an_estop_within_one_period(robot, tmp_pat
         term.close()
 
 
+@pytest.mark.realtime
 def test_refuses_a_daemon_of_another_robot(tmp_path):
     other = FakeRobot(robot="bench-rig")
     term = Terminal(["teleop", "--config", config_with_port(tmp_path, other.port)])
@@ -168,6 +170,7 @@ def test_keyboard_state_estop_first_and_reset_from_standstill():
     assert ks.keys("r") and ks.reset and not ks.estop and ks.v["vx"] == 0.0 and ks.mode == "stand"
 
 
+@pytest.mark.realtime
 def test_teleop_send_cli_gets_the_status_reply(clock):
     from click.testing import CliRunner
     from spiderbot_rt.cli import main
@@ -186,6 +189,7 @@ def test_teleop_send_cli_gets_the_status_reply(clock):
         srv.stop()
 
 
+@pytest.mark.realtime
 def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_path):
     """``run --sim`` as a user starts it, a key in its config: junk and a forged datagram are rejected
     and counted in the run summary; the operator's signed e-stop latches the robot."""
@@ -240,6 +244,7 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
     assert "Traceback" not in err
 
 
+@pytest.mark.realtime
 def test_x_and_r_in_one_read_send_the_estop_first_and_ignore_the_reset(robot, tmp_path):
     """Over SSH or tmux keys often arrive together: `xr` in one read. The e-stop goes out at once as
     datagrams of its own, before anything else of the burst; the reset in it is ignored, with a message."""
@@ -264,6 +269,7 @@ def test_x_and_r_in_one_read_send_the_estop_first_and_ignore_the_reset(robot, tm
         term.close()
 
 
+@pytest.mark.realtime
 def test_hold_to_drive_falls_back_to_zero_without_keys(robot, tmp_path):
     term = Terminal(["teleop", "--config", config_with_port(tmp_path, robot.port), "--rate", str(RATE_HZ),
                      "--hold", "0.3"])

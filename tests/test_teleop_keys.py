@@ -85,6 +85,7 @@ def cmd(signer, seq=None, sender="laptop", to="spiderbot", **fields):
     return seq, encode(TeleopCommand(seq, sender=sender, to=to, **fields), signer)
 
 
+@pytest.mark.realtime
 def test_a_reset_is_taken_only_from_the_operator_who_latched_or_a_supervisor(clock, keys, server, caplog):
     caplog.set_level(logging.INFO, "spiderbot.teleop")
     table, k = keys
@@ -124,6 +125,7 @@ def test_a_reset_is_taken_only_from_the_operator_who_latched_or_a_supervisor(clo
     assert any("reset from alice/fleet-cli (role operator" in m for m in msgs)
 
 
+@pytest.mark.realtime
 def test_reset_by_operator_lets_any_operator_clear_it(clock, keys, server):
     table, k = keys
     srv, c = server(keys_file=table, reset_by="operator"), udp()
@@ -134,6 +136,7 @@ def test_reset_by_operator_lets_any_operator_clear_it(clock, keys, server):
     assert answer(srv, c, d, seq)["type"] == "status" and srv.latest(clock.now_ns()).reset
 
 
+@pytest.mark.realtime
 def test_the_taken_estop_is_acknowledged_when_the_loop_takes_it(clock, keys, server):
     table, k = keys
     srv, c = server(keys_file=table), udp()
@@ -147,6 +150,7 @@ def test_the_taken_estop_is_acknowledged_when_the_loop_takes_it(clock, keys, ser
     assert second["ack"] == seq and second["last_estop"] == seq
 
 
+@pytest.mark.realtime
 def test_an_estop_is_never_refused_for_its_sequence_or_the_rate(clock, keys, server):
     table, k = keys
     srv, c = server(keys_file=table, max_rate_hz=5.0), udp()
@@ -168,6 +172,7 @@ def test_an_estop_is_never_refused_for_its_sequence_or_the_rate(clock, keys, ser
     assert answer(srv, c, late, seq)["type"] == "status"
 
 
+@pytest.mark.realtime
 def test_an_unkeyed_robot_takes_drive_and_reset_only_from_its_console(clock, server):
     """Without a key: an e-stop from anyone on loopback; a reset (or a drive command) only from the
     daemon's own user or root. The other user here is a real process running as nobody."""
@@ -238,6 +243,7 @@ def test_one_skewed_identity_evicted_does_not_block_new_identities(monkeypatch):
     assert not g.rejects
 
 
+@pytest.mark.realtime
 def test_the_clock_window_nack_says_which_clock_looks_wrong(clock, keys, server):
     table, k = keys
     srv, c = server(keys_file=table, clock_window_s=5.0), udp()
@@ -248,6 +254,7 @@ def test_the_clock_window_nack_says_which_clock_looks_wrong(clock, keys, server)
     assert r["robot_clock_synced"] == synced and r["clock"] == ("robot" if synced is False else "sender")
 
 
+@pytest.mark.realtime
 def test_nacks_stay_within_ten_in_any_second(keys, server):
     table, k = keys
     srv, c = server(keys_file=table), udp()

@@ -79,6 +79,7 @@ def test_the_timeout_is_watchdog_periods_of_the_control_period(config):
     assert LoopWatchdog(_dog()[1], timeout_s=0.24, shutdown_s=2.0).stop_grace_s == 0.5
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(20)
 def test_a_fenced_bus_never_sends_again(robot, world):
     """After the fence the loop's own bus objects block: a thread that wakes up cannot put anything on
@@ -108,6 +109,7 @@ def _real_clock_runtime(config, tmp_path):
     return rt, world
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(60)
 def test_a_hung_loop_thread_gets_torque_off_from_the_watchdog(config, tmp_path):
     rt, world = _real_clock_runtime(config, tmp_path)
@@ -139,6 +141,7 @@ def test_a_hung_loop_thread_gets_torque_off_from_the_watchdog(config, tmp_path):
         world.close()
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(60)
 def test_a_stop_the_loop_never_takes_is_enforced_by_the_watchdog(config, tmp_path):
     """Ticks go on but the stop never reaches the loop (a broken handler): after shutdown_s + grace the
@@ -168,6 +171,7 @@ def test_a_stop_the_loop_never_takes_is_enforced_by_the_watchdog(config, tmp_pat
         world.close()
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(90)
 def test_the_daemon_blocked_in_a_driver_call_ignores_no_stop_and_exits_5(tmp_path):
     """`--inject 'running+0.3s loop hang'`: SIGTERMs cannot reach the blocked loop; the watchdog ends the

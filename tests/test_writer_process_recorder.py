@@ -9,6 +9,8 @@ import logging
 import os
 import resource
 
+import pytest
+
 from mcap.reader import make_reader
 
 from spiderbot_rt import runtime
@@ -156,6 +158,7 @@ def test_tickpack_round_trips_records_exactly(monkeypatch):
     assert math.isnan(tickpack.unpack(tickpack.pack((1, records[1]))[0])[1].battery_v)
 
 
+@pytest.mark.realtime
 def test_the_child_places_itself_on_the_cpus_it_is_given(tmp_path):
     from spiderbot_rt.logs.writer_process import WriterProcess
     cpu = max(os.sched_getaffinity(0))
