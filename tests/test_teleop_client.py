@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from conftest import CONFIG
+from conftest import CONFIG, load_tolerant_config
 from spiderbot_rt.teleop.client import KeyboardState
 from spiderbot_rt.teleop.wire import encode_reply, parse
 
@@ -202,9 +202,10 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
-    cfg = tmp_path / "robot.yaml"
-    cfg.write_text(open(CONFIG).read().replace("port: 8830", f"port: {port}\n  bind: 127.0.0.1").replace(
-        'bind: ""', "").replace('key_file: ""', f"key_file: {k}\n  state_dir: {tmp_path / 'state'}"))
+    # in real time (UDP from this process): the stall triggers off (conftest.LOAD_TOLERANT), so a loaded
+    # machine's missed deadlines cannot latch FAULT before the e-stop this is about
+    cfg = load_tolerant_config(tmp_path, {"teleop": {"port": port, "bind": "127.0.0.1", "key_file": str(k),
+                                                     "state_dir": str(tmp_path / "state")}})
     p = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", str(cfg),
                           "--duration", "6", "--no-log", "--quiet"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True,
