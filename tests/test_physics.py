@@ -543,11 +543,24 @@ def test_live_view_of_a_physics_run_serves_the_ground_truth():
                        observers=[live])
     topics = ["/sim/ground_truth", "/sim/contacts", "/tf"]
 
+    def watched_then_run_for(seconds):
+        """The loop learns of the subscription from the live process's status, read every 25 ticks;
+        until then it sends only transitions (no extras: no ground truth). On the simulated clock the
+        loop outruns a loaded machine's live process, so tick on slowly until the loop knows it is
+        watched (an event, within a wall-clock deadline), then the measured ``seconds``."""
+        import time
+        deadline = time.monotonic() + 60
+        while not live.subscribed and time.monotonic() < deadline:
+            rt.loop.run_for(0.1)
+            time.sleep(0.05)
+        assert live.subscribed, "the loop never learnt of the subscription"
+        rt.loop.run_for(seconds)
+
     async def session():
         async with WsClient(f"ws://127.0.0.1:{live.port}") as c:
             await c.wait_for_channels(topics)
             await c.subscribe(topics)
-            ticking = asyncio.get_running_loop().run_in_executor(None, rt.loop.run_for, 2.0)
+            ticking = asyncio.get_running_loop().run_in_executor(None, watched_then_run_for, 2.0)
             got = []
             while not ticking.done():
                 got += await c.messages(0.2)
