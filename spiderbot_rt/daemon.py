@@ -4,6 +4,8 @@ run it, and always leave the servos without torque."""
 from __future__ import annotations
 
 import logging
+import os
+from dataclasses import dataclass
 import sys
 
 from . import runtime
@@ -19,11 +21,30 @@ def robot_name(config, in_fleet: bool) -> str:
     return config.fleet.name if in_fleet else getattr(config, "robot", "spiderbot")
 
 
-def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, record=True,
-        fixed=(0.0, 0.0, 0.0), teleop=True, status=None, clock=None, notifier=None, inject=None,
-        latch_file=None, fleet=True, live=None, watchdog=True) -> dict:
-    """Run the daemon. ``status`` is a TickObserver for the terminal's status line; ``inject`` a fault
-    scenario for the simulator (``sim.scenario``). The summary's ``ended`` says how the run ended
+@dataclass(frozen=True)
+class RunOptions:
+    """How one daemon run goes, besides the robot description: what ``spiderbot-rt run`` sets from its
+    options (the service uses the defaults)."""
+
+    sim: bool = False                  # the simulated counterpart of the config's robot
+    policy_path: str | None = None     # over policy.file
+    duration: float | None = None      # seconds, then a graceful shutdown; None: until a stop request
+    log_dir: str | None = None         # over logging.dir
+    record: bool = True                # an MCAP log (logging.enabled too)
+    fixed: tuple[float, float, float] = (0.0, 0.0, 0.0)   # forward, left, turn when no teleop command
+    teleop: bool = True                # the UDP teleop server (teleop.enabled too)
+    fleet: bool = True                 # the Zenoh fleet link (fleet.enabled too)
+    status: object = None              # a TickObserver for the terminal's status line
+    clock: object = None               # None: the real clock; a SimClock: run --clock sim
+    notifier: object = None            # None: sd_notify (a no-op outside systemd)
+    inject: object = None              # a parsed fault scenario for the simulator (sim.scenario)
+    latch_file: str | None = None      # where the state store lives (default: the state directory)
+    live: tuple[str, int] | None = None   # (host, port) of the Foxglove live view
+    watchdog: bool = True              # the loop-independent watchdog (real clock only)
+
+
+def run(config, options: RunOptions = RunOptions()) -> dict:
+    """Run the daemon. The summary's ``ended`` says how the run ended
     (clean, fault, estop), ``torque_off_verified`` whether the final torque off read back off on every
     servo; ``control.loop.exit_code`` maps them to the process exit code.
 
@@ -38,12 +59,16 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
     from .timebase import RealClock
     import time
     wall0 = time.monotonic()
-    clock = clock or RealClock()
+    o = options
+    sim, policy_path, duration, log_dir, fixed, inject, latch_file = \
+        o.sim, o.policy_path, o.duration, o.log_dir, o.fixed, o.inject, o.latch_file
+    teleop, fleet, live, status = o.teleop, o.fleet, o.live, o.status
+    clock = o.clock or RealClock()
     if clock.simulated:   # wall-time edges would see a session that runs many times faster than they do
         teleop = fleet = False
         if live is not None:
             raise SetupRefused("--live streams in wall time: not with a simulated clock (--clock sim)")
-    notifier = notifier or SdNotifier()  # a no-op outside systemd
+    notifier = o.notifier or SdNotifier()  # a no-op outside systemd
     commands = FixedCommand(Command(*fixed, source="cli"))
     server = None
     if teleop and config.teleop.enabled:
@@ -64,7 +89,7 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
                 server.stop()
             raise
     recorder = None
-    if record and config.logging.enabled:
+    if o.record and config.logging.enabled:
         from .logs.recorder import Recorder
         recorder = Recorder(config, log_dir or config.resolve(config.logging.dir),
                             **({"clock_ns": clock.now_ns, "lossless": True} if clock.simulated else {}))
@@ -72,7 +97,7 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         from .live.server import LiveServer
         from .logs.recorder import writer_cpus
         # the view's process off the CPUs the loop will pin itself to, like the log writer
-        live = LiveServer(*live, cpus=writer_cpus(config.control.cpu_affinity))
+        live = LiveServer(*live, cpus=writer_cpus(config.control.cpu_affinity), joint_names=tuple(config.joints))
         live.listen()
     rt = None
     dog = None
@@ -100,7 +125,7 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
         for w in config.safety.triggers_off:
             log.warning("%s", w)
         install_signal_handlers(rt.loop)
-        if watchdog and isinstance(rt.clock, RealClock):
+        if o.watchdog and isinstance(rt.clock, RealClock):
             # a thread of its own: torque off when the loop's thread cannot (control/watchdog.py)
             from .control.watchdog import LoopWatchdog, chain_signals, watchdog_timeout_s
             dog = LoopWatchdog(rt.loop, timeout_s=watchdog_timeout_s(rt.config),
@@ -138,7 +163,30 @@ def run(config, *, sim=False, policy_path=None, duration=None, log_dir=None, rec
             live.close()  # the loop's on_stop closed it already, unless the robot never started
         if rt:
             rt.close()
+        summary["next_steps"] = next_steps(summary, config, rt.simulated if rt else bool(sim),
+                                           rt.loop.supervisor.latch if rt else None)
     return summary
+
+
+def next_steps(s: dict, config, simulated: bool, store=None) -> str | None:
+    """The one line a latched run ends with, built here from the summary alone: the exact commands
+    (pasteable: quoted, no backticks a shell would run) to inspect it and to reset or clear it; the reset and
+    clear commands are the state store's own (``control.persist.commands_for``). None when not latched."""
+    import shlex
+    if not s.get("latched"):
+        return None
+    from .robot.config import default_config_path
+    path = getattr(config, "path", None)
+    cfg = ["--config", os.path.abspath(path)] if path and os.path.realpath(path) != os.path.realpath(
+        default_config_path()) else []
+    sim = ["--sim"] if simulated else []
+    exe = "spiderbot-rt"
+    inspect = ([shlex.join([exe, "replay", "info", s["log"]])] if s.get("log") else []) + \
+        [shlex.join([exe, "safety", "latch", *sim, *cfg])]
+    reset = getattr(store, "reset_command", None) or shlex.join([exe, "teleop", *cfg, "send", "--reset"])
+    clear = getattr(store, "clear_command", None) or shlex.join([exe, "safety", "latch", "--clear", *sim, *cfg])
+    return (f"latched in {s.get('final_state', 'FAULT')}: inspect with {' and '.join(inspect)}; once the cause "
+            f"is fixed, reset a running daemon with {reset} or, with the daemon stopped, clear the latch with {clear}")
 
 
 def format_summary(s: dict) -> str:
@@ -166,6 +214,38 @@ def format_summary(s: dict) -> str:
                      + (", ".join(f"{k} {v}" for k, v in t["rejects"].items()) or "none"))
     if s.get("log"):
         lines.append(f"log: {s['log']}")
-    if s.get("to_clear"):
+    if s.get("next_steps"):   # the latched run's one line (to_clear, the store's sentence, stays in --json)
+        lines.append(s["next_steps"])
+    elif s.get("to_clear"):
         lines.append(f"latched ({s.get('ended', 'fault').upper()}). {s['to_clear']}")
     return "\n".join(lines)
+
+
+def replay_sim(config, path: str, *, start_offset_s: float = 0.0, rate: float = 1.0, realtime: bool = False,
+               record_dir: str | None = None, progress=None) -> dict:
+    """``replay sim``: the simulated robot driven by the log at ``path`` through the real loop (see
+    ``logs.replay_sim``); the summary carries the replayed e-stops and resets."""
+    from .logs.recorder import Recorder
+    from .logs.replay import LogError
+    from .logs.replay_sim import LoggedCommands, ScaledClock
+    from .timebase import Clock, RealClock, SimClock
+    if rate <= 0:
+        raise LogError(f"--rate {rate}: playback speed must be > 0")
+    source = LoggedCommands(path, start_offset_s, progress, config.control.rate_hz)
+    clock: Clock = (ScaledClock(rate) if rate != 1.0 else RealClock()) if realtime else SimClock()
+    # on the simulated clock the replay runs as fast as the CPU allows: its recorder waits for its writer
+    # rather than drop, so the replayed log is complete and the same every time
+    recorder = Recorder(config, record_dir, clock_ns=clock.now_ns, lossless=clock.simulated) if record_dir else None
+    rt = runtime.build(config, sim=True, clock=clock, commands=source, recorder=recorder)
+    source.loop = rt.loop
+    try:
+        if recorder:
+            recorder.start(rt)
+        rt.loop.run(duration_s=source.duration_s)
+    finally:
+        out = rt.loop.summary()
+        out["replayed_estops"], out["replayed_resets"] = source.estops, source.resets
+        if recorder:
+            out["log"] = recorder.close()
+        rt.close()
+    return out
