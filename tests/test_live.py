@@ -57,6 +57,7 @@ async def _session(port):
         return c, warm, got
 
 
+@pytest.mark.realtime   # run --sim --live: the daemon and its live process in real time
 def test_run_sim_live_serves_every_channel_at_its_rate_with_valid_schemas_and_outlives_its_live_process(tmp_path):
     """The daemon as a user runs it (with its MCAP recorder: the two share each tick's packed blob). After
     the client's session the live process is SIGKILLed: the robot walks on to the end of the run, and
@@ -119,6 +120,7 @@ def _gone(pid: int) -> bool:
         return True
 
 
+@pytest.mark.realtime   # the live child process and a WebSocket client, on the wall clock
 def test_live_process_gets_only_what_it_can_use_serves_extras_and_its_death_never_reaches_the_loop(caplog):
     """In process: real records into a real LiveServer, its real child, a real client. Without a
     subscriber only transitions cross the pipe; with one, every due tick does (with an extra source's
@@ -203,6 +205,7 @@ def test_busy_port_is_one_clear_error_before_the_robot_starts(tmp_path):
     assert len(lines) == 1 and f"live server on 127.0.0.1:{port}" in lines[0], r.stderr
 
 
+@pytest.mark.realtime   # a child process's exit, waited for on the wall clock
 def test_live_process_exits_when_the_daemon_dies():
     script = ("import sys, time\nfrom spiderbot_rt.live.server import LiveServer\n"
               "live = LiveServer('127.0.0.1', 0)\nlive.listen()\nprint(live.pid, flush=True)\ntime.sleep(60)\n")
@@ -235,6 +238,7 @@ def test_a_tick_is_packed_once_for_the_recorder_and_the_live_view():
     assert tickpack.unpack(tickpack.packed((0, other), any_time=True)[0])[1].tick == 8
 
 
+@pytest.mark.realtime   # a live child stopped (SIGSTOP) for wall-clock time
 def test_a_stalled_live_process_costs_the_loop_drops_never_a_wait():
     """SIGSTOP the live process (as a starved or hung one): the pipe and the pending buffer fill, later
     records are dropped and counted, on_tick stays fast; after SIGCONT it is served again and closes."""
@@ -300,6 +304,7 @@ async def _early_session(port, seconds):
         return c, await c.messages(seconds)
 
 
+@pytest.mark.realtime   # run --sim --live in real time, a client during its calibration
 def test_a_viewer_connecting_during_the_imu_calibration_sees_the_robot_and_why_it_waits(tmp_path):
     """The IMU calibration made long (imu.bias_seconds 8): the client connects during it. Every channel is
     advertised already (IMU included), the robot model is served, and the log lines say what the daemon
@@ -324,6 +329,7 @@ def test_a_viewer_connecting_during_the_imu_calibration_sees_the_robot_and_why_i
     assert "stop requested during IMU calibration" in err, err[-1500:]
 
 
+@pytest.mark.realtime   # run --sim --live in real time, a client while latched
 def test_a_viewer_connecting_while_latched_gets_the_state_its_cause_and_the_robot(tmp_path):
     """A latch left by an earlier run: the daemon starts latched. The client connects well after the
     transition was published (to nobody): it still gets the current /state (FAULT, the reason and the latched

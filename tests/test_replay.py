@@ -157,6 +157,7 @@ def test_plots_have_units_states_limits_budget_and_cutoff(known_run, tmp_path):
     assert len(files) == 4 and all(os.path.getsize(f) > 10_000 for f in files)
 
 
+@pytest.mark.realtime   # ScaledClock sleeps on the wall clock: the bound is wall time
 def test_replay_rate_is_playback_speed():
     import time
     from spiderbot_rt.logs.replay_sim import ScaledClock

@@ -298,6 +298,7 @@ def test_sticky_keys_with_hold_zero():
     assert ks.keys("xr") and ks.estop and not ks.reset and ks.notes
 
 
+@pytest.mark.realtime
 def test_a_missing_battery_voltage_reads_as_a_dash_not_none(tmp_path):
     r = FakeRobot()
     r.battery_v = None
