@@ -40,7 +40,8 @@ def test_bench_daemon_reports_every_field(tmp_path):
         assert sum(run["thread_cpu_pct"].values()) > 0
     for case in ("logging_on", "logging_off"):
         run = r["runs"][case][0]
-        assert run["exit_code"] == 0 and run["final_state"] == "SHUTDOWN"
+        assert run["exit_code"] == 0 and run["final_state"] == "SHUTDOWN", {k: run.get(k) for k in (
+            "exit_code", "final_state", "ended", "faults", "reason") if k in run}
         assert math.isfinite(run["lateness_ms_p50"]) and math.isfinite(run["lateness_ms_p99"])
         assert run["overruns"] >= 0 and run["wakeup_floor_ms_per_tick"] > 0
     assert r["cpu_over_sdk"]["median"] > 0 and r["wakeup_cpu_us"] > 0

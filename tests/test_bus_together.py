@@ -2,6 +2,7 @@
 its servos: real file descriptors (the emulated firmware on two ptys, served in threads here),
 replies interleaved, faults on one bus while the other carries on, a port that dies mid-run."""
 
+import dataclasses
 import threading
 
 import pytest
@@ -31,6 +32,11 @@ def two(config):
         wire.transmit = logged
         servers[name] = PtyBus(name, wire, config.buses[name].baud, world.clock).start()
     cfg = config.with_ports({n: s.path for n, s in servers.items()})
+    # a loaded machine (two CPU hogs) starves the pty server threads past the shipped 3 ms reply allowance
+    # (a servo missed configure's read); 25 ms tolerates that and changes no count these tests assert (the
+    # allowance itself: tests/test_one_driver.py on the simulated clock)
+    cfg = dataclasses.replace(cfg, buses={n: dataclasses.replace(b, reply_allowance_ms=25.0)
+                                          for n, b in cfg.buses.items()})
     robot = Robot(cfg, RealClock())
     robot.configure()
     yield world, servers, robot, seen
