@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from conftest import CONFIG
+from conftest import CONFIG, load_tolerant_config
 from spiderbot_rt.teleop.client import KeyboardState
 from spiderbot_rt.teleop.wire import encode_reply, parse
 
@@ -115,6 +115,7 @@ def config_with_port(tmp_path, port):
     return str(p)
 
 
+@pytest.mark.realtime
 def test_w_then_x_typed_together_sends_an_estop_within_one_period(robot, tmp_path):
     # the port comes from the config (teleop.port), not from --port
     term = Terminal(["teleop", "--config", config_with_port(tmp_path, robot.port), "--rate", str(RATE_HZ)])
@@ -148,6 +149,7 @@ def test_w_then_x_typed_together_sends_an_estop_within_one_period(robot, tmp_pat
         term.close()
 
 
+@pytest.mark.realtime
 def test_refuses_a_daemon_of_another_robot(tmp_path):
     other = FakeRobot(robot="bench-rig")
     term = Terminal(["teleop", "--config", config_with_port(tmp_path, other.port)])
@@ -170,6 +172,7 @@ def test_keyboard_state_estop_first_and_reset_from_standstill():
     assert ks.keys("r") and ks.reset and not ks.estop and ks.v["vx"] == 0.0 and ks.mode == "stand"
 
 
+@pytest.mark.realtime
 def test_teleop_send_cli_gets_the_status_reply(clock):
     from click.testing import CliRunner
     from spiderbot_rt.cli import main
@@ -188,6 +191,7 @@ def test_teleop_send_cli_gets_the_status_reply(clock):
         srv.stop()
 
 
+@pytest.mark.realtime
 def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_path):
     """``run --sim`` as a user starts it, a key in its config: junk and a forged datagram are rejected
     and counted in the run summary; the operator's signed e-stop latches the robot."""
@@ -200,9 +204,10 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
-    cfg = tmp_path / "robot.yaml"
-    cfg.write_text(open(CONFIG).read().replace("port: 8830", f"port: {port}\n  bind: 127.0.0.1").replace(
-        'bind: ""', "").replace('key_file: ""', f"key_file: {k}\n  state_dir: {tmp_path / 'state'}"))
+    # in real time (UDP from this process): the stall triggers off (conftest.LOAD_TOLERANT), so a loaded
+    # machine's missed deadlines cannot latch FAULT before the e-stop this is about
+    cfg = load_tolerant_config(tmp_path, {"teleop": {"port": port, "bind": "127.0.0.1", "key_file": str(k),
+                                                     "state_dir": str(tmp_path / "state")}})
     p = subprocess.Popen([sys.executable, "-m", "spiderbot_rt.cli", "run", "--sim", "--config", str(cfg),
                           "--duration", "6", "--no-log", "--quiet"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True,
@@ -242,6 +247,7 @@ def test_daemon_run_sim_with_a_key_takes_an_estop_and_reports_the_rejects(tmp_pa
     assert "Traceback" not in err
 
 
+@pytest.mark.realtime
 def test_x_and_r_in_one_read_send_the_estop_first_and_ignore_the_reset(robot, tmp_path):
     """Over SSH or tmux keys often arrive together: `xr` in one read. The e-stop goes out at once as
     datagrams of its own, before anything else of the burst; the reset in it is ignored, with a message."""
@@ -266,6 +272,7 @@ def test_x_and_r_in_one_read_send_the_estop_first_and_ignore_the_reset(robot, tm
         term.close()
 
 
+@pytest.mark.realtime
 def test_hold_to_drive_falls_back_to_zero_without_keys(robot, tmp_path):
     term = Terminal(["teleop", "--config", config_with_port(tmp_path, robot.port), "--rate", str(RATE_HZ),
                      "--hold", "0.3"])
@@ -291,6 +298,7 @@ def test_sticky_keys_with_hold_zero():
     assert ks.keys("xr") and ks.estop and not ks.reset and ks.notes
 
 
+@pytest.mark.realtime
 def test_a_missing_battery_voltage_reads_as_a_dash_not_none(tmp_path):
     r = FakeRobot()
     r.battery_v = None
