@@ -393,6 +393,7 @@ def test_fleet_estop_without_a_key_says_why_it_is_not_confirmed(gated, router):
     assert not server._latched
 
 
+@pytest.mark.realtime
 def test_fleet_estop_confirmation_is_the_key_s_robot_never_the_payload_s(router, sessions):
     """An ESTOP event counts for the robot whose key it came on: a payload naming robot a on another
     robot's key (any robot certificate may publish spiderbot/*/event) is dropped, so is one on a

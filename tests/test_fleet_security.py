@@ -215,6 +215,7 @@ def _tls_fleet(tmp_path):
     return router, client
 
 
+@pytest.mark.realtime
 def test_the_shipped_acl_refuses_commands_on_wildcard_keys(config, tmp_path):
     """zenoh matches a message to an ACL rule only when the rule's key includes the message's key, so
     under default "allow" a put on spiderbot/** (or **, spiderbot/a/*, */a/cmd) slipped past the deny
@@ -252,6 +253,7 @@ def test_the_shipped_acl_refuses_commands_on_wildcard_keys(config, tmp_path):
             s.close()
 
 
+@pytest.mark.realtime
 def test_a_robots_link_takes_commands_only_on_its_two_exact_keys(config, tmp_path):
     """Without an ACL (a plain router; or the operator's own wildcard put, which its ACL rule on
     spiderbot/*/cmd includes), a signed e-stop put on a wildcard key reaches the link's subscriber: the

@@ -100,6 +100,7 @@ def test_a_fence_during_meanwhile_stops_the_exchanges_in_flight(robot, world):
     assert {n: w.bytes_from_host for n, w in world.wires.items()} == before
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(30)
 def test_a_fence_during_meanwhile_on_a_tty_stops_reads_and_sends(config):
     """The file-descriptor path (a USB adapter; here a pty with the emulated firmware behind it): the
@@ -139,6 +140,7 @@ def test_a_fence_during_meanwhile_on_a_tty_stops_reads_and_sends(config):
         server.stop()
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(30)
 def test_a_fence_during_the_poll_leaves_the_shadows_reply_to_the_shadow(config):
     """The loop's thread waiting in the fd poll for a reply that will not come (its request was lost),
@@ -543,6 +545,7 @@ def test_the_start_acts_on_what_its_begin_session_found_and_wrote(config, clock,
         rt.close()
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(60)
 @pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv")
 def test_a_lock_file_left_by_root_still_locks_the_service_users_start():
@@ -586,6 +589,7 @@ def test_a_lock_file_left_by_root_still_locks_the_service_users_start():
     shutil.rmtree(top)
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(60)
 def test_a_clear_never_removes_the_marker_of_a_daemon_that_started_meanwhile(tmp_path):
     """The daemon's begin_session in another process while the operator's clear is between its check

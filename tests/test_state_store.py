@@ -244,6 +244,7 @@ def test_clear_clears_everything_it_reports_then_a_clean_start(config, tmp_path)
     assert saved(path)["running"] is None and saved(path)["state"] is None
 
 
+@pytest.mark.realtime
 def test_a_running_daemon_is_not_cleared_and_not_started_twice(tmp_path):
     from spiderbot_rt.control.persist import _boot_id
     p = subprocess.Popen(["bash", "-c", "exec -a spiderbot-rt sleep 30"])

@@ -658,6 +658,7 @@ def test_teleop_cli_with_a_short_key_is_one_line_exit_2(tmp_path):
     assert r.exit_code == 2 and "4 bytes, at least 16" in r.output and "Traceback" not in r.output
 
 
+@pytest.mark.realtime
 def test_an_unkeyed_udp_estop_cannot_poison_the_consoles_sequence(config, clock, world, link):
     """Unkeyed, any local user may e-stop over UDP, naming any id. One with the console operator's id
     (the host name, the same for every local user) and a huge seq stops the robot, as it should; it must

@@ -313,6 +313,7 @@ def test_a_missing_battery_voltage_reads_as_a_dash_not_none(tmp_path):
         r.close()
 
 
+@pytest.mark.realtime
 def test_the_console_client_takes_replies_only_from_the_consoles_path(clock, tmp_path):
     """The console client's reply address is an autobound abstract name that any local user can send
     to. Forged status replies (from an abstract name, and from another path) saying the e-stop is not
@@ -347,6 +348,7 @@ def test_the_console_client_takes_replies_only_from_the_consoles_path(clock, tmp
         srv.stop()
 
 
+@pytest.mark.realtime
 def test_a_console_estop_that_cannot_be_sent_goes_over_udp_and_says_so(config, clock, world, tmp_path):
     """The console socket is there but nobody is behind it (refused): the CLI's `teleop send --estop`
     says so and sends the e-stop over UDP, which an unkeyed robot takes from any local sender; the robot

@@ -535,6 +535,7 @@ for i in range(10):
 """
 
 
+@pytest.mark.realtime
 def test_another_user_cannot_pass_for_the_console_by_sharing_a_roots_port(clock, server):
     """The console rule must not guess the sender from who owns its source port: a root socket bound to
     0.0.0.0:P with SO_REUSEADDR (dhclient-style) lets user nobody bind 127.0.0.1:P too, send a reset and
@@ -559,6 +560,7 @@ def test_another_user_cannot_pass_for_the_console_by_sharing_a_roots_port(clock,
         svc.close()
 
 
+@pytest.mark.realtime
 def test_a_reset_the_loop_refuses_keeps_who_latched(config, clock, world, keys, server):
     """alice latches; bob's reset is refused here (not_owner). The robot is tipped over, so alice's reset,
     which teleop accepts and the loop takes, is refused by the loop (tilt): it stays in ESTOP with torque
