@@ -258,8 +258,13 @@ def test_x_and_r_in_one_read_send_the_estop_first_and_ignore_the_reset(robot, tm
         t0 = term.type(b"xr")  # one write: the client's one read
         assert robot.wait_for(lambda c: c.estop, t0) is not None, term.out[-500:]
         time.sleep(4 * PERIOD_S)
-        after = [c for t, c in robot.got if t >= t0]
-        assert after[0].estop and len(after) >= 3 and all(c.estop for c in after[:3])  # its own, repeated
+        since = [c for t, c in robot.got if t >= t0]
+        first = next(i for i, c in enumerate(since) if c.estop)
+        # what came before the e-stop was sent before the client read the burst (a loaded machine's
+        # periodic datagram in flight): the idle stand, nothing of the burst in it
+        assert all(c.mode == "stand" and not c.reset and c.vx == c.vy == c.wz == 0 for c in since[:first])
+        after = since[first:]
+        assert len(after) >= 3 and all(c.estop for c in after[:3])                    # its own, repeated
         assert not any(c.reset for c in after) and all(c.estop for c in after)        # the reset ignored
         end = time.monotonic() + 3
         while b"reset ignored" not in term.out and time.monotonic() < end:
