@@ -153,8 +153,10 @@ def event(msg: dict, t_s: float | None, safety: dict | None = None) -> FaultEven
 def safety_config(meta: dict) -> dict:
     """The ``safety`` section of the config a log carries (empty if it carries none)."""
     import yaml
+    # libyaml's parser where the wheel has it (same result, a fraction of the CPU: plots and info parse it)
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
     try:
-        logged = yaml.safe_load(meta.get("config", {}).get("yaml", "")) or {}
+        logged = yaml.load(meta.get("config", {}).get("yaml", ""), Loader=loader) or {}
     except yaml.YAMLError:
         return {}
     s = logged.get("safety", {}) if isinstance(logged, dict) else {}

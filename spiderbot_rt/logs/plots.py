@@ -78,8 +78,10 @@ def _series(path: str) -> dict:
 def _limits(path: str, names: list[str]) -> tuple[dict[str, tuple[float, float]], float, float]:
     """Joint limits, battery cutoff and rate from the config the run logged."""
     import yaml
+    # libyaml's parser where the wheel has it (same result, a fraction of the CPU: plots and info parse it)
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
     try:
-        logged = yaml.safe_load(metadata(path).get("config", {}).get("yaml", "")) or {}
+        logged = yaml.load(metadata(path).get("config", {}).get("yaml", ""), Loader=loader) or {}
     except yaml.YAMLError:
         logged = {}
     joints = logged.get("joints", {}) if isinstance(logged, dict) else {}
