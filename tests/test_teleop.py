@@ -688,3 +688,22 @@ def test_an_unkeyed_udp_estop_cannot_poison_the_consoles_sequence(config, clock,
         assert not srv.gate_stats.get("rejects", {}).get("old_seq")
     finally:
         rt.close()
+
+
+def test_a_udp_flood_refused_as_not_console_leaves_the_consoles_rate_alone():
+    """Unkeyed: UDP may only e-stop, so a local flood of drive datagrams (any ids, fresh seqs) is refused
+    as not_console; it must not spend the gate's shared rate budget, or the console's own commands would
+    come back rate_total while the flood lasts."""
+    t = [0]
+    g = Gate(None, max_rate_hz=50.0, console_uids={0}, clock_ns=lambda: t[0], wall_us=lambda: t[0] // 1000)
+    seq = 1
+    for k in range(2000):           # 2000 datagrams in 1 s from 500 ids
+        t[0] += 500_000
+        seq += 1
+        data = json.dumps({"v": 2, "id": f"flood{k % 500}", "seq": seq, "vx": 0.3, "mode": "walk"}).encode()
+        assert g.handle(data, ("127.0.0.1", 40000 + k % 500)) is None
+        if k % 50 == 0:             # the console drives at 40 Hz meanwhile
+            seq += 1
+            mine = json.dumps({"v": 2, "id": "op", "seq": seq, "vx": 0.1, "mode": "walk"}).encode()
+            assert g.handle(mine, ("console", 0), uid=0) is not None, g.rejects
+    assert g.rejects["not_console"] == 2000 and not g.rejects["rate_total"]

@@ -271,18 +271,19 @@ class Gate:
         s.t_ns = now
         if s.tokens < 1.0:
             raise Reject("rate", who, cmd.seq)
+        if not self.keyed and not door and self.console_uids is not None:
+            # the console's credentials were attached by the kernel when the datagram was sent; a UDP
+            # source port's owner is a guess taken later (and SO_REUSEADDR lets users share a port).
+            # Refused before the shared budget: a UDP flood spends only its own ids' tokens, never the
+            # total rate the console's commands need (nor a place in the sender table)
+            if uid is None or uid not in self.console_uids:
+                s.tokens -= 1.0
+                raise Reject("not_console", who, cmd.seq)
         tokens, t = self._total
         tokens = _refill(tokens, t, now, self.total_rate, 4.0 * BURST)
         if tokens < 1.0:
             self._total = (tokens, now)
             raise Reject("rate_total", who, cmd.seq)
-        if not self.keyed and not door and self.console_uids is not None:
-            # the console's credentials were attached by the kernel when the datagram was sent; a UDP
-            # source port's owner is a guess taken later (and SO_REUSEADDR lets users share a port)
-            if uid is None or uid not in self.console_uids:
-                self._total = (tokens - 1.0, now)
-                s.tokens -= 1.0
-                raise Reject("not_console", who, cmd.seq)
         self._total = (tokens - 1.0, now)
         s.tokens -= 1.0
         s.seq = cmd.seq
