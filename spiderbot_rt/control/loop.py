@@ -101,7 +101,7 @@ class ControlLoop:
     def __init__(self, config, robot: Robot, imu, policy: Policy, clock: Clock, *, commands=None,
                  recorder=None, observers=(), notifier=None, latch: LatchStore | None = None,
                  simulated: bool = False):
-        self.cfg = config
+        self.config = config
         self.robot = robot
         self.imu = imu
         self.policy = policy
@@ -245,7 +245,7 @@ class ControlLoop:
             self._reset_policy()
         elif action == Action.BEGIN_SHUTDOWN:
             self.poses.begin_shutdown(self.targets, self.clock.now_ns())
-            if self.cfg.safety.on_shutdown == "torque_off":
+            if self.config.safety.on_shutdown == "torque_off":
                 self._event(Event.SHUTDOWN_DONE, "shutdown: torque off (safety.on_shutdown)")
         elif action == Action.EXIT:
             self._exit = True
@@ -257,7 +257,7 @@ class ControlLoop:
         self._torque_epoch = getattr(self.robot, "reads", 0)
         self.torque_off_in_progress = True
         try:
-            self.torque_problems = self.robot.deactivate(self.cfg.safety.torque_retries)
+            self.torque_problems = self.robot.deactivate(self.config.safety.torque_retries)
         finally:
             self.torque_off_in_progress = False
         self._torque_off_done = True   # until torque may come on again (_begin_standup)
@@ -278,8 +278,8 @@ class ControlLoop:
     # -- start-up -----------------------------------------------------------------------------------
     def _session(self) -> SessionInfo:
         return SessionInfo(
-            robot=getattr(self.cfg, "robot", "spiderbot"), joint_names=tuple(self.robot.names),
-            rate_hz=float(self.cfg.control.rate_hz),
+            robot=getattr(self.config, "robot", "spiderbot"), joint_names=tuple(self.robot.names),
+            rate_hz=float(self.config.control.rate_hz),
             observation_terms={k: list(v) for k, v in self.policy.contract.offsets().items()},
             policy_metadata=dict(self.policy.metadata), policy_file=str(self.policy.path),
             policy_sha256=_sha256(self.policy.path), simulated=self.simulated,
@@ -348,7 +348,7 @@ class ControlLoop:
         """Before any torque: read the sensors until every bus reported a supply voltage (bounded), then
         apply the reset checks (tilt, IMU, servos, battery)."""
         imu = rs = None
-        least = self.cfg.safety.imu_stale_ticks + 1   # enough reads to see a frozen or silent IMU
+        least = self.config.safety.imu_stale_ticks + 1   # enough reads to see a frozen or silent IMU
         for k in range(max(least, 2 * max(1, len(self.robot.names)))):
             if self._stop_requests:
                 return ["stop requested"]
@@ -363,7 +363,7 @@ class ControlLoop:
         return problems + [stored] if stored else problems
 
     def _begin_standup(self) -> None:
-        s = self.cfg.safety
+        s = self.config.safety
         state = self._last_rs if self._last_rs is not None else self.robot.read()
         self._torque_epoch = getattr(self.robot, "reads", 0)
         self._torque_off_done = False
@@ -502,7 +502,7 @@ class ControlLoop:
             now = self.clock.now_ns()
             if self._stop_since is None:
                 self._stop_since = now
-            left = 1.0 - (now - self._stop_since) / (self.cfg.safety.stop_ramp_s * 1e9)
+            left = 1.0 - (now - self._stop_since) / (self.config.safety.stop_ramp_s * 1e9)
             if left > 0:
                 self._command_vector = self._last_walk * np.float32(left)
                 return
@@ -546,7 +546,7 @@ class ControlLoop:
         watchdog's latched bound is 2 s). This reset is refused either way: its readings are from
         before the calibration, so the next one re-checks fresh ones. Returns the refusal's text."""
         t0 = self.clock.now_ns()
-        seconds = min(self.cfg.imu.bias_seconds, RESET_CALIBRATION_MAX_S)
+        seconds = min(self.config.imu.bias_seconds, RESET_CALIBRATION_MAX_S)
         budget = int((seconds + 0.25) * 1e9)
         try:
             bias = self.imu.estimate_gyro_bias(
@@ -567,9 +567,9 @@ class ControlLoop:
         check = getattr(self.policy, "smoke_check", None)
         try:
             if callable(check):
-                check(self.cfg)
+                check(self.config)
             else:   # a policy object without the method: the same check
-                smoke_check(self.policy, self.cfg)
+                smoke_check(self.policy, self.config)
         except Exception as e:   # PolicyError (one line); onnxruntime raises its own types
             return [f"policy smoke inference: {e}"]
         return []
@@ -734,7 +734,7 @@ class ControlLoop:
             if cause is not None:
                 if cause.kind == STALL:
                     self.stalls.append(cause.text)
-                if cause.kind == STALL and (self.cfg.safety.stall_action != "fault"
+                if cause.kind == STALL and (self.config.safety.stall_action != "fault"
                                               or self.state not in TORQUED_STATES):
                     log.warning("%s", cause.text)
                 else:

@@ -68,14 +68,14 @@ class Recorder:
         """``lossless``: a loop on a simulated clock, which runs as fast as the CPU allows: the writer is a
         thread and the loop waits for it when it falls ``queue_size`` records behind, instead of
         dropping, so the log is complete (and the same run after run) whatever the machine's load."""
-        self.cfg = config.logging
+        self.settings = config.logging   # the logging section
         self.lossless = lossless
         self.config = config
         self.dir = directory
         self.clock_ns = clock_ns
-        self.mode = "thread" if lossless else (writer or getattr(self.cfg, "writer", "process"))
+        self.mode = "thread" if lossless else (writer or getattr(self.settings, "writer", "process"))
         self.queue: collections.deque = collections.deque()   # the thread's input; side items for the process
-        self.queue_size = self.cfg.queue_size
+        self.queue_size = self.settings.queue_size
         self._stopping = threading.Event()
         self.dropped = 0
         self.written = 0
@@ -121,7 +121,7 @@ class Recorder:
         if model is None:
             from ..robot.model import model_for
             model = model_for(session.joint_names)
-        setup = dict(logging_cfg=self.cfg, config_yaml=yaml.safe_dump(_plain(self.config), sort_keys=False),
+        setup = dict(settings=self.settings, config_yaml=yaml.safe_dump(_plain(self.config), sort_keys=False),
                      config_path=os.path.abspath(self.config.path), directory=self.dir, session=session,
                      model=model, attachments=tuple(self._attachments))
         if self.mode == "process" and not self.error and not self._extras:
@@ -304,9 +304,9 @@ class McapSink:
     """The file side of the recorder: items in, MCAP files out. Runs in the writer thread or in the
     writer process (built there from the same picklable arguments)."""
 
-    def __init__(self, *, logging_cfg, config_yaml: str, config_path: str, directory: str, session, model,
+    def __init__(self, *, settings, config_yaml: str, config_path: str, directory: str, session, model,
                  extras=(), attachments=()):
-        self.cfg = logging_cfg
+        self.settings = settings   # the logging section
         self._attachments = list(attachments)   # (name, media type, bytes, metadata): in every file
         self._extras = list(extras)  # (topic, schema, fn, encode, every_ticks); thread mode only
         self.config_yaml = config_yaml
@@ -315,7 +315,7 @@ class McapSink:
         self._session = session
         self._model = model
         self._encoder = TickEncoder(session, model)
-        self._health_every = max(1, int(round(session.rate_hz / logging_cfg.servo_health_hz)))
+        self._health_every = max(1, int(round(session.rate_hz / settings.servo_health_hz)))
         self.written = 0
         self.error: str | None = None
         self.files: list[str] = []
@@ -382,12 +382,12 @@ class McapSink:
             if self._writer is None:
                 self._open(t)
             self._encode(item)
-            if t - self._last_flush >= self.cfg.flush_s * 1e9:
+            if t - self._last_flush >= self.settings.flush_s * 1e9:
                 self._writer.flush()   # closes the chunk: a kill now loses at most flush_s
                 self._fh.flush()
                 self._last_flush = t
-            if (t - self._file_start >= self.cfg.rotate_s * 1e9 or
-                    self._fh.tell() >= self.cfg.rotate_mb * 1e6):
+            if (t - self._file_start >= self.settings.rotate_s * 1e9 or
+                    self._fh.tell() >= self.settings.rotate_mb * 1e6):
                 self._close_file()
         except (OSError, ValueError) as e:
             self.error = f"log write failed ({getattr(e, 'strerror', None) or e}); recording stopped, robot unaffected"
