@@ -18,7 +18,13 @@ pytestmark = pytest.mark.realtime
 # allowance is what a bus adds to each exchange's wire time before it calls a reply missing; 25 ms
 # tolerates the starvation and costs nothing when replies come (the bench's figures are CPU, not
 # lateness). The bench itself turns the overrun trigger off and the watchdog to 1 s.
-TOLERANT_BUSES = {"buses": {"left": {"reply_allowance_ms": 25.0}, "right": {"reply_allowance_ms": 25.0}}}
+# Starved emulators also answer in bursts: the silence triggers (a servo, the bridged IMU) at their widest
+# bounds, 1 s, so a stall of the emulators' processes is not a fault of the daemon the bench measures. The
+# triggers are pinned on the simulated clock (tests/test_faults.py, test_faults_sim.py).
+TOLERANT_BUSES = {"buses": {"left": {"reply_allowance_ms": 25.0}, "right": {"reply_allowance_ms": 25.0}},
+                  "safety": {"unresponsive_ticks": 50, "imu_stale_ticks": 50,
+                             "unresponsive_window_limit_ms": 1000.0, "imu_window_limit_ms": 500.0,
+                             "imu_stale_window_limit_ms": 1000.0}}
 
 FIELDS = ("cpu_pct", "cpu_ms_per_tick", "cpu_ms_per_tick_p50", "voluntary_cs_per_s", "involuntary_cs_per_s",
           "peak_rss_mb", "threads", "thread_cpu_pct")

@@ -235,6 +235,10 @@ def run_daemon(config_path: str, seconds: float, rate_hz: float, log: bool, work
     reader.join(timeout=5)
     figures.update(_parse_summary(out))
     figures["exit_code"] = proc.returncode
+    # a run that did not end clean says why (the summary's faults line, else the daemon's last words)
+    faults = [ln for ln in out.splitlines() if ln.startswith("faults:")]
+    if proc.returncode != 0:
+        figures["faults"] = faults[0][len("faults:"):].strip() if faults else "".join(err_lines[-3:]).strip()
     return figures
 
 
