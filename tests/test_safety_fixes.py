@@ -733,6 +733,26 @@ def test_replay_sim_and_a_bench_neither_read_nor_write_the_quick_starts_state(co
 
 
 # -- 10. a reset after "IMU calibration failed" calibrates (torque off) before any torque ------------------
+def _latched_by_a_failed_imu_calibration(config, clock, world, tmp_path):
+    """A runtime whose start-up gyro calibration failed (I2C errors) and latched FAULT; the IMU has
+    recovered since and the robot has a gyro bias of 2, -1, 0.5 deg/s. The caller closes it."""
+    import numpy as np
+    from spiderbot_rt.control.safety import State
+    rt = _state_build(config, clock, world, tmp_path / "state.json")
+    world.imu.gyro_bias_dps = np.array([2.0, -1.0, 0.5])
+    try:
+        world.imu.faults.errno, world.imu.faults.count = 5, 10**9
+        rt.loop._begin_session = True
+        rt.loop.start()
+        assert rt.loop.state == State.FAULT and "IMU calibration failed" in rt.loop.faults[-1]
+        world.imu.faults.errno, world.imu.faults.count = 0, 0
+        rt.loop.run_for(1.0)
+    except BaseException:
+        rt.close()
+        raise
+    return rt
+
+
 @pytest.mark.timeout(60)
 def test_a_reset_after_a_failed_imu_calibration_calibrates_before_torque(config, clock, world, tmp_path):
     """The start-up's gyro calibration failed (I2C errors); the IMU recovers; the robot has a gyro bias
@@ -741,16 +761,9 @@ def test_a_reset_after_a_failed_imu_calibration_calibrates_before_torque(config,
     import numpy as np
     from spiderbot_rt.control.loop import Command, FixedCommand
     from spiderbot_rt.control.safety import State
-    rt = _state_build(config, clock, world, tmp_path / "state.json")
+    rt = _latched_by_a_failed_imu_calibration(config, clock, world, tmp_path)
     loop = rt.loop
-    world.imu.gyro_bias_dps = np.array([2.0, -1.0, 0.5])
     try:
-        world.imu.faults.errno, world.imu.faults.count = 5, 10**9
-        loop._begin_session = True
-        loop.start()
-        assert loop.state == State.FAULT and "IMU calibration failed" in loop.faults[-1]
-        world.imu.faults.errno, world.imu.faults.count = 0, 0
-        loop.run_for(1.0)
         loop.commands = FixedCommand(Command(reset=True, source="test"))
         loop.tick_once()                                           # one reset request
         loop.commands = FixedCommand(Command(source="test"))
@@ -766,7 +779,6 @@ def test_a_reset_after_a_failed_imu_calibration_calibrates_before_torque(config,
         rt.close()
 
 
-
 @pytest.mark.timeout(60)
 def test_a_resets_calibration_ends_inside_the_watchdogs_latched_bound_with_a_long_bias_time(
         config, clock, world, tmp_path):
@@ -778,18 +790,10 @@ def test_a_resets_calibration_ends_inside_the_watchdogs_latched_bound_with_a_lon
 
     import numpy as np
     from spiderbot_rt.control.loop import Command, FixedCommand
-    from spiderbot_rt.control.safety import State
     config = dataclasses.replace(config, imu=dataclasses.replace(config.imu, bias_seconds=3.0))
-    rt = _state_build(config, clock, world, tmp_path / "state.json")
+    rt = _latched_by_a_failed_imu_calibration(config, clock, world, tmp_path)
     loop = rt.loop
-    world.imu.gyro_bias_dps = np.array([2.0, -1.0, 0.5])
     try:
-        world.imu.faults.errno, world.imu.faults.count = 5, 10**9
-        loop._begin_session = True
-        loop.start()
-        assert loop.state == State.FAULT and "IMU calibration failed" in loop.faults[-1]
-        world.imu.faults.errno, world.imu.faults.count = 0, 0
-        loop.run_for(1.0)
         loop.commands = FixedCommand(Command(reset=True, source="test"))
         t0 = clock.now_ns()
         loop.tick_once()
